@@ -1,0 +1,643 @@
+# Copyright 2026 The cinedub-diffusers authors. Licensed under the Apache License, Version 2.0.
+"""CineDub diffusion transformer: the released stable-audio-tools DiT, ported the diffusers way.
+
+One file holds the whole model: the condition embedder (the released conditioners' maths on raw encoder outputs,
+with the two meta tokens), the attention module and its processor, the block, and the model. Shapes are given for
+the released size (1536 wide, 24 blocks, 10 s = 250 latent frames).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, fields, replace
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+from diffusers.configuration_utils import ConfigMixin, register_to_config
+from diffusers.loaders import PeftAdapterMixin
+from diffusers.models.attention import AttentionMixin, AttentionModuleMixin, FeedForward
+from diffusers.models.attention_dispatch import dispatch_attention_fn
+from diffusers.models.cache_utils import CacheMixin
+from diffusers.models.modeling_utils import ModelMixin
+from diffusers.utils import BaseOutput, apply_lora_scale, logging
+
+logger = logging.get_logger(__name__)
+
+FrameFeatures = torch.Tensor | Sequence[torch.Tensor]
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# Small pure functions
+# ----------------------------------------------------------------------------------------------------------------------
+
+
+def _mlp(in_features: int, hidden_features: int, out_features: int, bias: bool) -> nn.Sequential:
+    """Linear -> SiLU -> Linear, the projection used by every released condition embedder."""
+    return nn.Sequential(
+        nn.Linear(in_features, hidden_features, bias=bias),
+        nn.SiLU(),
+        nn.Linear(hidden_features, out_features, bias=bias),
+    )
+
+
+def rotary_frequencies(seq_len: int, rotary_dim: int, device: torch.device, base: float = 10000.0) -> torch.Tensor:
+    """Rotary angles `[seq_len, rotary_dim]` (NeoX layout: the half-dim frequencies repeated twice), float32."""
+    inv_freq = 1.0 / (base ** (torch.arange(0, rotary_dim, 2, device=device).float() / rotary_dim))
+    positions = torch.arange(seq_len, device=device, dtype=torch.float32)
+    freqs = torch.outer(positions, inv_freq)
+    return torch.cat((freqs, freqs), dim=-1)
+
+
+def _rotate_half(x: torch.Tensor) -> torch.Tensor:
+    x1, x2 = x.unflatten(-1, (2, -1)).unbind(-2)
+    return torch.cat((-x2, x1), dim=-1)
+
+
+def apply_partial_rotary(x: torch.Tensor, freqs: torch.Tensor) -> torch.Tensor:
+    """Rotate the first `freqs.shape[-1]` channels of each head in float32; `x` is `[B, S, heads, head_dim]`."""
+    rotary_dim = freqs.shape[-1]
+    x_rot, x_pass = x[..., :rotary_dim].float(), x[..., rotary_dim:]
+    freqs = freqs[:, None, :]  # [S, 1, rotary_dim], broadcast over heads
+    x_rot = x_rot * freqs.cos() + _rotate_half(x_rot) * freqs.sin()
+    return torch.cat((x_rot.to(x.dtype), x_pass), dim=-1)
+
+
+def fourier_number_features(value: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+    """Learned Fourier features of a scalar in [0, 1]: `[v, sin(2 pi v w), cos(2 pi v w)]`, `[B] -> [B, 1 + 2 W]`."""
+    value = value[:, None]
+    freqs = value * weights[None, :] * 2 * math.pi
+    return torch.cat((value, freqs.sin(), freqs.cos()), dim=-1)
+
+
+def pad_frames(frames: FrameFeatures, device: torch.device, dtype: torch.dtype) -> tuple[torch.Tensor, list[int]]:
+    """Stack per-row `[T_i, D]` features into `[B, T_max, D]` (zero padding at the end) and return the row lengths.
+
+    A padded `[B, T, D]` tensor is taken as is, every row `T` frames long.
+    """
+    if isinstance(frames, torch.Tensor):
+        if frames.ndim != 3:
+            raise ValueError(f"expected frame features shaped [B, T, D] or a list of [T, D], got {tuple(frames.shape)}")
+        return frames.to(device=device, dtype=dtype), [frames.shape[1]] * frames.shape[0]
+    rows = [torch.as_tensor(row) for row in frames]
+    if not rows or any(row.ndim != 2 for row in rows):
+        raise ValueError("expected frame features as a non-empty list of [T_i, D] tensors, one per row")
+    lengths = [row.shape[0] for row in rows]
+    padded = torch.zeros(len(rows), max(lengths), rows[0].shape[1], device=device, dtype=dtype)
+    for i, row in enumerate(rows):
+        padded[i, : row.shape[0]] = row.to(device=device, dtype=dtype)
+    return padded, lengths
+
+
+def replace_zero_frames(frames: torch.Tensor, lengths: list[int], mask_token: torch.Tensor) -> torch.Tensor:
+    """Replace all-zero frames inside each row's length by the learned mask token (padding frames stay zero)."""
+    positions = torch.arange(frames.shape[1], device=frames.device)
+    within = positions[None, :] < torch.tensor(lengths, device=frames.device)[:, None]
+    is_masked = (frames == 0).all(dim=-1) & within
+    return torch.where(is_masked[..., None], mask_token.to(frames.dtype), frames)
+
+
+def pad_or_truncate(x: torch.Tensor, length: int) -> torch.Tensor:
+    """Zero-pad or cut `[B, T, D]` along T to `length`."""
+    if x.shape[1] >= length:
+        return x[:, :length]
+    return F.pad(x, (0, 0, 0, length - x.shape[1]))
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# Conditioning
+# ----------------------------------------------------------------------------------------------------------------------
+
+
+@dataclass
+class CineDubConditions:
+    """Conditioning tensors of one call, embedded once by `CineDubTransformer1DModel.embed_conditions`.
+
+    Args:
+        audio_context: `[B, Lc, cond_dim]` tokens of the audio cross-attention branch (CLIP frames, sound prompt,
+            seconds_start, seconds_total, in that order).
+        transcript_context: `[B, Lt, cond_dim]` tokens of the transcript cross-attention branch.
+        global_embeds: `[B, 2 * cond_dim]` concatenated seconds_start / seconds_total embeddings (the global token).
+        sync_embeds: `[B, T, cond_dim]` Synchformer tokens at the latent rate (source of the adaLN modulation).
+        reference_latents: `[B, C, Tr]` VAE latents of the reference voice (prepended tokens), or `None`.
+    """
+
+    audio_context: torch.Tensor
+    transcript_context: torch.Tensor
+    global_embeds: torch.Tensor
+    sync_embeds: torch.Tensor
+    reference_latents: torch.Tensor | None = None
+
+    @property
+    def batch_size(self) -> int:
+        return self.audio_context.shape[0]
+
+    def null(self) -> CineDubConditions:
+        """The released CFG null: zeros for every condition except the global (seconds) token, which is kept.
+
+        Zero reference latents stay in the sequence (projected to exactly 0 tokens), as in the released model.
+        """
+        return CineDubConditions(
+            audio_context=torch.zeros_like(self.audio_context),
+            transcript_context=torch.zeros_like(self.transcript_context),
+            global_embeds=self.global_embeds,
+            sync_embeds=torch.zeros_like(self.sync_embeds),
+            reference_latents=None if self.reference_latents is None else torch.zeros_like(self.reference_latents),
+        )
+
+    def _map(self, fn) -> CineDubConditions:
+        return replace(self, **{f.name: None if (v := getattr(self, f.name)) is None else fn(v) for f in fields(self)})
+
+    def to(self, *args, **kwargs) -> CineDubConditions:
+        """`Tensor.to` on every tensor."""
+        return self._map(lambda t: t.to(*args, **kwargs))
+
+    def repeat_interleave(self, repeats: int) -> CineDubConditions:
+        """Repeat each row `repeats` times (several waveforms per prompt)."""
+        return self._map(lambda t: t.repeat_interleave(repeats, dim=0))
+
+    @staticmethod
+    def cat(conditions: Sequence[CineDubConditions]) -> CineDubConditions:
+        """Concatenate along the batch, e.g. `CineDubConditions.cat([cond, cond.null()])` for a batched CFG pass."""
+        first = conditions[0]
+        if any((c.reference_latents is None) != (first.reference_latents is None) for c in conditions):
+            raise ValueError("cannot batch conditions with and without reference latents; run them as separate groups")
+        return CineDubConditions(
+            **{
+                f.name: None
+                if getattr(first, f.name) is None
+                else torch.cat([getattr(c, f.name) for c in conditions], dim=0)
+                for f in fields(first)
+            }
+        )
+
+
+class CineDubNumberEmbedder(nn.Module):
+    """Embeds a scalar number of seconds (the released `NumberConditioner`): clamp, normalise, Fourier, linear."""
+
+    def __init__(self, out_dim: int, fourier_dim: int = 256, min_value: float = 0.0, max_value: float = 512.0):
+        super().__init__()
+        self.min_value = min_value
+        self.max_value = max_value
+        self.fourier_weights = nn.Parameter(torch.randn(fourier_dim // 2))
+        self.proj = nn.Linear(fourier_dim + 1, out_dim)
+
+    def forward(self, seconds: torch.Tensor) -> torch.Tensor:
+        normalized = (seconds.clamp(self.min_value, self.max_value) - self.min_value) / (
+            self.max_value - self.min_value
+        )
+        normalized = normalized.to(self.proj.weight.dtype)
+        return self.proj(fourier_number_features(normalized, self.fourier_weights))[:, None]  # [B, 1, out_dim]
+
+
+class CineDubConditionEmbedder(nn.Module):
+    """The released conditioners' own parameters (everything between the frozen encoders and the DiT)."""
+
+    def __init__(
+        self,
+        cond_dim: int,
+        audio_prompt_embed_dim: int,
+        transcript_embed_dim: int,
+        clip_embed_dim: int,
+        clip_max_frames: int,
+        sync_embed_dim: int,
+        seconds_max: float,
+    ):
+        super().__init__()
+        if clip_embed_dim != cond_dim:
+            raise ValueError(
+                f"clip_embed_dim ({clip_embed_dim}) must equal cond_dim ({cond_dim}): the released CLIP conditioner "
+                "has no projection"
+            )
+        # "no sound prompt" (released `text_prompt.clean_speech_embedding`) and "no transcript" (`non_speech_embedding`)
+        self.audio_meta_token = nn.Parameter(torch.randn(1, 1, cond_dim))
+        self.transcript_meta_token = nn.Parameter(torch.randn(1, 1, cond_dim))
+        self.audio_prompt_proj = nn.Linear(audio_prompt_embed_dim, cond_dim)
+        self.transcript_proj = nn.Linear(transcript_embed_dim, cond_dim)
+        self.seconds_start_embedder = CineDubNumberEmbedder(cond_dim, max_value=seconds_max)
+        self.seconds_total_embedder = CineDubNumberEmbedder(cond_dim, max_value=seconds_max)
+        self.clip_mask_token = nn.Parameter(torch.zeros(1, clip_embed_dim))
+        self.clip_pos_embed = nn.Embedding(clip_max_frames, cond_dim)
+        self.sync_mask_token = nn.Parameter(torch.zeros(1, sync_embed_dim))
+        self.sync_proj = nn.Linear(sync_embed_dim, cond_dim)
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# Attention
+# ----------------------------------------------------------------------------------------------------------------------
+
+
+class CineDubAttnProcessor:
+    """Scaled dot-product attention through `dispatch_attention_fn`; partial rotary on self-attention only.
+
+    No mask: the released DiT attends to every token, zero and padded ones included.
+    """
+
+    _attention_backend = None
+    _parallel_config = None
+
+    def __call__(
+        self,
+        attn: CineDubAttention,
+        hidden_states: torch.Tensor,
+        encoder_hidden_states: torch.Tensor | None = None,
+        rotary_emb: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        context = hidden_states if encoder_hidden_states is None else encoder_hidden_states
+        query = attn.to_q(hidden_states).unflatten(-1, (attn.heads, -1))  # [B, S, heads, head_dim]
+        key = attn.to_k(context).unflatten(-1, (attn.heads, -1))
+        value = attn.to_v(context).unflatten(-1, (attn.heads, -1))
+        if rotary_emb is not None:
+            query = apply_partial_rotary(query, rotary_emb)
+            key = apply_partial_rotary(key, rotary_emb)
+        hidden_states = dispatch_attention_fn(
+            query,
+            key,
+            value,
+            backend=self._attention_backend,
+            parallel_config=self._parallel_config if encoder_hidden_states is None else None,
+        )
+        hidden_states = hidden_states.flatten(2, 3).type_as(query)
+        hidden_states = attn.to_out[0](hidden_states)
+        return attn.to_out[1](hidden_states)
+
+
+class CineDubAttention(nn.Module, AttentionModuleMixin):
+    """Multi-head attention with separate bias-free `to_q`, `to_k`, `to_v`, `to_out` (LoRA and backend friendly)."""
+
+    _default_processor_cls = CineDubAttnProcessor
+    _available_processors = [CineDubAttnProcessor]
+
+    def __init__(self, dim: int, heads: int, context_dim: int | None = None, processor=None):
+        super().__init__()
+        self.heads = heads
+        self.is_cross_attention = context_dim is not None
+        context_dim = dim if context_dim is None else context_dim
+        self.to_q = nn.Linear(dim, dim, bias=False)
+        self.to_k = nn.Linear(context_dim, dim, bias=False)
+        self.to_v = nn.Linear(context_dim, dim, bias=False)
+        self.to_out = nn.ModuleList([nn.Linear(dim, dim, bias=False), nn.Dropout(0.0)])
+        self.set_processor(processor if processor is not None else self._default_processor_cls())
+
+    def forward(
+        self,
+        hidden_states: torch.Tensor,
+        encoder_hidden_states: torch.Tensor | None = None,
+        rotary_emb: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        return self.processor(self, hidden_states, encoder_hidden_states, rotary_emb)
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# Block and model
+# ----------------------------------------------------------------------------------------------------------------------
+
+
+class CineDubTransformerBlock(nn.Module):
+    """adaLN self-attention, audio cross-attention, transcript cross-attention, adaLN SwiGLU feed-forward.
+
+    The modulation `scale_shift_table + adaln` is chunked into (scale, shift, gate) for attention, then for the
+    feed-forward; each gated branch is scaled by `sigmoid(1 - gate)`. The cross-attentions are neither modulated nor
+    gated. With `shared_cross_attention` one cross-attention reads the concatenated audio and transcript tokens.
+    """
+
+    def __init__(self, dim: int, num_attention_heads: int, ff_mult: float, shared_cross_attention: bool = False):
+        super().__init__()
+        self.scale_shift_table = nn.Parameter(torch.randn(6 * dim) / dim**0.5)
+        self.self_attn_norm = nn.LayerNorm(dim, eps=1e-5, bias=False)
+        self.self_attn = CineDubAttention(dim, num_attention_heads)
+        self.audio_cross_attn_norm = nn.LayerNorm(dim, eps=1e-5, bias=False)
+        self.audio_cross_attn = CineDubAttention(dim, num_attention_heads, context_dim=dim)
+        if shared_cross_attention:
+            self.transcript_cross_attn_norm = self.transcript_cross_attn = None
+        else:
+            self.transcript_cross_attn_norm = nn.LayerNorm(dim, eps=1e-5, bias=False)
+            self.transcript_cross_attn = CineDubAttention(dim, num_attention_heads, context_dim=dim)
+        self.ff_norm = nn.LayerNorm(dim, eps=1e-5, bias=False)
+        self.ff = FeedForward(dim, mult=ff_mult, activation_fn="swiglu", bias=True)
+
+    def forward(
+        self,
+        hidden_states: torch.Tensor,  # [B, L + T, D]
+        adaln: torch.Tensor,  # [B, L + T, 6 D]
+        rotary_emb: torch.Tensor,  # [L + T, rotary_dim]
+        audio_context: torch.Tensor,  # [B, Lc, D]
+        transcript_context: torch.Tensor | None,  # [B, Lt, D], None in the shared-branch layout
+    ) -> torch.Tensor:
+        modulation = self.scale_shift_table + adaln
+        scale_sa, shift_sa, gate_sa, scale_ff, shift_ff, gate_ff = modulation.chunk(6, dim=-1)
+
+        norm_hidden = self.self_attn_norm(hidden_states) * (1 + scale_sa) + shift_sa
+        hidden_states = hidden_states + self.self_attn(norm_hidden, rotary_emb=rotary_emb) * torch.sigmoid(1 - gate_sa)
+
+        hidden_states = hidden_states + self.audio_cross_attn(self.audio_cross_attn_norm(hidden_states), audio_context)
+        if self.transcript_cross_attn is not None:
+            hidden_states = hidden_states + self.transcript_cross_attn(
+                self.transcript_cross_attn_norm(hidden_states), transcript_context
+            )
+
+        norm_hidden = self.ff_norm(hidden_states) * (1 + scale_ff) + shift_ff
+        return hidden_states + self.ff(norm_hidden) * torch.sigmoid(1 - gate_ff)
+
+
+@dataclass
+class CineDubTransformerOutput(BaseOutput):
+    """`sample`: the v-prediction `[B, C, T]`."""
+
+    sample: torch.Tensor
+
+
+class CineDubTransformer1DModel(ModelMixin, ConfigMixin, PeftAdapterMixin, AttentionMixin, CacheMixin):
+    r"""The CineDub diffusion transformer (v-prediction on VAE latents), with its condition embedder.
+
+    Defaults are the released model's sizes (about 1.4 B parameters).
+
+    Args:
+        in_channels: latent channels of the VAE (64).
+        embed_dim: width of the transformer (1536).
+        num_layers: number of blocks (24).
+        num_attention_heads: heads per attention (24, head dim 64).
+        cond_dim: width of every conditioner output (1024).
+        ff_mult: SwiGLU expansion (4).
+        timestep_features_dim: Fourier features of the model time (256).
+        audio_prompt_embed_dim / audio_prompt_max_length: sound-prompt encoder width and length (flan-t5-base, 128).
+        transcript_embed_dim / transcript_max_length: transcript encoder width and length (T5Gemma, 196).
+        clip_embed_dim / clip_max_frames: CLIP frame width and count (1024, 8 fps x 10 s).
+        sync_embed_dim: Synchformer token width (768).
+        sync_frame_rate / sample_frames: Synchformer tokens per second (24) and latent frames of the window (250,
+            25 per second x 10 s); sync tokens are resampled to the latent rate.
+        seconds_max: upper clamp of the seconds embedders (512).
+        shared_cross_attention: the paper's "shared branch" ablation (one cross-attention over the concatenated
+            audio and transcript tokens); off in the released model.
+    """
+
+    _supports_gradient_checkpointing = True
+    _no_split_modules = ["CineDubTransformerBlock"]
+    _repeated_blocks = ["CineDubTransformerBlock"]
+    _skip_layerwise_casting_patterns = ["condition_embedder", "norm"]
+
+    @register_to_config
+    def __init__(
+        self,
+        in_channels: int = 64,
+        embed_dim: int = 1536,
+        num_layers: int = 24,
+        num_attention_heads: int = 24,
+        cond_dim: int = 1024,
+        ff_mult: float = 4.0,
+        timestep_features_dim: int = 256,
+        audio_prompt_embed_dim: int = 768,
+        audio_prompt_max_length: int = 128,
+        transcript_embed_dim: int = 1152,
+        transcript_max_length: int = 196,
+        clip_embed_dim: int = 1024,
+        clip_max_frames: int = 80,
+        sync_embed_dim: int = 768,
+        sync_frame_rate: int = 24,
+        sample_frames: int = 250,
+        latent_frame_rate: int = 25,
+        seconds_max: float = 512.0,
+        shared_cross_attention: bool = False,
+    ):
+        super().__init__()
+        if embed_dim % num_attention_heads:
+            raise ValueError(f"embed_dim ({embed_dim}) must be divisible by num_attention_heads ({num_attention_heads})")
+        head_dim = embed_dim // num_attention_heads
+        self.rotary_dim = max(head_dim // 2, 32)
+
+        self.condition_embedder = CineDubConditionEmbedder(
+            cond_dim=cond_dim,
+            audio_prompt_embed_dim=audio_prompt_embed_dim,
+            transcript_embed_dim=transcript_embed_dim,
+            clip_embed_dim=clip_embed_dim,
+            clip_max_frames=clip_max_frames,
+            sync_embed_dim=sync_embed_dim,
+            seconds_max=seconds_max,
+        )
+
+        # Model time: Fourier features (cos | sin) of t in [0, 1], then an MLP.
+        self.time_proj_weight = nn.Parameter(torch.randn(timestep_features_dim // 2, 1))
+        self.time_embedding = _mlp(timestep_features_dim, embed_dim, embed_dim, bias=True)
+
+        # Condition projections into the transformer width (bias-free, so zero conditions project to zero).
+        self.audio_context_proj = _mlp(cond_dim, embed_dim, embed_dim, bias=False)
+        self.transcript_context_proj = _mlp(cond_dim, embed_dim, embed_dim, bias=False)
+        self.global_proj = _mlp(2 * cond_dim, embed_dim, embed_dim, bias=False)
+        self.sync_proj = _mlp(cond_dim, embed_dim, embed_dim, bias=False)
+        self.reference_proj = _mlp(in_channels, embed_dim, embed_dim, bias=False)
+        self.adaln_proj = nn.Sequential(
+            nn.Linear(embed_dim, embed_dim), nn.SiLU(), nn.Linear(embed_dim, 6 * embed_dim)
+        )
+
+        self.pre_conv = nn.Conv1d(in_channels, in_channels, 1, bias=False)
+        self.proj_in = nn.Linear(in_channels, embed_dim, bias=False)
+        self.transformer_blocks = nn.ModuleList(
+            [
+                CineDubTransformerBlock(embed_dim, num_attention_heads, ff_mult, shared_cross_attention)
+                for _ in range(num_layers)
+            ]
+        )
+        self.proj_out = nn.Linear(embed_dim, in_channels, bias=False)
+        self.post_conv = nn.Conv1d(in_channels, in_channels, 1, bias=False)
+
+        self.gradient_checkpointing = False
+
+    # ------------------------------------------------------------------------------------------------------------------
+    # Conditioning
+    # ------------------------------------------------------------------------------------------------------------------
+
+    def _embed_text(
+        self,
+        embeds: torch.Tensor | None,
+        attention_mask: torch.Tensor | None,
+        is_null: torch.Tensor | None,
+        proj: nn.Linear,
+        meta_token: torch.Tensor,
+        max_length: int,
+        batch_size: int,
+        name: str,
+    ) -> torch.Tensor:
+        """proj(encoder states) * mask, padded to `max_length`; null rows take the meta token at every position."""
+        device, dtype = meta_token.device, meta_token.dtype
+        if embeds is None:
+            tokens = torch.zeros(batch_size, max_length, meta_token.shape[-1], device=device, dtype=dtype)
+            is_null = torch.ones(batch_size, dtype=torch.bool, device=device)
+        else:
+            if embeds.shape[0] != batch_size or embeds.shape[1] > max_length:
+                raise ValueError(
+                    f"`{name}_embeds` must be [batch={batch_size}, <= {max_length}, D], got {tuple(embeds.shape)}; "
+                    "tokenize with truncation to the encoder's max_length"
+                )
+            tokens = proj(embeds.to(device=device, dtype=proj.weight.dtype))
+            if attention_mask is not None:
+                tokens = tokens * attention_mask.to(device=device, dtype=tokens.dtype)[..., None]
+            tokens = pad_or_truncate(tokens, max_length)
+        if is_null is not None:
+            is_null = torch.as_tensor(is_null, dtype=torch.bool, device=device).reshape(batch_size, 1, 1)
+            tokens = torch.where(is_null, meta_token.to(tokens.dtype), tokens)
+        return tokens
+
+    def embed_conditions(
+        self,
+        audio_prompt_embeds: torch.Tensor | None = None,
+        audio_prompt_attention_mask: torch.Tensor | None = None,
+        transcript_embeds: torch.Tensor | None = None,
+        transcript_attention_mask: torch.Tensor | None = None,
+        clip_embeds: FrameFeatures | None = None,
+        sync_embeds: FrameFeatures | None = None,
+        seconds_start: torch.Tensor | float | None = None,
+        seconds_total: torch.Tensor | float | None = None,
+        reference_latents: torch.Tensor | None = None,
+        audio_prompt_is_null: torch.Tensor | None = None,
+        transcript_is_null: torch.Tensor | None = None,
+    ) -> CineDubConditions:
+        """Embed raw encoder outputs exactly as the released conditioners do; call once per pipeline call.
+
+        Args:
+            audio_prompt_embeds: `[B, La, Da]` sound-prompt (T5) states, or `None` when no row has a sound prompt.
+            audio_prompt_attention_mask: `[B, La]` tokenizer mask; masked positions become zero tokens.
+            transcript_embeds: `[B, Lt, Dt]` transcript (T5Gemma) states, or `None` when no row has a transcript.
+            transcript_attention_mask: `[B, Lt]`.
+            clip_embeds: per-row `[Tc_i, Dc]` CLIP frames (8 per second) or a padded `[B, Tc, Dc]`.
+            sync_embeds: per-row `[Ts_i, Ds]` Synchformer tokens (24 per second) or a padded `[B, Ts, Ds]`.
+            seconds_start: `[B]` seconds (default 0).
+            seconds_total: `[B]` seconds of the clip (the released pipeline uses `min(duration, 10)`).
+            reference_latents: `[B, C, Tr]` VAE latents of the packed reference voice, or `None`.
+            audio_prompt_is_null: bool `[B]`, rows that take `audio_meta_token` (their embeds are ignored).
+            transcript_is_null: bool `[B]`, rows that take `transcript_meta_token`.
+
+        A padded `[B, T, D]` frame tensor counts every row as `T` frames long (all-zero frames become the mask token);
+        pass a list to give each row its own length, as the released batch collation does.
+        """
+        if clip_embeds is None or sync_embeds is None:
+            raise ValueError("`clip_embeds` and `sync_embeds` are required (encode the video first)")
+        embedder = self.condition_embedder
+        cfg = self.config
+        device, dtype = embedder.audio_meta_token.device, embedder.audio_meta_token.dtype
+
+        # CLIP frames: mask token for all-zero frames, pad/cut to the window, absolute position embedding.
+        clip, clip_lengths = pad_frames(clip_embeds, device, dtype)  # [B, Tc_max, Dc]
+        batch_size = clip.shape[0]
+        clip = replace_zero_frames(clip, clip_lengths, embedder.clip_mask_token)
+        clip = pad_or_truncate(clip, cfg.clip_max_frames)
+        positions = torch.arange(cfg.clip_max_frames, device=device)
+        clip = clip + embedder.clip_pos_embed(positions) * cfg.cond_dim**-0.5  # [B, 80, cond_dim]
+
+        # Synchformer tokens: mask token, nearest-exact 24 -> 25 per second over the padded batch, pad/cut, project.
+        sync, sync_lengths = pad_frames(sync_embeds, device, dtype)  # [B, Ts_max, Ds]
+        if sync.shape[0] != batch_size:
+            raise ValueError(f"`sync_embeds` has {sync.shape[0]} rows but `clip_embeds` has {batch_size}")
+        sync = replace_zero_frames(sync, sync_lengths, embedder.sync_mask_token)
+        resampled_length = sync.shape[1] * cfg.latent_frame_rate // cfg.sync_frame_rate
+        sync = F.interpolate(sync.transpose(1, 2), size=resampled_length, mode="nearest-exact").transpose(1, 2)
+        sync = embedder.sync_proj(pad_or_truncate(sync, cfg.sample_frames))  # [B, 250, cond_dim]
+
+        audio_prompt = self._embed_text(
+            audio_prompt_embeds,
+            audio_prompt_attention_mask,
+            audio_prompt_is_null,
+            embedder.audio_prompt_proj,
+            embedder.audio_meta_token,
+            cfg.audio_prompt_max_length,
+            batch_size,
+            "audio_prompt",
+        )  # [B, 128, cond_dim]
+        transcript = self._embed_text(
+            transcript_embeds,
+            transcript_attention_mask,
+            transcript_is_null,
+            embedder.transcript_proj,
+            embedder.transcript_meta_token,
+            cfg.transcript_max_length,
+            batch_size,
+            "transcript",
+        )  # [B, 196, cond_dim]
+
+        def seconds_tensor(value, default: float | None, name: str) -> torch.Tensor:
+            if value is None:
+                if default is None:
+                    raise ValueError(f"`{name}` is required: the clip duration in seconds, one per row")
+                value = default
+            value = torch.as_tensor(value, dtype=torch.float32, device=device).reshape(-1)
+            return value.expand(batch_size) if value.numel() == 1 else value
+
+        start = embedder.seconds_start_embedder(seconds_tensor(seconds_start, 0.0, "seconds_start"))  # [B, 1, cond]
+        total = embedder.seconds_total_embedder(seconds_tensor(seconds_total, None, "seconds_total"))
+
+        if reference_latents is not None:
+            reference_latents = reference_latents.to(device=device, dtype=dtype)
+        return CineDubConditions(
+            audio_context=torch.cat([clip, audio_prompt, start, total], dim=1),  # [B, 210, cond_dim]
+            transcript_context=transcript,
+            global_embeds=torch.cat([start, total], dim=-1)[:, 0],  # [B, 2 cond_dim]
+            sync_embeds=sync,
+            reference_latents=reference_latents,
+        )
+
+    # ------------------------------------------------------------------------------------------------------------------
+    # Forward
+    # ------------------------------------------------------------------------------------------------------------------
+
+    @apply_lora_scale("attention_kwargs")
+    def forward(
+        self,
+        hidden_states: torch.Tensor,
+        timestep: torch.Tensor,
+        conditions: CineDubConditions,
+        attention_kwargs: dict | None = None,
+        return_dict: bool = True,
+    ) -> CineDubTransformerOutput | tuple[torch.Tensor]:
+        """Predict v for `hidden_states` `[B, C, T]` (already scaled by c_in) at model time `timestep` `[B]`.
+
+        `timestep` is `atan(sigma) * 2 / pi`. `attention_kwargs` may carry a LoRA `scale`.
+        """
+        batch_size, _, num_frames = hidden_states.shape
+        if conditions.batch_size != batch_size:
+            raise ValueError(f"conditions have {conditions.batch_size} rows but hidden_states has {batch_size}")
+        if conditions.sync_embeds.shape[1] != num_frames:
+            raise ValueError(
+                f"sync conditioning has {conditions.sync_embeds.shape[1]} frames but hidden_states has {num_frames}; "
+                "the model generates its whole window (`sample_frames`)"
+            )
+        dtype = self.proj_in.weight.dtype
+        timestep = torch.as_tensor(timestep, device=hidden_states.device, dtype=torch.float32).reshape(-1)
+        timestep = timestep.expand(batch_size) if timestep.numel() == 1 else timestep
+
+        audio_context = self.audio_context_proj(conditions.audio_context.to(dtype))  # [B, Lc, D]
+        transcript_context = self.transcript_context_proj(conditions.transcript_context.to(dtype))  # [B, Lt, D]
+        if self.config.shared_cross_attention:
+            audio_context, transcript_context = torch.cat([audio_context, transcript_context], dim=1), None
+
+        # Global token = seconds embedding + time embedding, prepended after the reference tokens.
+        time_features = 2 * math.pi * timestep[:, None] @ self.time_proj_weight.float().T  # [B, 128]
+        time_features = torch.cat([time_features.cos(), time_features.sin()], dim=-1).to(dtype)
+        global_token = self.global_proj(conditions.global_embeds.to(dtype)) + self.time_embedding(time_features)
+        prepend = [global_token[:, None]]
+        if conditions.reference_latents is not None:
+            prepend.insert(0, self.reference_proj(conditions.reference_latents.to(dtype).transpose(1, 2)))
+        prepend = torch.cat(prepend, dim=1)  # [B, L, D]
+        num_prepend = prepend.shape[1]
+
+        hidden_states = hidden_states.to(dtype)
+        hidden_states = self.pre_conv(hidden_states) + hidden_states
+        hidden_states = torch.cat([prepend, self.proj_in(hidden_states.transpose(1, 2))], dim=1)  # [B, L + T, D]
+
+        # adaLN from the sync tokens; prepended positions get the modulation of a zero input.
+        sync = self.sync_proj(conditions.sync_embeds.to(dtype))
+        adaln = self.adaln_proj(F.pad(sync, (0, 0, num_prepend, 0)))  # [B, L + T, 6 D]
+        rotary_emb = rotary_frequencies(hidden_states.shape[1], self.rotary_dim, hidden_states.device)
+
+        for block in self.transformer_blocks:
+            if torch.is_grad_enabled() and self.gradient_checkpointing:
+                hidden_states = self._gradient_checkpointing_func(
+                    block, hidden_states, adaln, rotary_emb, audio_context, transcript_context
+                )
+            else:
+                hidden_states = block(hidden_states, adaln, rotary_emb, audio_context, transcript_context)
+
+        output = self.proj_out(hidden_states).transpose(1, 2)[:, :, num_prepend:]  # [B, C, T]
+        output = self.post_conv(output) + output
+        if not return_dict:
+            return (output,)
+        return CineDubTransformerOutput(sample=output)
