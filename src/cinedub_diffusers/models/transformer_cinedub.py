@@ -98,6 +98,18 @@ def replace_zero_frames(frames: torch.Tensor, lengths: list[int], mask_token: to
     return torch.where(is_masked[..., None], mask_token.to(frames.dtype), frames)
 
 
+def zero_time_ranges(frames: torch.Tensor, ranges: Sequence[tuple[float, float]], frame_rate: float) -> torch.Tensor:
+    """Zero the frames of `[T, D]` features inside each `(start_s, end_s)` range, as the released request masks do.
+
+    Frames `[floor(start * rate), min(ceil(end * rate), T))` are zeroed; `embed_conditions` then turns them into the
+    learned mask token.
+    """
+    frames = frames.clone()
+    for start, end in ranges:
+        frames[math.floor(start * frame_rate) : min(math.ceil(end * frame_rate), frames.shape[0])] = 0
+    return frames
+
+
 def pad_or_truncate(x: torch.Tensor, length: int) -> torch.Tensor:
     """Zero-pad or cut `[B, T, D]` along T to `length`."""
     if x.shape[1] >= length:
