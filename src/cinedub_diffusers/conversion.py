@@ -134,12 +134,14 @@ class _Source:
     def check_zero(self, key: str) -> None:
         """Consume a buffer that our model has no place for because it is always zero (LayerNorm beta)."""
         tensor = self.take(key)
-        if tensor is not None and torch.count_nonzero(tensor):
+        if tensor is not None and not tensor.is_meta and torch.count_nonzero(tensor):
             raise ConversionError(f"{key} is not all zero; this LayerNorm bias cannot be represented")
 
     def check_equal(self, key: str, expected: torch.Tensor) -> None:
         tensor = self.take(key)
-        if tensor is not None and (tensor.shape != expected.shape or not torch.allclose(tensor.float(), expected)):
+        if tensor is None:
+            return
+        if tensor.shape != expected.shape or (not tensor.is_meta and not torch.allclose(tensor.float(), expected)):
             raise ConversionError(f"{key} differs from the value the model computes (shape {tuple(tensor.shape)})")
 
 
