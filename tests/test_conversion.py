@@ -6,13 +6,13 @@ import shutil
 import pytest
 import torch
 import yaml
-from conftest import FIXTURES
 from diffusers import AutoencoderOobleck, CosineDPMSolverMultistepScheduler
 from safetensors.torch import save_file
-from test_parity_dit import golden_conditions
 
 from cinedub_diffusers import CineDubAutoencoderOobleck, CineDubTransformer1DModel
 from cinedub_diffusers.conversion import ConversionError, convert, main
+from conftest import FIXTURES
+from test_parity_dit import golden_conditions
 
 TEXT_ENCODER = str(FIXTURES / "weights/google/t5gemma-ml-ml-ul2")
 AUDIO_TEXT_ENCODER = str(FIXTURES / "weights/google/flan-t5-base")
@@ -98,7 +98,9 @@ def test_use_ema_picks_the_ema_tower(tmp_path, raw_checkpoint, model_config, con
     assert torch.equal(ema_transformer.transformer_blocks[0].self_attn.to_out[0].weight, expected)
     assert not torch.equal(ema_transformer.proj_in.weight, transformer.proj_in.weight)
     # the EMA tower is the DiT only: conditioner parameters and the VAE are shared
-    assert torch.equal(ema_transformer.condition_embedder.audio_meta_token, transformer.condition_embedder.audio_meta_token)
+    assert torch.equal(
+        ema_transformer.condition_embedder.audio_meta_token, transformer.condition_embedder.audio_meta_token
+    )
     assert all(torch.equal(a, b) for a, b in zip(ema_vae.state_dict().values(), vae.state_dict().values()))
 
 
@@ -107,8 +109,10 @@ def test_safetensors_state_dict_converts_like_the_ckpt(tmp_path, converted, mode
 
     transformer, _ = converted
     from_safetensors, _ = convert_state_dict(
-        load_checkpoint(FIXTURES / "official_tiny.safetensors"), model_config,
-        audio_prompt_embed_dim=24, transcript_embed_dim=40,
+        load_checkpoint(FIXTURES / "official_tiny.safetensors"),
+        model_config,
+        audio_prompt_embed_dim=24,
+        transcript_embed_dim=40,
     )
     for (name, a), b in zip(from_safetensors.state_dict().items(), transformer.state_dict().values()):
         assert torch.equal(a, b), name
@@ -117,7 +121,9 @@ def test_safetensors_state_dict_converts_like_the_ckpt(tmp_path, converted, mode
 def test_compiled_orig_mod_keys_are_stripped(raw_checkpoint, model_config, converted):
     from cinedub_diffusers.conversion import convert_state_dict
 
-    compiled = {k.replace("diffusion.model.model.", "diffusion.model._orig_mod.model."): v for k, v in raw_checkpoint.items()}
+    compiled = {
+        k.replace("diffusion.model.model.", "diffusion.model._orig_mod.model."): v for k, v in raw_checkpoint.items()
+    }
     transformer, _ = convert_state_dict(compiled, model_config, audio_prompt_embed_dim=24, transcript_embed_dim=40)
     assert torch.equal(transformer.proj_out.weight, converted[0].proj_out.weight)
 
@@ -133,8 +139,14 @@ def _tampered(tmp_path, raw_checkpoint, edit) -> str:
 @pytest.mark.parametrize(
     "edit, message",
     [
-        (lambda s: s.pop("diffusion.model.model.to_cond_embed.2.weight"), r"missing keys \(1\): \['model.model.to_cond_embed.2.weight'\]"),
-        (lambda s: s.__setitem__("diffusion.model.model.extra.weight", torch.zeros(3)), r"unexpected keys \(1\): \['model.model.extra.weight'\]"),
+        (
+            lambda s: s.pop("diffusion.model.model.to_cond_embed.2.weight"),
+            r"missing keys \(1\): \['model.model.to_cond_embed.2.weight'\]",
+        ),
+        (
+            lambda s: s.__setitem__("diffusion.model.model.extra.weight", torch.zeros(3)),
+            r"unexpected keys \(1\): \['model.model.extra.weight'\]",
+        ),
         (
             lambda s: s.__setitem__("diffusion.model.model.to_global_embed.0.weight", torch.zeros(128, 65)),
             r"model.model.to_global_embed.0.weight has shape \[128, 65\].*expects \[128, 64\]",
@@ -146,8 +158,20 @@ def test_tampered_checkpoint_fails_and_writes_nothing(tmp_path, raw_checkpoint, 
     checkpoint = _tampered(tmp_path, raw_checkpoint, edit)
     out_parent = tmp_path / "out"
     out_parent.mkdir()
-    code = main(["--checkpoint", checkpoint, "--model-config", MODEL_CONFIG, "--output", str(out_parent / "model"),
-                 "--text-encoder", TEXT_ENCODER, "--audio-text-encoder", AUDIO_TEXT_ENCODER])
+    code = main(
+        [
+            "--checkpoint",
+            checkpoint,
+            "--model-config",
+            MODEL_CONFIG,
+            "--output",
+            str(out_parent / "model"),
+            "--text-encoder",
+            TEXT_ENCODER,
+            "--audio-text-encoder",
+            AUDIO_TEXT_ENCODER,
+        ]
+    )
     assert code == 1
     assert pytest.importorskip("re").search(message, capsys.readouterr().out)
     assert _leftovers(out_parent) == []
@@ -158,7 +182,9 @@ def test_wrong_model_config_names_the_first_mismatching_key(tmp_path):
     config["model"]["diffusion"]["config"]["embed_dim"] = 64
     config_path = tmp_path / "model_config.json"
     config_path.write_text(json.dumps(config))
-    with pytest.raises(ConversionError, match=r"model.model.to_timestep_embed.0.weight has shape \[128, 256\].*expects \[64, 256\]"):
+    with pytest.raises(
+        ConversionError, match=r"model.model.to_timestep_embed.0.weight has shape \[128, 256\].*expects \[64, 256\]"
+    ):
         _convert(tmp_path / "model", model_config=config_path)
     assert not (tmp_path / "model").exists()
 

@@ -26,18 +26,29 @@ def released_dit_table() -> dict[str, tuple]:
     """Section 3, "DiT, prefix model.model." (raw keys carry `diffusion.`)."""
     table = {
         "timestep_features.weight": (128, 1),
-        "to_timestep_embed.0.weight": (D, 256), "to_timestep_embed.0.bias": (D,),
-        "to_timestep_embed.2.weight": (D, D), "to_timestep_embed.2.bias": (D,),
-        "to_cond_embed.0.weight": (D, 1024), "to_cond_embed.2.weight": (D, D),
-        "to_add_cond_embed.0.weight": (D, 1024), "to_add_cond_embed.2.weight": (D, D),
-        "to_global_embed.0.weight": (D, 2048), "to_global_embed.2.weight": (D, D),
-        "to_additional_embed.0.weight": (D, 1024), "to_additional_embed.2.weight": (D, D),
-        "to_prepend_embed.0.weight": (D, 64), "to_prepend_embed.2.weight": (D, D),
-        "preprocess_conv.weight": (64, 64, 1), "postprocess_conv.weight": (64, 64, 1),
-        "transformer.project_in.weight": (D, 64), "transformer.project_out.weight": (64, D),
+        "to_timestep_embed.0.weight": (D, 256),
+        "to_timestep_embed.0.bias": (D,),
+        "to_timestep_embed.2.weight": (D, D),
+        "to_timestep_embed.2.bias": (D,),
+        "to_cond_embed.0.weight": (D, 1024),
+        "to_cond_embed.2.weight": (D, D),
+        "to_add_cond_embed.0.weight": (D, 1024),
+        "to_add_cond_embed.2.weight": (D, D),
+        "to_global_embed.0.weight": (D, 2048),
+        "to_global_embed.2.weight": (D, D),
+        "to_additional_embed.0.weight": (D, 1024),
+        "to_additional_embed.2.weight": (D, D),
+        "to_prepend_embed.0.weight": (D, 64),
+        "to_prepend_embed.2.weight": (D, D),
+        "preprocess_conv.weight": (64, 64, 1),
+        "postprocess_conv.weight": (64, 64, 1),
+        "transformer.project_in.weight": (D, 64),
+        "transformer.project_out.weight": (64, D),
         "transformer.rotary_pos_emb.inv_freq": (16,),
-        "transformer.global_cond_embedder.0.weight": (D, D), "transformer.global_cond_embedder.0.bias": (D,),
-        "transformer.global_cond_embedder.2.weight": (9216, D), "transformer.global_cond_embedder.2.bias": (9216,),
+        "transformer.global_cond_embedder.0.weight": (D, D),
+        "transformer.global_cond_embedder.0.bias": (D,),
+        "transformer.global_cond_embedder.2.weight": (9216, D),
+        "transformer.global_cond_embedder.2.bias": (9216,),
     }
     for i in range(24):
         layer = f"transformer.layers.{i}."
@@ -60,12 +71,16 @@ def released_conditioner_table() -> dict[str, tuple]:
     """Section 3, "Conditioners, prefix conditioner.conditioners."."""
     table = {
         "text_prompt.clean_speech_embedding": (1, 1, COND),
-        "text_prompt.proj_out.weight": (COND, 768), "text_prompt.proj_out.bias": (COND,),
+        "text_prompt.proj_out.weight": (COND, 768),
+        "text_prompt.proj_out.bias": (COND,),
         "trans_cap.non_speech_embedding": (1, 1, COND),
-        "trans_cap.proj_out.weight": (COND, 1152), "trans_cap.proj_out.bias": (COND,),
-        "clip_feature.mask_token": (1, COND), "clip_feature.abs_pos_emb.emb.weight": (80, COND),
+        "trans_cap.proj_out.weight": (COND, 1152),
+        "trans_cap.proj_out.bias": (COND,),
+        "clip_feature.mask_token": (1, COND),
+        "clip_feature.abs_pos_emb.emb.weight": (80, COND),
         "sync_feature.mask_token": (1, 768),
-        "sync_feature.proj_out.weight": (COND, 768), "sync_feature.proj_out.bias": (COND,),
+        "sync_feature.proj_out.weight": (COND, 768),
+        "sync_feature.proj_out.bias": (COND,),
     }
     for which in ("start", "total"):
         table[f"seconds_{which}.embedder.embedding.0.weights"] = (128,)
@@ -125,8 +140,11 @@ def test_released_config_defaults_are_the_model_defaults():
 
 
 def test_converter_loads_the_released_key_table_exactly():
-    raw = {k: _meta(*shape) for table in (released_dit_table(), released_conditioner_table(), released_vae_table())
-           for k, shape in table.items()}
+    raw = {
+        k: _meta(*shape)
+        for table in (released_dit_table(), released_conditioner_table(), released_vae_table())
+        for k, shape in table.items()
+    }
     transformer, vae = convert_state_dict(raw, RELEASED_CONFIG)
     assert type(vae) is AutoencoderOobleck
     assert vae.hop_length == 640 and vae.config.audio_channels == 1 and vae.config.sampling_rate == 16000
@@ -136,8 +154,10 @@ def test_converter_loads_the_released_key_table_exactly():
     )
     ours = sum(p.numel() for p in transformer.parameters())
     conditioner = sum(p.numel() for p in transformer.condition_embedder.parameters())
-    print(f"\nreleased DiT parameters: {dit_parameters:,}; CineDubTransformer1DModel: {ours:,} "
-          f"(DiT {ours - conditioner:,} + condition embedder {conditioner:,}); "
-          f"VAE: {sum(p.numel() for p in vae.parameters()):,}")
+    print(
+        f"\nreleased DiT parameters: {dit_parameters:,}; CineDubTransformer1DModel: {ours:,} "
+        f"(DiT {ours - conditioner:,} + condition embedder {conditioner:,}); "
+        f"VAE: {sum(p.numel() for p in vae.parameters()):,}"
+    )
     assert ours - conditioner == dit_parameters
     assert abs(dit_parameters / 1e9 - 1.399) < 0.001  # "about 1.399 B parameters"

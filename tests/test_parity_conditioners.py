@@ -2,9 +2,9 @@
 
 import pytest
 import torch
-from conftest import assert_parity
 
 from cinedub_diffusers.models.transformer_cinedub import zero_time_ranges
+from conftest import assert_parity
 
 CLIP_RATE, SYNC_RATE = 8, 24
 AUDIO_PROMPT_NULL = [False, True, False]  # row 1 text_prompt is "clean speech"
@@ -115,8 +115,10 @@ def test_wrong_transcript_length_is_a_clear_error(converted):
     transformer, _ = converted
     with pytest.raises(ValueError, match="transcript_embeds"):
         transformer.embed_conditions(
-            transcript_embeds=torch.randn(1, 21, 40), clip_embeds=torch.randn(1, 4, 32),
-            sync_embeds=torch.randn(1, 12, 12), seconds_total=1.0,
+            transcript_embeds=torch.randn(1, 21, 40),
+            clip_embeds=torch.randn(1, 4, 32),
+            sync_embeds=torch.randn(1, 12, 12),
+            seconds_total=1.0,
         )
     with pytest.raises(ValueError, match="seconds_total"):
         transformer.embed_conditions(clip_embeds=torch.randn(1, 4, 32), sync_embeds=torch.randn(1, 12, 12))

@@ -2,10 +2,10 @@
 
 import pytest
 import torch
-from conftest import assert_parity
-from test_parity_conditioners import embed_golden_case
 
 from cinedub_diffusers import CineDubConditions
+from conftest import assert_parity
+from test_parity_conditioners import embed_golden_case
 
 CFG_SCALE = 7.0
 

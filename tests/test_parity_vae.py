@@ -1,6 +1,7 @@
 """The converted AutoencoderOobleck reproduces the released VAE: encoder statistics, bottleneck sample, decode."""
 
 import torch
+
 from conftest import assert_parity
 
 

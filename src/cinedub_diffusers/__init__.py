@@ -16,7 +16,7 @@ _LAZY = {
     "CineDubAutoencoderOobleck": "cinedub_diffusers.models.autoencoder_cinedub",
 }
 
-__all__ = sorted(_LAZY)
+__all__ = ["CineDubAutoencoderOobleck", "CineDubConditions", "CineDubTransformer1DModel"]
 
 if TYPE_CHECKING:  # pragma: no cover
     from .models.autoencoder_cinedub import CineDubAutoencoderOobleck

@@ -223,7 +223,11 @@ def _convert_vae(src: _Source, num_blocks: int) -> dict[str, torch.Tensor]:
         if bias:
             src.move(out, "vae", f"{p}{a}.bias", f"{b}.bias")
         old_style = f"{p}{a}.weight_g" in src.state_dict
-        g, v = ("weight_g", "weight_v") if old_style else ("parametrizations.weight.original0", "parametrizations.weight.original1")
+        g, v = (
+            ("weight_g", "weight_v")
+            if old_style
+            else ("parametrizations.weight.original0", "parametrizations.weight.original1")
+        )
         src.move(out, "vae", f"{p}{a}.{g}", f"{b}.weight_g")
         src.move(out, "vae", f"{p}{a}.{v}", f"{b}.weight_v")
 
@@ -496,7 +500,9 @@ def convert(
     output.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{output.name}.tmp-", dir=output.parent))
     try:
-        transformer.to(torch_dtype).save_pretrained(tmp / "transformer")
+        if torch_dtype != torch.float32:
+            transformer = transformer.to(torch_dtype)
+        transformer.save_pretrained(tmp / "transformer")
         vae.save_pretrained(tmp / "vae")  # the VAE stays float32 (weight norm and Snake are precision sensitive)
         CosineDPMSolverMultistepScheduler(**scheduler_config()).save_pretrained(tmp / "scheduler")
         components = {
@@ -533,13 +539,15 @@ def _diffusers_version() -> str:
     return diffusers.__version__
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(prog: str = "convert_cinedub_to_diffusers") -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
-        prog="convert_cinedub_to_diffusers",
+        prog=prog,
         description="Convert the released CineDub stable-audio-tools checkpoint into a diffusers folder "
         "(transformer, VAE, scheduler, optional text encoders, model card).",
     )
-    parser.add_argument("--checkpoint", required=True, help="Lightning .ckpt (loaded without running code) or .safetensors")
+    parser.add_argument(
+        "--checkpoint", required=True, help="Lightning .ckpt (loaded without running code) or .safetensors"
+    )
     parser.add_argument("--model-config", required=True, help="the released model_config.json")
     parser.add_argument("--output", required=True, help="folder to write (must be empty unless --overwrite)")
     parser.add_argument("--use-ema", action="store_true", help="take the EMA DiT tower (the released scripts do not)")
@@ -552,8 +560,9 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+def main(argv: list[str] | None = None, prog: str = "convert_cinedub_to_diffusers") -> int:
+    """Command line entry point; returns the exit status (1 with an `error:` line for a bad input)."""
+    args = build_parser(prog).parse_args(argv)
     if args.image_encoder or args.video_encoder:
         print("error: --image-encoder / --video-encoder are not supported by this converter yet", flush=True)
         return 2

@@ -58,9 +58,7 @@ audio = pipe(video="scene.mp4", transcript="A woman says angrily: <S>You're late
 """
 
 
-def converted_model_card(
-    checkpoint: str, use_ema: bool, dtype: str, components: list[str], num_parameters: int
-) -> str:
+def converted_model_card(checkpoint: str, use_ema: bool, dtype: str, components: list[str], num_parameters: int) -> str:
     """The README.md of a converted folder: YAML metadata for the hub, then what was converted and from where."""
     data = ModelCardData(
         library_name="diffusers",

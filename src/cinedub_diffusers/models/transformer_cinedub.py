@@ -414,7 +414,9 @@ class CineDubTransformer1DModel(ModelMixin, ConfigMixin, PeftAdapterMixin, Atten
     ):
         super().__init__()
         if embed_dim % num_attention_heads:
-            raise ValueError(f"embed_dim ({embed_dim}) must be divisible by num_attention_heads ({num_attention_heads})")
+            raise ValueError(
+                f"embed_dim ({embed_dim}) must be divisible by num_attention_heads ({num_attention_heads})"
+            )
         head_dim = embed_dim // num_attention_heads
         self.rotary_dim = max(head_dim // 2, 32)
 
@@ -438,9 +440,7 @@ class CineDubTransformer1DModel(ModelMixin, ConfigMixin, PeftAdapterMixin, Atten
         self.global_proj = _mlp(2 * cond_dim, embed_dim, embed_dim, bias=False)
         self.sync_proj = _mlp(cond_dim, embed_dim, embed_dim, bias=False)
         self.reference_proj = _mlp(in_channels, embed_dim, embed_dim, bias=False)
-        self.adaln_proj = nn.Sequential(
-            nn.Linear(embed_dim, embed_dim), nn.SiLU(), nn.Linear(embed_dim, 6 * embed_dim)
-        )
+        self.adaln_proj = nn.Sequential(nn.Linear(embed_dim, embed_dim), nn.SiLU(), nn.Linear(embed_dim, 6 * embed_dim))
 
         self.pre_conv = nn.Conv1d(in_channels, in_channels, 1, bias=False)
         self.proj_in = nn.Linear(in_channels, embed_dim, bias=False)
