@@ -105,22 +105,36 @@ def main() -> None:
     rows = []
     for size in args.sizes:
         for variant in args.variants:
-            cmd = [sys.executable, __file__, "--_row", size, variant, "--device", args.device, "--dtype", args.dtype,
-                   "--repeats", str(args.repeats)] + (["--reference"] if args.reference else [])
+            cmd = [
+                sys.executable,
+                __file__,
+                "--_row",
+                size,
+                variant,
+                "--device",
+                args.device,
+                "--dtype",
+                args.dtype,
+                "--repeats",
+                str(args.repeats),
+            ] + (["--reference"] if args.reference else [])
             result = subprocess.run(cmd, capture_output=True, text=True, check=True)
             rows.append(json.loads(result.stdout.strip().splitlines()[-1]))
             print(f"  measured {size} / {variant}", file=sys.stderr, flush=True)
 
     tokens = 250 + 1 + (75 if args.reference else 0)
     memory = "peak GPU GiB" if args.device == "cuda" else "peak RSS GiB"
-    print(f"\nCineDubTransformer1DModel forward, 10 s (250 latent frames, {tokens} tokens), {args.device}, {args.dtype}, "
-          f"median of {args.repeats}")
+    print(
+        f"\nCineDubTransformer1DModel forward, 10 s (250 latent frames, {tokens} tokens), {args.device}, {args.dtype}, "
+        f"median of {args.repeats}"
+    )
     print(f"| size | params (M) | variant | median s | vs cfg batch 2 | {memory} |")
     print("|---|---|---|---|---|---|")
     base = {r["size"]: r["median_s"] for r in rows if r["variant"] == "cfg batch 2"}
     for r in rows:
         ratio = f"{r['median_s'] / base[r['size']]:.2f}x" if r["size"] in base else "-"
-        print(f"| {r['size']} | {r['params_m']:.0f} | {r['variant']} | {r['median_s']:.3f} | {ratio} | {r['peak_gib']:.2f} |")
+        cells = [r["size"], f"{r['params_m']:.0f}", r["variant"], f"{r['median_s']:.3f}", ratio, f"{r['peak_gib']:.2f}"]
+        print("| " + " | ".join(cells) + " |")
 
 
 if __name__ == "__main__":

@@ -29,7 +29,10 @@ def main() -> None:
     args = parser.parse_args()
 
     transformer = CineDubTransformer1DModel.from_pretrained(args.folder / "transformer")
-    golden = {**load_file(args.fixtures / "conditioners.safetensors"), **load_file(args.fixtures / "dit_forward.safetensors")}
+    golden = {
+        **load_file(args.fixtures / "conditioners.safetensors"),
+        **load_file(args.fixtures / "dit_forward.safetensors"),
+    }
     meta = json.loads((args.fixtures / "golden_meta.json").read_text())
 
     def full_batch(rows: torch.Tensor, null: list[bool]) -> torch.Tensor:
@@ -61,7 +64,10 @@ def main() -> None:
             torch.cat([x, x]), torch.cat([t, t]), CineDubConditions.cat([conditions, conditions.null()])
         ).sample.chunk(2)
     v_cfg = v_null + (v_cond - v_null) * 7.0
-    print(f"transformer: {sum(p.numel() for p in transformer.parameters()):,} parameters, v-prediction {tuple(v_cond.shape)}")
+    print(
+        f"transformer: {sum(p.numel() for p in transformer.parameters()):,} parameters, "
+        f"v-prediction {tuple(v_cond.shape)}"
+    )
     for name, ours in [("v_cond", v_cond), ("v_uncond_batched", v_null), ("v_cfg7", v_cfg)]:
         ref = golden[f"ditB.t1.{name}"]
         print(f"  {name:<18} max |diff| / max |official| = {((ours - ref).abs().max() / ref.abs().max()).item():.2e}")
