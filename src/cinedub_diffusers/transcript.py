@@ -1,0 +1,132 @@
+"""The semantic-bundled transcript: `description <S>utterance<E>` repeated, in chronological order.
+
+    >>> t = BundledTranscript.parse("A woman says angrily: <S>You're late!<E> A man replies: <S>Traffic.<E>")
+    >>> [s.text for s in t.segments]
+    ["You're late!", 'Traffic.']
+    >>> str(t)
+    "A woman says angrily: <S>You're late!<E> A man replies: <S>Traffic.<E>"
+
+The released sentinels mean "absent": `none_speech` (no transcript) and `clean speech` (no sound prompt), compared
+after `strip().lower()` as the released code does.
+"""
+
+from __future__ import annotations
+
+import re
+import warnings
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+
+START, END = "<S>", "<E>"
+NO_TRANSCRIPT = "none_speech"
+NO_SOUND_PROMPT = "clean speech"
+_DELIMITER = re.compile(r"<S>|<E>")
+
+
+def is_no_transcript(value: str | None) -> bool:
+    """True for `None`, an empty string or the released `none_speech` sentinel."""
+    return value is None or value.strip().lower() in ("", NO_TRANSCRIPT)
+
+
+def is_no_sound_prompt(value: str | None) -> bool:
+    """True for `None`, an empty string or the released `clean speech` sentinel."""
+    return value is None or value.strip().lower() in ("", NO_SOUND_PROMPT)
+
+
+@dataclass(frozen=True)
+class TranscriptSegment:
+    """One utterance: who speaks and how (`description`), and what is said (`text`)."""
+
+    description: str
+    text: str
+
+    def __post_init__(self):
+        if not self.text.strip():
+            raise ValueError(f"empty utterance after {self.description!r}: every <S>...<E> needs text")
+        for part, name in ((self.description, "description"), (self.text, "text")):
+            if START in part or END in part:
+                raise ValueError(f"the {name} {part!r} contains a <S> or <E> delimiter")
+
+    def __str__(self) -> str:
+        prefix = f"{self.description.strip()} " if self.description.strip() else ""
+        return f"{prefix}{START}{self.text.strip()}{END}"
+
+
+@dataclass(frozen=True)
+class BundledTranscript:
+    """A speaker-annotated transcript: segments in chronological order."""
+
+    segments: tuple[TranscriptSegment, ...]
+
+    @classmethod
+    def parse(cls, text: str) -> BundledTranscript:
+        """Parse `description <S>utterance<E> ...`; raise ValueError quoting the malformed part."""
+        if not isinstance(text, str):
+            raise TypeError(f"a transcript must be a string, got {type(text).__name__}")
+        segments, position, description_start = [], 0, 0
+        open_at = None
+        for match in _DELIMITER.finditer(text):
+            if match.group() == START:
+                if open_at is not None:
+                    raise ValueError(f"nested <S>: {_quote(text, open_at, match.end())}")
+                open_at = match.start()
+                description = text[description_start : match.start()]
+            else:
+                if open_at is None:
+                    raise ValueError(f"<E> without a matching <S>: {_quote(text, position, match.end())}")
+                utterance = text[open_at + len(START) : match.start()]
+                if not utterance.strip():
+                    raise ValueError(f"empty utterance: {_quote(text, open_at, match.end())}")
+                segments.append(TranscriptSegment(description.strip(), utterance.strip()))
+                open_at, description_start = None, match.end()
+            position = match.end()
+        if open_at is not None:
+            raise ValueError(f"<S> without a closing <E>: {_quote(text, open_at, len(text))}")
+        trailing = text[description_start:].strip()
+        if trailing:
+            where = "text with no <S>...<E> utterance" if not segments else "text after the last <E>"
+            raise ValueError(f"{where} would be lost: {trailing!r}; wrap what is said in <S>...<E>")
+        return cls(tuple(segments))
+
+    @classmethod
+    def from_value(
+        cls, value: str | BundledTranscript | Iterable[TranscriptSegment | tuple[str, str]]
+    ) -> BundledTranscript:
+        """Accept a string, a BundledTranscript, or a list of segments or (description, text) pairs."""
+        if isinstance(value, BundledTranscript):
+            return value
+        if isinstance(value, str):
+            return cls.parse(value)
+        segments = []
+        for item in value:
+            if isinstance(item, TranscriptSegment):
+                segments.append(item)
+            elif isinstance(item, Sequence) and len(item) == 2 and all(isinstance(x, str) for x in item):
+                segments.append(TranscriptSegment(item[0].strip(), item[1].strip()))
+            else:
+                raise ValueError(f"transcript entries must be TranscriptSegment or (description, text), got {item!r}")
+        return cls(tuple(segments))
+
+    def __str__(self) -> str:
+        return " ".join(str(segment) for segment in self.segments)
+
+    def flat(self) -> str:
+        """The utterances alone, in order (the paper's flat-transcript ablation: no speaker descriptions)."""
+        return " ".join(segment.text for segment in self.segments)
+
+    def warn_if_truncated(self, tokenizer, max_length: int = 196) -> int:
+        """Warn when the tokenized transcript exceeds the encoder's `max_length`; return how many tokens are cut."""
+        length = len(tokenizer(str(self)).input_ids)
+        cut = max(0, length - max_length)
+        if cut:
+            warnings.warn(
+                f"the transcript is {length} tokens long; the encoder reads {max_length}, so the last {cut} tokens "
+                "are cut. Shorten the descriptions or split the clip.",
+                stacklevel=2,
+            )
+        return cut
+
+
+def _quote(text: str, start: int, end: int, context: int = 20) -> str:
+    left, right = max(0, start - context), min(len(text), end + context)
+    return repr(("..." if left else "") + text[left:right] + ("..." if right < len(text) else ""))
