@@ -1,7 +1,6 @@
 """Semantic-bundled transcripts: parse, format, flat, sentinels, and errors that quote the malformed part."""
 
 import pytest
-from conftest import FIXTURES
 
 from cinedub_diffusers.transcript import (
     BundledTranscript,
@@ -9,6 +8,7 @@ from cinedub_diffusers.transcript import (
     is_no_sound_prompt,
     is_no_transcript,
 )
+from conftest import FIXTURES
 
 EXAMPLE = "A woman says angrily: <S>You're late!<E> A man replies: <S>Traffic.<E>"
 
