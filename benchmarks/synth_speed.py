@@ -1,0 +1,42 @@
+#!/usr/bin/env python
+"""How fast CineDub-Synth writes a corpus: N five-second clips, one worker vs one per core, printed as a table.
+
+python benchmarks/synth_speed.py --clips 100
+"""
+
+import argparse
+import os
+import tempfile
+import time
+from pathlib import Path
+
+from cinedub_diffusers.synthetic import SynthOptions, generate_corpus
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--clips", type=int, default=100)
+    parser.add_argument("--duration", type=float, default=5.0)
+    args = parser.parse_args()
+    options = SynthOptions(duration=(args.duration, args.duration))
+    rows = []
+    for workers in sorted({1, os.cpu_count() or 1}):
+        with tempfile.TemporaryDirectory() as tmp:
+            start = time.perf_counter()
+            generate_corpus(Path(tmp) / "corpus", args.clips, seed=0, options=options, workers=workers)
+            elapsed = time.perf_counter() - start
+            size_mb = sum(p.stat().st_size for p in Path(tmp).rglob("*") if p.is_file()) / 2**20
+        rows.append((workers, elapsed, size_mb))
+    print(
+        f"\nCineDub-Synth: {args.clips} clips of {args.duration:g} s, {options.size[0]}x{options.size[1]} @ "
+        f"{options.fps} fps, all tasks"
+    )
+    print("| workers | seconds | clips / s | audio-video seconds per second | corpus MiB |")
+    print("|---|---|---|---|---|")
+    for workers, elapsed, size_mb in rows:
+        rate = args.clips / elapsed
+        print(f"| {workers} | {elapsed:.1f} | {rate:.2f} | {rate * args.duration:.1f} | {size_mb:.0f} |")
+
+
+if __name__ == "__main__":
+    main()

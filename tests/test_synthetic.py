@@ -1,0 +1,215 @@
+"""CineDub-Synth: determinism, schema, and ground truth checked against the files by independent measurements."""
+
+import filecmp
+import json
+from pathlib import Path
+
+import av
+import numpy as np
+import pytest
+import soundfile as sf
+
+from cinedub_diffusers.requests import validate_request
+from cinedub_diffusers.synthetic import SynthOptions, generate_clip, generate_corpus
+from cinedub_diffusers.synthetic.render import MOUTH_RGB, VOWEL_STARTS
+from cinedub_diffusers.synthetic.speech import SAMPLE_RATE, Espeak
+from cinedub_diffusers.transcript import BundledTranscript
+
+SEED, CLIPS = 7, 6
+MEASURED: dict[str, float] = {}
+
+
+@pytest.fixture(scope="module")
+def corpus(tmp_path_factory) -> tuple[Path, list[dict]]:
+    out = tmp_path_factory.mktemp("synth") / "corpus"
+    manifest = generate_corpus(out, CLIPS, seed=SEED, options=SynthOptions(duration=(3.0, 6.0)), workers=2)
+    return out, [json.loads(line) for line in manifest.read_text().splitlines()]
+
+
+def _rows(corpus, task=None):
+    return [r for r in corpus[1] if task is None or task in r["task"]]
+
+
+def test_same_seed_gives_identical_files_wherever_written(corpus, tmp_path):
+    out, rows = corpus
+    again = generate_corpus(
+        tmp_path / "elsewhere", CLIPS, seed=SEED, options=SynthOptions(duration=(3.0, 6.0)), workers=1
+    )
+    files = sorted(p.relative_to(out) for p in out.rglob("*") if p.is_file())
+    assert files == sorted(p.relative_to(again.parent) for p in again.parent.rglob("*") if p.is_file())
+    assert all(filecmp.cmp(out / f, again.parent / f, shallow=False) for f in files)
+    other = generate_corpus(tmp_path / "other", 1, seed=SEED + 1, options=SynthOptions(duration=(3.0, 6.0)), workers=1)
+    assert (other.parent / "synth_00000/clip.mp4").read_bytes() != (out / "synth_00000/clip.mp4").read_bytes()
+
+
+def test_manifest_rows_are_valid_released_requests(corpus):
+    out, rows = corpus
+    assert {r["task"] for r in rows} <= {"v2s", "v2a", "v2sa"}
+    for row in rows:
+        assert validate_request(row, row["task"]) == row["task"] == validate_request(row)
+        assert (out / row["video_path"]).is_file()
+        if row["task"] == "v2a":
+            assert row["trans_cap"] == "none_speech" and "ref_wav" not in row
+            continue
+        transcript = BundledTranscript.parse(row["trans_cap"])
+        assert [s.text for s in transcript.segments] == [s["text"] for s in row["segments"]]
+        assert transcript.flat() == row["flat_transcript"]
+        starts = [s["start"] for s in row["segments"]]
+        assert starts == sorted(starts)  # chronological
+        for speaker in row["speakers"]:  # descriptions identify each character by appearance and voice
+            described = [s["description"] for s in row["segments"] if s["speaker"] == speaker["id"]]
+            assert described and all(speaker["color"] in d and speaker["voice_description"] in d for d in described)
+            assert speaker["text"] == " ".join(s["text"] for s in row["segments"] if s["speaker"] == speaker["id"])
+        refs = row["ref_wav"] if isinstance(row["ref_wav"], list) else [row["ref_wav"]]
+        assert refs == [s["ref_wav"] for s in row["speakers"]]
+
+
+def _decode_video(path: Path) -> tuple[list[np.ndarray], float]:
+    with av.open(str(path)) as container:
+        stream = container.streams.video[0]
+        frames = [f.to_ndarray(format="rgb24") for f in container.decode(stream)]
+        return frames, float(stream.average_rate)
+
+
+def test_every_file_plays_back_at_the_stated_duration(corpus):
+    out, rows = corpus
+    for row in rows:
+        frames, fps = _decode_video(out / row["video_path"])
+        assert fps == row["fps"] and len(frames) == round(row["duration"] * fps)
+        assert frames[0].shape == (row["size"][1], row["size"][0], 3)
+        with av.open(str(out / row["video_path"])) as container:
+            audio = np.concatenate([f.to_ndarray()[0] for f in container.decode(audio=0)])
+        assert abs(len(audio) - row["duration"] * SAMPLE_RATE) <= 2048  # AAC priming / last frame padding
+        for key in ("mix_wav", "speech_wav", "sfx_wav"):
+            with av.open(str(out / row[key])) as container:
+                n = sum(f.samples for f in container.decode(audio=0))
+            assert n == round(row["duration"] * SAMPLE_RATE), key
+        for speaker in row["speakers"]:
+            assert sf.info(out / speaker["ref_wav"]).frames == 3 * SAMPLE_RATE
+
+
+def test_mix_is_speech_plus_effects(corpus):
+    out, rows = corpus
+    for row in rows:
+        mix, speech, sfx = (sf.read(out / row[k], dtype="float32")[0] for k in ("mix_wav", "speech_wav", "sfx_wav"))
+        assert np.abs(mix - (speech + sfx)).max() <= 2.5 / 32768  # three 16-bit roundings
+        if row["task"] == "v2sa":
+            ratio = 10 * np.log10(np.sum(speech.astype(np.float64) ** 2) / np.sum(sfx.astype(np.float64) ** 2))
+            assert abs(ratio - row["speech_to_effects_db"]) < 0.05
+
+
+def _intervals(mask: np.ndarray, step: float) -> list[tuple[float, float]]:
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], mask.astype(int), [0]])))
+    return [(a * step, b * step) for a, b in zip(edges[::2], edges[1::2])]
+
+
+def test_open_mouths_in_the_video_overlap_recorded_vowels(corpus):
+    """Measure each visible mouth in the decoded frames; every open interval must overlap that speaker's vowels."""
+    out, rows = corpus
+    checked = 0
+    for row in _rows(corpus, "v2s"):
+        frames, fps = _decode_video(out / row["video_path"])
+        for speaker in row["speakers"]:
+            vowels = [(p["start"], p["end"]) for p in row["phonemes"]
+                      if p["speaker"] == speaker["id"] and p["phoneme"][0] in VOWEL_STARTS]  # fmt: skip
+            openness = np.zeros(len(frames))
+            visible = np.zeros(len(frames), bool)
+            for shot in row["shots"]:
+                box = shot["visible"].get(speaker["id"], {}).get("mouth_box")
+                for i in range(int(round(shot["start"] * fps)), int(round(shot["end"] * fps))):
+                    if box is not None:
+                        x0, y0, x1, y1 = box
+                        patch = frames[i][y0:y1, x0:x1].astype(int)
+                        dark = np.abs(patch - np.array(MOUTH_RGB)).sum(-1) < 90
+                        openness[i], visible[i] = dark.mean(), True
+            open_runs = _intervals(visible & (openness > 0.3), 1 / fps)
+            assert open_runs, f"{row['id']} {speaker['id']}: no open mouth seen"
+            for start, end in open_runs:
+                assert any(v0 < end and v1 > start for v0, v1 in vowels), (row["id"], speaker["id"], start, end)
+            open_outside_speech = [i for i in range(len(frames)) if visible[i] and openness[i] > 0.3
+                                 and not any(s["start"] <= i / fps < s["end"] for s in row["segments"])]  # fmt: skip
+            assert not open_outside_speech
+            checked += len(open_runs)
+    assert checked > 5
+
+
+def test_energy_speech_activity_agrees_with_word_timings(corpus):
+    """An energy detector on speech.wav, independent of espeak's events, against the recorded word spans."""
+    out, rows = corpus
+    hop = 160  # 10 ms
+    ious = []
+    for row in _rows(corpus, "v2s"):
+        speech, _ = sf.read(out / row["speech_wav"], dtype="float32")
+        frames = speech[: len(speech) // hop * hop].reshape(-1, hop)
+        energy_db = 10 * np.log10(np.mean(frames**2, axis=1) + 1e-12)
+        active = energy_db > energy_db.max() - 35
+        active = np.convolve(active, np.ones(9), mode="same") > 0  # bridge stop closures (+-40 ms)
+        truth = np.zeros(len(frames), bool)
+        for word in row["words"]:
+            truth[int(word["start"] * 100) : int(np.ceil(word["end"] * 100))] = True
+        ious.append((active & truth).sum() / (active | truth).sum())
+    MEASURED["speech_activity_iou_min"] = min(ious)
+    print(f"\nenergy-VAD vs word timings IoU: min {min(ious):.3f}, mean {np.mean(ious):.3f} over {len(ious)} clips")
+    assert min(ious) > 0.8
+
+
+def test_effect_onsets_in_sfx_wav_match_within_one_frame(corpus):
+    out, rows = corpus
+    hop = 32  # 2 ms
+    errors = []
+    for row in _rows(corpus, "a"):
+        sfx, _ = sf.read(out / row["sfx_wav"], dtype="float32")
+        envelope = np.abs(sfx[: len(sfx) // hop * hop]).reshape(-1, hop).max(axis=1)
+        threshold = 0.25 * envelope.max()
+        rising = np.flatnonzero((envelope[1:] > threshold) & (envelope[:-1] <= threshold)) + 1
+        detected = rising * hop / SAMPLE_RATE
+        for effect in row["effects"]:
+            others = [e["onset"] for e in row["effects"] if e is not effect]
+            if any(0 < effect["onset"] - o < 0.25 for o in others):
+                continue  # starts while an earlier sound still rings: no clean rising edge to find
+            error = np.min(np.abs(detected - effect["onset"])) if len(detected) else np.inf
+            errors.append(error)
+            assert error <= 1 / row["fps"], (row["id"], effect)
+    assert len(errors) >= 5
+    print(f"\neffect onsets: max error {max(errors) * 1000:.1f} ms over {len(errors)} isolated events")
+
+
+def test_train_and_test_splits_share_no_sentence(tmp_path):
+    manifest = generate_corpus(tmp_path / "splits", 8, seed=3, options=SynthOptions(
+        duration=(3.0, 4.0), sfx=False, test_fraction=0.5), workers=2)  # fmt: skip
+    rows = [json.loads(line) for line in manifest.read_text().splitlines()]
+    sentences = {"train": set(), "test": set()}
+    for row in rows:
+        sentences[row["split"]] |= {s["text"] for s in row["segments"]}
+        sentences[row["split"]] |= {t for s in row["speakers"] for t in s["ref_text"].split(". ") if t}
+    assert sentences["train"] and sentences["test"]
+    normalise = {s.rstrip(".") for s in sentences["train"]} & {s.rstrip(".") for s in sentences["test"]}
+    assert not normalise
+
+
+def test_clear_errors():
+    with pytest.raises(ValueError, match="unknown espeak-ng voice 'xx-nope'"):
+        Espeak().synthesize("Hello.", "xx-nope")
+    with pytest.raises(ValueError, match="--duration: a 1.00 s clip is too short for 3 speaker"):
+        generate_clip(0, 0, SynthOptions(speakers=(3, 3), duration=(1.0, 1.0), tasks=("v2s",)), Path("/nonexistent"))
+    with pytest.raises(ValueError, match="--speakers must be within 1-3"):
+        SynthOptions(speakers=(1, 4))
+    with pytest.raises(ValueError, match="--size must be even"):
+        SynthOptions(size=(383, 216))
+
+
+def test_missing_espeak_says_how_to_install(monkeypatch):
+    monkeypatch.setenv("CINEDUB_ESPEAK_LIBRARY", "/nonexistent/libespeak-ng.so.1")
+    with pytest.raises(
+        RuntimeError, match="libespeak-ng is not installed: install it with `apt-get install espeak-ng`"
+    ):
+        Espeak()
+
+
+def test_output_folder_is_not_overwritten_without_asking(tmp_path):
+    target = tmp_path / "mine"
+    target.mkdir()
+    (target / "keep.txt").write_text("mine")
+    with pytest.raises(ValueError, match="pass --overwrite"):
+        generate_corpus(target, 1, seed=0)
+    assert (target / "keep.txt").read_text() == "mine"
