@@ -41,3 +41,20 @@ def test_cinedub_convert_writes_a_folder_and_reports_bad_input(tmp_path):
 
 def _not_installed():  # pragma: no cover
     raise AssertionError("the `cinedub` console script is not installed: run scripts/setup.sh")
+
+
+def test_cinedub_synth_writes_a_corpus_and_refuses_to_overwrite(tmp_path):
+    import json
+
+    cinedub = shutil.which("cinedub") or _not_installed()
+    args = [cinedub, "synth", "--out", str(tmp_path / "corpus"), "--clips", "2", "--seed", "5", "--duration", "3",
+            "--speakers", "2", "--no-sfx", "--workers", "1"]  # fmt: skip
+    ok = subprocess.run(args, capture_output=True, text=True)
+    assert ok.returncode == 0, ok.stderr
+    rows = [json.loads(line) for line in (tmp_path / "corpus" / "manifest.jsonl").read_text().splitlines()]
+    assert len(rows) == 2 and all(r["task"] == "v2s" and len(r["speakers"]) == 2 for r in rows)
+    assert all(r["duration"] == 3.0 and r["text_prompt"] == "clean speech" for r in rows)
+    again = subprocess.run(args, capture_output=True, text=True)
+    assert again.returncode == 1 and "pass --overwrite" in again.stderr
+    bad = subprocess.run(args[:10] + ["--speakers", "4"], capture_output=True, text=True)
+    assert bad.returncode == 1 and "--speakers must be within 1-3" in bad.stderr

@@ -123,7 +123,11 @@ def test_open_mouths_in_the_video_overlap_recorded_vowels(corpus):
                         dark = np.abs(patch - np.array(MOUTH_RGB)).sum(-1) < 90
                         openness[i], visible[i] = dark.mean(), True
             open_runs = _intervals(visible & (openness > 0.3), 1 / fps)
-            assert open_runs, f"{row['id']} {speaker['id']}: no open mouth seen"
+            seen_vowels = [
+                v for v in vowels if v[1] - v[0] >= 1 / fps and visible[int(v[0] * fps) : int(v[1] * fps)].any()
+            ]
+            if seen_vowels:  # a speaker heard only off-screen has no mouth to see
+                assert open_runs, f"{row['id']} {speaker['id']}: no open mouth seen"
             for start, end in open_runs:
                 assert any(v0 < end and v1 > start for v0, v1 in vowels), (row["id"], speaker["id"], start, end)
             open_outside_speech = [i for i in range(len(frames)) if visible[i] and openness[i] > 0.3
@@ -213,3 +217,26 @@ def test_output_folder_is_not_overwritten_without_asking(tmp_path):
     with pytest.raises(ValueError, match="pass --overwrite"):
         generate_corpus(target, 1, seed=0)
     assert (target / "keep.txt").read_text() == "mine"
+
+
+def test_every_sentence_is_in_the_recogniser_grammar(corpus):
+    from cinedub_diffusers.synthetic.speech import CONVERSATION, GRID, grammar_jsgf
+
+    jsgf = grammar_jsgf()
+    assert "public <sentence> = <grid> | <conversation>;" in jsgf
+    lines = {s.lower().rstrip(".?!").replace(",", "") for s in CONVERSATION}
+    for row in corpus[1]:
+        for segment in row["segments"]:
+            words = segment["text"].rstrip(".?!").replace(",", "").split()
+            is_grid = len(words) == 6 and all(
+                w in GRID[slot] or w.lower() in GRID[slot] or w.capitalize().lower() in [x.lower() for x in GRID[slot]]
+                for w, slot in zip(words, GRID)
+            )
+            assert is_grid or " ".join(words).lower() in lines, segment["text"]
+
+
+def test_a_failed_corpus_leaves_nothing_behind(tmp_path):
+    impossible = SynthOptions(speakers=(3, 3), duration=(1.0, 1.0), tasks=("v2s",))
+    with pytest.raises(ValueError, match="too short"):
+        generate_corpus(tmp_path / "corpus", 2, seed=0, options=impossible, workers=1)
+    assert list(tmp_path.iterdir()) == []

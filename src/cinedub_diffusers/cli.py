@@ -48,6 +48,11 @@ def main(argv: list[str] | None = None) -> int:
     synth.add_argument("--tasks", default="v2s,v2a,v2sa", help="comma-separated tasks to draw from")
     synth.add_argument("--fps", type=int, default=25, help="video frame rate")
     synth.add_argument("--size", default="384x216", help="frame size WxH (even numbers)")
+    synth.add_argument(
+        "--speech-to-effects-db",
+        default="0-12",
+        help="speech-to-effects energy ratio in dB for clips with both, DB or MIN-MAX",
+    )
     synth.add_argument("--test-fraction", type=float, default=0.2, help="share of clips in the test split")
     synth.add_argument("--workers", type=int, default=None, help="worker processes (default: one per core)")
     synth.add_argument("--overwrite", action="store_true", help="replace a non-empty --out folder")
@@ -97,6 +102,7 @@ def _synth(args: argparse.Namespace) -> int:
             fps=args.fps,
             size=(width, height),
             test_fraction=args.test_fraction,
+            speech_to_effects_db=_range(args.speech_to_effects_db, "speech-to-effects-db"),
             tasks=tuple(t.strip() for t in args.tasks.split(",") if t.strip()),
         )
         start = time.perf_counter()

@@ -11,12 +11,12 @@ import argparse
 import json
 import os
 import pickle
-import shutil
-import tempfile
 from collections.abc import Callable
 from pathlib import Path
 
 import torch
+
+from ._files import check_output_folder, staged_folder
 
 # Encoder widths the released config names but does not state (the official code keeps the same table).
 KNOWN_ENCODER_WIDTHS = {"google/flan-t5-base": 768, "google/t5gemma-ml-ml-ul2": 1152}
@@ -437,24 +437,6 @@ def _load_encoder(kind: str, path_or_id: str):
     return model, AutoTokenizer.from_pretrained(path_or_id), width
 
 
-def _prepare_output(output: Path, overwrite: bool) -> None:
-    if output.exists() and not output.is_dir():
-        raise ConversionError(f"--output: {output} exists and is not a folder")
-    if output.is_dir() and any(output.iterdir()) and not overwrite:
-        raise ConversionError(f"--output: {output} is not empty; pass --overwrite to replace it")
-
-
-def _publish(tmp: Path, output: Path) -> None:
-    """Move the finished temporary folder into place; an old folder is removed only after the new one is there."""
-    backup = None
-    if output.exists():
-        backup = output.with_name(f".{output.name}.old-{os.getpid()}")
-        os.replace(output, backup)
-    os.replace(tmp, output)
-    if backup is not None:
-        shutil.rmtree(backup, ignore_errors=True)
-
-
 def convert(
     checkpoint: str | os.PathLike,
     model_config: str | os.PathLike,
@@ -471,7 +453,10 @@ def convert(
     from .model_card import converted_model_card
 
     output = Path(output)
-    _prepare_output(output, overwrite)
+    try:
+        check_output_folder(output, overwrite)
+    except ValueError as error:
+        raise ConversionError(str(error)) from None
     config_path = Path(model_config)
     if not config_path.is_file():
         raise ConversionError(f"--model-config: no such file: {config_path}")
@@ -497,9 +482,7 @@ def convert(
     )
     torch_dtype = getattr(torch, dtype)
 
-    output.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{output.name}.tmp-", dir=output.parent))
-    try:
+    with staged_folder(output) as tmp:
         if torch_dtype != torch.float32:
             transformer = transformer.to(torch_dtype)
         transformer.save_pretrained(tmp / "transformer")
@@ -526,10 +509,6 @@ def convert(
             num_parameters=sum(p.numel() for p in transformer.parameters()),
         )
         (tmp / "README.md").write_text(card)
-        _publish(tmp, output)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return output
 
 

@@ -9,7 +9,6 @@ from __future__ import annotations
 import json
 import multiprocessing
 import os
-import shutil
 from dataclasses import dataclass, field
 from fractions import Fraction
 from pathlib import Path
@@ -18,6 +17,7 @@ import av
 import numpy as np
 import soundfile as sf
 
+from .._files import check_output_folder, staged_folder, write_atomic
 from . import effects as fx
 from .render import (
     COLORS,
@@ -109,7 +109,9 @@ def _describe(character: Character, rate: int, pitch: int) -> str:
     return f"{who}, {VOICES[character.voice].description}, {manner}:"
 
 
-def _schedule_speech(rng, characters: list[Character], duration: float, split: str) -> list[dict] | None:
+def _schedule_speech(
+    rng, characters: list[Character], duration: float, split: str, short: bool = False
+) -> list[dict] | None:
     """Turns in chronological order, every character speaking at least once; None when they do not fit."""
     espeak, turns, used = _espeak(), [], set()
     order = list(rng.permutation(len(characters)))
@@ -121,7 +123,7 @@ def _schedule_speech(rng, characters: list[Character], duration: float, split: s
             choices = [c for c in range(len(characters)) if len(characters) == 1 or c != turns[-1]["character"]]
             who = int(rng.choice(choices))
         rate, pitch = int(rng.integers(140, 196)), int(rng.integers(30, 72))
-        text = draw_sentence(rng, split, exclude=used)
+        text = draw_sentence(rng, split, exclude=used, short=short and len(turns) < len(characters))
         utterance = espeak.synthesize(text, characters[who].voice, rate=rate, pitch=pitch)
         if t + utterance.duration > duration - 0.1:
             return turns if len(turns) >= len(characters) else None
@@ -194,14 +196,8 @@ def _reference(rng, character: Character, split: str, exclude: set[str]) -> tupl
     return (0.9 * audio / max(float(np.abs(audio).max()), 1e-9)).astype(np.float32), texts
 
 
-def _write_atomic(path: Path, write) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    write(tmp)
-    os.replace(tmp, path)
-
-
 def _write_wav(path: Path, audio: np.ndarray) -> None:
-    _write_atomic(path, lambda tmp: sf.write(tmp, audio, SAMPLE_RATE, subtype="PCM_16", format="WAV"))
+    write_atomic(path, lambda tmp: sf.write(tmp, audio, SAMPLE_RATE, subtype="PCM_16", format="WAV"))
 
 
 def _write_mp4(path: Path, frames, num_frames: int, fps: int, size, audio: np.ndarray) -> None:
@@ -226,7 +222,7 @@ def _write_mp4(path: Path, frames, num_frames: int, fps: int, size, audio: np.nd
                 container.mux(sound.encode(frame))
             container.mux(sound.encode(None))
 
-    _write_atomic(path, write)
+    write_atomic(path, write)
 
 
 def _frames(shots, characters, turns, props, blink_times, num_frames, fps, size):
@@ -279,14 +275,14 @@ def generate_clip(index: int, seed: int, options: SynthOptions, out_dir: Path) -
         lo, hi = options.speakers
         wanted = int(rng.integers(lo, hi + 1))
         for k in range(wanted, lo - 1, -1):  # fewer speakers when the drawn duration cannot hold them all
-            for _attempt in range(4):
+            for attempt in range(6):
                 colors = rng.choice(list(COLORS), k, replace=False)
                 shapes = rng.choice(SHAPES, k, replace=False)
                 voices = rng.choice(list(VOICES), k, replace=False)
                 characters = [
                     Character(i, str(colors[i]), str(shapes[i]), str(voices[i]), POSITIONS[k][i]) for i in range(k)
                 ]
-                turns = _schedule_speech(rng, characters, duration, split)
+                turns = _schedule_speech(rng, characters, duration, split, short=attempt >= 2)
                 if turns is not None:
                     break
             if turns is not None:
@@ -438,28 +434,24 @@ def generate_corpus(
     out_dir = Path(out_dir)
     if clips < 1:
         raise ValueError(f"--clips must be at least 1, got {clips}")
-    if out_dir.exists() and (not out_dir.is_dir() or any(out_dir.iterdir())):
-        if not overwrite:
-            raise ValueError(f"--out: {out_dir} exists and is not empty; pass --overwrite to replace it")
-        shutil.rmtree(out_dir) if out_dir.is_dir() else out_dir.unlink()
+    check_output_folder(out_dir, overwrite, flag="--out")
     _espeak()  # fail early, with the install hint, when libespeak-ng is missing
-    out_dir.mkdir(parents=True, exist_ok=True)
-    jobs = [(i, seed, options, out_dir) for i in range(clips)]
     workers = workers or min(os.cpu_count() or 1, clips)
-    if workers == 1:
+    with staged_folder(out_dir) as tmp:  # the corpus appears whole, or not at all
+        jobs = [(i, seed, options, tmp) for i in range(clips)]
         rows = []
-        for job in jobs:
-            rows.append(_generate_one(job))
-            if progress:
-                progress()
-    else:
-        # spawned pool workers run no helper threads, so the per-utterance fork in `Espeak` is safe there
-        with multiprocessing.get_context("spawn").Pool(workers) as pool:
-            rows = []
-            for row in pool.imap(_generate_one, jobs):
-                rows.append(row)
+        if workers == 1:
+            for job in jobs:
+                rows.append(_generate_one(job))
                 if progress:
                     progress()
+        else:
+            # spawned pool workers run no helper threads, and each starts its own espeak-ng helper
+            with multiprocessing.get_context("spawn").Pool(workers) as pool:
+                for row in pool.imap(_generate_one, jobs):
+                    rows.append(row)
+                    if progress:
+                        progress()
+        write_atomic(tmp / "manifest.jsonl", lambda path: path.write_text("".join(json.dumps(r) + "\n" for r in rows)))
     manifest = out_dir / "manifest.jsonl"
-    _write_atomic(manifest, lambda tmp: tmp.write_text("".join(json.dumps(row) + "\n" for row in rows)))
     return manifest

@@ -172,6 +172,8 @@ CONVERSATION = (
     "Have you seen my brother?", "Say that again.", "The ball is over there.", "Listen to the drum.",
     "Look at the lamp.", "I have a plan.", "Meet me by the river.", "We won the game.",
     "Close the window.", "Thank you very much.", "Good morning to you.", "See you soon.",
+    "Not now.", "Over here.", "Watch out!", "Hurry up.", "Right away.", "Good luck.", "Who is it?", "Sit down.",
+    "Try again.", "I know.", "Go home.", "Well done.", "Quiet, please.", "Look out.", "Me too.", "Come in.",
 )  # fmt: skip
 TEST_FRACTION_PERCENT = 20
 
@@ -186,10 +188,13 @@ def grid_sentence(rng: np.random.Generator) -> str:
     return " ".join([words[0].capitalize(), *words[1:]]) + "."
 
 
-def draw_sentence(rng: np.random.Generator, split: str, exclude: set[str] = frozenset()) -> str:
-    """A sentence of `split` from the grammar: half GRID commands, half conversational lines."""
+def draw_sentence(rng: np.random.Generator, split: str, exclude: set[str] = frozenset(), short: bool = False) -> str:
+    """A sentence of `split` from the grammar: half GRID commands, half conversational lines (`short`: lines of at
+    most three words, for clips that are tight on time)."""
     for _ in range(1000):
-        if rng.random() < 0.5:
+        if short:
+            sentence = str(rng.choice([line for line in CONVERSATION if len(line.split()) <= 3]))
+        elif rng.random() < 0.5:
             sentence = grid_sentence(rng)
         else:
             sentence = str(rng.choice(CONVERSATION))
