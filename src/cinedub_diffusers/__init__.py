@@ -11,16 +11,33 @@ from typing import TYPE_CHECKING
 __version__ = "0.1.0"
 
 _LAZY = {
+    # diffusers resolves a component's loading methods by looking this name up in the component's library module
+    "ModelMixin": "diffusers.models.modeling_utils",
+    "CineDubPipeline": "cinedub_diffusers.pipelines.pipeline_cinedub",
+    "CineDubPipelineOutput": "cinedub_diffusers.pipelines.pipeline_output",
+    "BundledTranscript": "cinedub_diffusers.transcript",
+    "TranscriptSegment": "cinedub_diffusers.transcript",
     "CineDubTransformer1DModel": "cinedub_diffusers.models.transformer_cinedub",
     "CineDubConditions": "cinedub_diffusers.models.transformer_cinedub",
     "CineDubAutoencoderOobleck": "cinedub_diffusers.models.autoencoder_cinedub",
 }
 
-__all__ = ["CineDubAutoencoderOobleck", "CineDubConditions", "CineDubTransformer1DModel"]
+__all__ = [
+    "BundledTranscript",
+    "CineDubAutoencoderOobleck",
+    "CineDubConditions",
+    "CineDubPipeline",
+    "CineDubPipelineOutput",
+    "CineDubTransformer1DModel",
+    "TranscriptSegment",
+]
 
 if TYPE_CHECKING:  # pragma: no cover
     from .models.autoencoder_cinedub import CineDubAutoencoderOobleck
     from .models.transformer_cinedub import CineDubConditions, CineDubTransformer1DModel
+    from .pipelines.pipeline_cinedub import CineDubPipeline
+    from .pipelines.pipeline_output import CineDubPipelineOutput
+    from .transcript import BundledTranscript, TranscriptSegment
 
 
 def __getattr__(name: str):
