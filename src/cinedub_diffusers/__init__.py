@@ -16,6 +16,7 @@ _LAZY = {
     "CineDubPipeline": "cinedub_diffusers.pipelines.pipeline_cinedub",
     "CineDubPipelineOutput": "cinedub_diffusers.pipelines.pipeline_output",
     "BundledTranscript": "cinedub_diffusers.transcript",
+    "SynchformerVisionModel": "cinedub_diffusers.models.synchformer",
     "TranscriptSegment": "cinedub_diffusers.transcript",
     "CineDubTransformer1DModel": "cinedub_diffusers.models.transformer_cinedub",
     "CineDubConditions": "cinedub_diffusers.models.transformer_cinedub",
@@ -29,11 +30,13 @@ __all__ = [
     "CineDubPipeline",
     "CineDubPipelineOutput",
     "CineDubTransformer1DModel",
+    "SynchformerVisionModel",
     "TranscriptSegment",
 ]
 
 if TYPE_CHECKING:  # pragma: no cover
     from .models.autoencoder_cinedub import CineDubAutoencoderOobleck
+    from .models.synchformer import SynchformerVisionModel
     from .models.transformer_cinedub import CineDubConditions, CineDubTransformer1DModel
     from .pipelines.pipeline_cinedub import CineDubPipeline
     from .pipelines.pipeline_output import CineDubPipelineOutput

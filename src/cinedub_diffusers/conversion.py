@@ -561,3 +561,95 @@ def main(argv: list[str] | None = None, prog: str = "convert_cinedub_to_diffuser
         return 1
     print(f"wrote {out}")
     return 0
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# Synchformer (MMAudio `synchformer_state_dict.pth`, keys under `vfeat_extractor.`)
+# ----------------------------------------------------------------------------------------------------------------------
+
+
+def convert_synchformer_state_dict(raw: dict[str, torch.Tensor], num_attention_heads: int = 12):
+    """Build a `SynchformerVisionModel` from the Synchformer checkpoint (its audio tower and heads are ignored).
+
+    Sizes come from the tensors; the head count cannot, so it is an argument (12 for the released ViT-B/16).
+    """
+    from .models.synchformer import SynchformerVisionModel
+
+    prefix = "vfeat_extractor."
+    src = _Source({k[len(prefix) :]: v for k, v in raw.items() if k.startswith(prefix)})
+    if not src.state_dict:
+        raise ConversionError("--checkpoint: no `vfeat_extractor.*` keys: not a Synchformer state dict")
+    try:
+        embed_dim = src.state_dict["cls_token"].shape[-1]
+        patch = src.state_dict["patch_embed_3d.proj.weight"].shape
+        grid = round((src.state_dict["pos_embed"].shape[1] - 1) ** 0.5)
+        tokens = src.state_dict["temp_embed"].shape[1]
+        mlp_hidden = src.state_dict["blocks.0.mlp.fc1.weight"].shape[0]
+    except KeyError as error:
+        raise ConversionError(f"--checkpoint: the Synchformer state dict lacks {error}") from None
+    num_layers = len({k.split(".")[1] for k in src.state_dict if k.startswith("blocks.")})
+    config = dict(
+        image_size=grid * patch[-1], patch_size=patch[-1], tubelet_frames=patch[2], segment_frames=tokens * patch[2],
+        embed_dim=embed_dim, num_layers=num_layers, num_attention_heads=num_attention_heads,
+        mlp_ratio=mlp_hidden / embed_dim,
+    )  # fmt: skip
+    out: dict[str, torch.Tensor] = {}
+
+    def move(a: str, b: str) -> None:
+        src.move(out, "video_encoder", a, b)
+
+    for name in ("cls_token", "pos_embed", "temp_embed"):
+        move(name, name)
+    for suffix in ("weight", "bias"):
+        move(f"patch_embed_3d.proj.{suffix}", f"patch_embed.{suffix}")
+        src.take(f"patch_embed.proj.{suffix}")  # the 2D embedding is unused by the video model (it only sized it)
+        move(f"norm.{suffix}", f"norm.{suffix}")
+        for i in range(num_layers):
+            a, b = f"blocks.{i}.", f"blocks.{i}."
+            for released, ours in (("norm3", "time_norm"), ("norm1", "space_norm"), ("norm2", "mlp_norm")):
+                move(f"{a}{released}.{suffix}", f"{b}{ours}.{suffix}")
+            for released, ours in (("timeattn", "time_attn"), ("attn", "space_attn")):
+                move(f"{a}{released}.qkv.{suffix}", f"{b}{ours}.qkv.{suffix}")
+                move(f"{a}{released}.proj.{suffix}", f"{b}{ours}.proj.{suffix}")
+            move(f"{a}mlp.fc1.{suffix}", f"{b}mlp.0.{suffix}")
+            move(f"{a}mlp.fc2.{suffix}", f"{b}mlp.2.{suffix}")
+        for name in ("linear1", "linear2", "norm1", "norm2", "self_attn.out_proj"):
+            move(f"spatial_attn_agg.{name}.{suffix}", f"spatial_pool.{name}.{suffix}")
+    move("spatial_attn_agg.cls_token", "spatial_pool_token")
+    move("spatial_attn_agg.self_attn.in_proj_weight", "spatial_pool.self_attn.in_proj_weight")
+    move("spatial_attn_agg.self_attn.in_proj_bias", "spatial_pool.self_attn.in_proj_bias")
+    unexpected = sorted(src.state_dict)
+    if src.missing or unexpected:
+        raise ConversionError(
+            "the checkpoint does not match the Synchformer layout:\n"
+            f"  missing keys ({len(src.missing)}): {src.missing}\n  unexpected keys ({len(unexpected)}): {unexpected}"
+        )
+    with torch.device("meta"):
+        model = SynchformerVisionModel(**config)
+    _load_into(model, out, src, "video_encoder")
+    return model.float().eval()
+
+
+def synchformer_main(argv: list[str] | None = None) -> int:
+    """`convert_synchformer.py --checkpoint synchformer_state_dict.pth --output DIR [--num-heads 12]`."""
+    parser = argparse.ArgumentParser(
+        prog="convert_synchformer",
+        description="Convert MMAudio's synchformer_state_dict.pth (the Synchformer visual tower) into a "
+        "SynchformerVisionModel folder for CineDubPipeline's `video_encoder`.",
+    )
+    parser.add_argument("--checkpoint", required=True, help="synchformer_state_dict.pth (loaded without running code)")
+    parser.add_argument("--output", required=True, help="folder to write (must be empty unless --overwrite)")
+    parser.add_argument("--num-heads", type=int, default=12, help="attention heads (12 for the released ViT-B/16)")
+    parser.add_argument("--overwrite", action="store_true", help="replace a non-empty output folder")
+    args = parser.parse_args(argv)
+    try:
+        output = Path(args.output)
+        check_output_folder(output, args.overwrite)
+        model = convert_synchformer_state_dict(load_checkpoint(args.checkpoint), args.num_heads)
+        with staged_folder(output) as tmp:
+            model.save_pretrained(tmp)
+    except (ConversionError, ValueError) as error:
+        print(f"error: {error}", flush=True)
+        return 1
+    print(f"wrote {output}")
+    return 0
