@@ -653,3 +653,101 @@ def synchformer_main(argv: list[str] | None = None) -> int:
         return 1
     print(f"wrote {output}")
     return 0
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# CLIP image tower (open_clip layout, keys `visual.*`) -> transformers CLIPVisionModelWithProjection
+# ----------------------------------------------------------------------------------------------------------------------
+
+
+def convert_clip_state_dict(
+    raw: dict[str, torch.Tensor], num_attention_heads: int = 16, image_size: int = 384, hidden_act: str = "quick_gelu"
+):
+    """Build `transformers.CLIPVisionModelWithProjection` from an open_clip checkpoint's image tower.
+
+    Defaults are DFN5B-CLIP-ViT-H-14-384's (16 heads, 384 px, quick-GELU); sizes come from the tensors. The text
+    tower and `logit_scale` are ignored.
+    """
+    from transformers import CLIPVisionConfig, CLIPVisionModelWithProjection
+
+    src = _Source({k[len("visual.") :]: v for k, v in raw.items() if k.startswith("visual.")})
+    if not src.state_dict:
+        raise ConversionError("--checkpoint: no `visual.*` keys: not an open_clip image tower")
+    try:
+        hidden = src.state_dict["class_embedding"].shape[0]
+        patch = src.state_dict["conv1.weight"].shape[-1]
+        intermediate = src.state_dict["transformer.resblocks.0.mlp.c_fc.weight"].shape[0]
+        projection = src.state_dict["proj"].shape[1]
+    except KeyError as error:
+        raise ConversionError(f"--checkpoint: the open_clip image tower lacks {error}") from None
+    if src.state_dict["positional_embedding"].shape[0] != (image_size // patch) ** 2 + 1:
+        raise ConversionError(f"--image-size {image_size} does not match the checkpoint's position embedding")
+    num_layers = len({k.split(".")[2] for k in src.state_dict if k.startswith("transformer.resblocks.")})
+    config = CLIPVisionConfig(
+        hidden_size=hidden, intermediate_size=intermediate, projection_dim=projection, num_hidden_layers=num_layers,
+        num_attention_heads=num_attention_heads, image_size=image_size, patch_size=patch, hidden_act=hidden_act,
+        layer_norm_eps=1e-5,
+    )  # fmt: skip
+    out: dict[str, torch.Tensor] = {}
+
+    def move(a: str, b: str, fn: Callable = lambda t: t) -> None:
+        src.move(out, "image_encoder", a, f"vision_model.{b}", fn)
+
+    move("class_embedding", "embeddings.class_embedding")
+    move("conv1.weight", "embeddings.patch_embedding.weight")
+    move("positional_embedding", "embeddings.position_embedding.weight")
+    for suffix in ("weight", "bias"):
+        move(f"ln_pre.{suffix}", f"pre_layrnorm.{suffix}")  # (sic: transformers' name)
+        move(f"ln_post.{suffix}", f"post_layernorm.{suffix}")
+        for i in range(num_layers):
+            a, b = f"transformer.resblocks.{i}.", f"encoder.layers.{i}."
+            move(f"{a}ln_1.{suffix}", f"{b}layer_norm1.{suffix}")
+            move(f"{a}ln_2.{suffix}", f"{b}layer_norm2.{suffix}")
+            move(f"{a}attn.out_proj.{suffix}", f"{b}self_attn.out_proj.{suffix}")
+            move(f"{a}mlp.c_fc.{suffix}", f"{b}mlp.fc1.{suffix}")
+            move(f"{a}mlp.c_proj.{suffix}", f"{b}mlp.fc2.{suffix}")
+            fused = src.take(f"{a}attn.in_proj_{suffix}")
+            if fused is not None:
+                for name, part in zip("qkv", fused.chunk(3, dim=0)):
+                    out[f"vision_model.{b}self_attn.{name}_proj.{suffix}"] = part.clone()
+                    src.origin[("image_encoder", f"vision_model.{b}self_attn.{name}_proj.{suffix}")] = (
+                        f"{a}attn.in_proj_{suffix}", list(fused.shape))  # fmt: skip
+    src.move(out, "image_encoder", "proj", "visual_projection.weight", lambda t: t.T.contiguous())
+    unexpected = sorted(src.state_dict)
+    if src.missing or unexpected:
+        raise ConversionError(
+            "the checkpoint does not match the open_clip ViT layout:\n"
+            f"  missing keys ({len(src.missing)}): {src.missing}\n  unexpected keys ({len(unexpected)}): {unexpected}"
+        )
+    model = CLIPVisionModelWithProjection(config)
+    _load_into(model, out, src, "image_encoder")
+    return model.float().eval()
+
+
+def clip_main(argv: list[str] | None = None) -> int:
+    """`convert_clip.py --checkpoint open_clip_pytorch_model.bin --output DIR`."""
+    parser = argparse.ArgumentParser(
+        prog="convert_clip",
+        description="Convert an open_clip image tower (e.g. apple/DFN5B-CLIP-ViT-H-14-384 open_clip_pytorch_model.bin) "
+        "into a transformers CLIPVisionModelWithProjection folder for CineDubPipeline's `image_encoder`.",
+    )
+    parser.add_argument("--checkpoint", required=True, help="open_clip state dict (.bin/.pt, or .safetensors)")
+    parser.add_argument("--output", required=True, help="folder to write (must be empty unless --overwrite)")
+    parser.add_argument("--num-heads", type=int, default=16, help="attention heads (16 for ViT-H/14)")
+    parser.add_argument("--image-size", type=int, default=384, help="input resolution (384 for DFN5B-H-14-384)")
+    parser.add_argument("--hidden-act", default="quick_gelu", choices=["quick_gelu", "gelu"], help="MLP activation")
+    parser.add_argument("--overwrite", action="store_true", help="replace a non-empty output folder")
+    args = parser.parse_args(argv)
+    try:
+        output = Path(args.output)
+        check_output_folder(output, args.overwrite)
+        model = convert_clip_state_dict(
+            load_checkpoint(args.checkpoint), args.num_heads, args.image_size, args.hidden_act
+        )
+        with staged_folder(output) as tmp:
+            model.save_pretrained(tmp)
+    except (ConversionError, ValueError) as error:
+        print(f"error: {error}", flush=True)
+        return 1
+    print(f"wrote {output}")
+    return 0
