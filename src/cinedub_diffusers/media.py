@@ -1,4 +1,4 @@
-"""Media I/O on PyAV and soundfile: read and resample audio, write wav files atomically."""
+"""Media I/O on PyAV and soundfile: audio in and out, video frames at a rate, and muxing a dub into a video copy."""
 
 from __future__ import annotations
 
@@ -44,17 +44,15 @@ def load_audio(path: str | os.PathLike, sample_rate: int = SAMPLE_RATE, argument
             if not container.streams.audio:
                 raise ValueError(f"{argument}: {path} has no audio track")
             stream = container.streams.audio[0]
-            chunks = [frame.to_ndarray().astype(np.float32) for frame in container.decode(stream)]
-            rate = stream.codec_context.sample_rate
-    except av.error.InvalidDataError:
+            # float planar at the target rate, channels kept (then averaged, as the released loader does)
+            resampler = av.AudioResampler(format="fltp", layout=stream.layout.name, rate=sample_rate)
+            chunks = [f.to_ndarray() for frame in container.decode(stream) for f in resampler.resample(frame)]
+            chunks += [f.to_ndarray() for f in resampler.resample(None)]
+    except (av.error.InvalidDataError, UnicodeDecodeError):
         raise ValueError(f"{argument}: {path} is not a media file PyAV can read") from None
     if not chunks:
         raise ValueError(f"{argument}: {path} holds no audio samples")
-    # planar frames are [channels, n]; packed ones [1, n * channels]
-    channels = stream.codec_context.channels or 1
-    planar = [c if c.shape[0] == channels else c.reshape(-1, channels).T for c in chunks]
-    audio = np.concatenate(planar, axis=1).mean(axis=0)
-    return resample(audio, rate, sample_rate)
+    return np.concatenate(chunks, axis=1).mean(axis=0).astype(np.float32)
 
 
 def write_wav(path: str | os.PathLike, audio: np.ndarray, sample_rate: int = SAMPLE_RATE) -> Path:
@@ -64,3 +62,116 @@ def write_wav(path: str | os.PathLike, audio: np.ndarray, sample_rate: int = SAM
     data = audio.T if audio.ndim == 2 else audio
     write_atomic(path, lambda tmp: sf.write(tmp, np.clip(data, -1, 1), sample_rate, subtype="PCM_16", format="WAV"))
     return path
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# Video
+# ----------------------------------------------------------------------------------------------------------------------
+
+SYNCHFORMER_SEGMENT_SECONDS = 16 / 25  # one Synchformer segment: 16 frames at 25 fps
+
+
+def _open_video(path: str | os.PathLike, argument: str):
+    path = _check_file(path, argument)
+    try:
+        container = av.open(str(path))
+    except (av.error.InvalidDataError, UnicodeDecodeError):
+        raise ValueError(f"{argument}: {path} is not a media file PyAV can read") from None
+    if not container.streams.video:
+        container.close()
+        raise ValueError(f"{argument}: {path} has no video stream")
+    return path, container
+
+
+def video_duration(path: str | os.PathLike, argument: str = "video") -> float:
+    """Seconds of the video stream (the container's duration when the stream does not say)."""
+    path, container = _open_video(path, argument)
+    with container:
+        stream = container.streams.video[0]
+        if stream.duration is not None and stream.time_base is not None:
+            return float(stream.duration * stream.time_base)
+        if container.duration is not None:
+            return container.duration / 1e6
+    raise ValueError(f"{argument}: {path} does not state its duration")
+
+
+def read_frames(
+    path: str | os.PathLike, rates: tuple[float, ...], duration: float | None = None, argument: str = "video"
+) -> dict[float, np.ndarray]:
+    """Decode once and sample RGB frames at each rate: for tick k / rate (k < int(duration * rate)), the first decoded
+    frame at or after the tick. Constant and variable frame rates alike; rotation metadata is applied.
+
+    Returns `{rate: uint8 [n, H, W, 3]}`.
+    """
+    duration = video_duration(path, argument) if duration is None else duration
+    ticks = {rate: [k / rate for k in range(int(duration * rate + 1e-9))] for rate in rates}
+    picked: dict[float, list] = {rate: [] for rate in rates}
+    last = None
+    path, container = _open_video(path, argument)
+    with container:
+        stream = container.streams.video[0]
+        stream.thread_type = "AUTO"
+        try:
+            for frame in container.decode(stream):
+                time = float(frame.pts * stream.time_base) if frame.pts is not None else (frame.time or 0.0)
+                pending = [rate for rate in rates if len(picked[rate]) < len(ticks[rate])]
+                if not pending:
+                    break
+                image = None
+                for rate in pending:
+                    while len(picked[rate]) < len(ticks[rate]) and ticks[rate][len(picked[rate])] <= time + 1e-6:
+                        image = image if image is not None else _rotated(frame)
+                        picked[rate].append(image)
+                last = frame
+        except av.error.InvalidDataError:
+            raise ValueError(f"{argument}: {path} is corrupt (decoding failed)") from None
+    if last is None:
+        raise ValueError(f"{argument}: {path} has no decodable video frames")
+    tail = _rotated(last)
+    for rate in rates:  # ticks after the last frame's timestamp (rounding at the end) take the last frame
+        picked[rate] += [tail] * (len(ticks[rate]) - len(picked[rate]))
+    empty = np.zeros((0, *tail.shape), np.uint8)
+    return {rate: np.stack(picked[rate]) if picked[rate] else empty for rate in rates}
+
+
+def _rotated(frame) -> np.ndarray:
+    image = frame.to_ndarray(format="rgb24")
+    rotation = int(round(getattr(frame, "rotation", 0) or 0))
+    return np.ascontiguousarray(np.rot90(image, k=rotation // 90)) if rotation % 360 else image
+
+
+def mux_audio(
+    video_path: str | os.PathLike, audio: np.ndarray, output_path: str | os.PathLike, sample_rate: int = SAMPLE_RATE,
+    bit_rate: int = 128000,
+) -> Path:  # fmt: skip
+    """Write a copy of the video with `audio` as its only audio track: the video stream is copied, not re-encoded;
+    the audio is AAC, trimmed or zero-padded to the video's length. Written to a temporary file, then renamed."""
+    video_path, output_path = Path(video_path), Path(output_path)
+    if output_path.resolve() == video_path.resolve():
+        raise ValueError(f"--out: refusing to overwrite the input video {video_path}")
+    duration = video_duration(video_path)
+    samples = np.zeros(int(round(duration * sample_rate)), np.float32)
+    audio = np.asarray(audio, np.float32).reshape(-1)[: len(samples)]
+    samples[: len(audio)] = audio
+
+    def write(tmp: Path) -> None:
+        _, source = _open_video(video_path, "video")
+        with source, av.open(str(tmp), "w", format="mp4") as target:
+            video_in = source.streams.video[0]
+            video_out = target.add_stream_from_template(video_in)
+            sound = target.add_stream("aac", rate=sample_rate, layout="mono")
+            sound.bit_rate = bit_rate
+            for packet in source.demux(video_in):
+                if packet.dts is None:
+                    continue
+                packet.stream = video_out
+                target.mux(packet)
+            for start in range(0, len(samples), 1024):
+                chunk = samples[start : start + 1024]
+                frame = av.AudioFrame.from_ndarray(chunk[None, :], format="fltp", layout="mono")
+                frame.sample_rate, frame.pts = sample_rate, start
+                target.mux(sound.encode(frame))
+            target.mux(sound.encode(None))
+
+    write_atomic(output_path, write)
+    return output_path
