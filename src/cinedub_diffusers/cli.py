@@ -19,6 +19,30 @@ def main(argv: list[str] | None = None) -> int:
         help="convert the released stable-audio-tools checkpoint into a diffusers folder",
         add_help=False,
     )
+    dub = commands.add_parser(
+        "dub",
+        help="dub a video: write <stem>.wav and <stem>.dubbed.mp4",
+        description="Generate the audio of a video clip (speech from a semantic-bundled transcript, sound effects "
+        "from a caption, or both) and mux it into a copy of the video. The input is never modified.",
+    )
+    dub.add_argument("video", help="the clip to dub (at most the model's 10 s window)")
+    dub.add_argument("--transcript", help="semantic-bundled transcript, e.g. 'A man says: <S>Hi.<E>', or @FILE")
+    dub.add_argument("--sound-prompt", help="caption of the sound effects, or @FILE")
+    dub.add_argument("--reference-audio", help="voice(s) to clone: A.wav or A.wav,B.wav (packed into 3 s)")
+    dub.add_argument("--task", choices=["v2a", "v2s", "v2sa"], help="default: inferred from what is given")
+    dub.add_argument(
+        "--model",
+        default="tiny-random",
+        help="converted folder, hub repo id, or 'tiny-random' (random weights: noise, for smoke tests)",
+    )
+    dub.add_argument("--steps", type=int, default=100, help="denoising steps (default 100, as the released demo)")
+    dub.add_argument("--guidance", type=float, help="CFG scale (default: 2.5 for v2a, 7.0 with speech)")
+    dub.add_argument("--seed", type=int, default=0, help="random seed")
+    dub.add_argument("--device", default="cpu", help="torch device, e.g. cuda")
+    dub.add_argument("--dtype", default="float32", choices=["float32", "bfloat16", "float16"], help="transformer dtype")
+    dub.add_argument("--crop", default="center_crop", choices=["center_crop", "pad"], help="Synchformer framing")
+    dub.add_argument("--out", help="output folder (default: the video's folder)")
+    dub.add_argument("--overwrite", action="store_true", help="replace existing outputs")
     synth = commands.add_parser(
         "synth",
         help="generate CineDub-Synth, a procedural dialogue + sound-effect corpus with exact ground truth",
@@ -63,9 +87,90 @@ def main(argv: list[str] | None = None) -> int:
         from .conversion import main as convert_main
 
         return convert_main(argv[1:], prog="cinedub convert")
+    if argv[0] == "dub":
+        return _dub(parser.parse_args(argv))
     if argv[0] == "synth":
         return _synth(parser.parse_args(argv))
     return 2  # pragma: no cover
+
+
+def _text_argument(value: str | None, name: str) -> str | None:
+    """A literal, or @FILE for the file's contents."""
+    if value is None or not value.startswith("@"):
+        return value
+    from pathlib import Path
+
+    path = Path(value[1:])
+    if not path.is_file():
+        raise FileNotFoundError(f"--{name}: no such file: {path}")
+    return path.read_text().strip()
+
+
+def load_pipeline(model: str, device: str = "cpu", dtype: str = "float32"):
+    """A converted folder, a hub repo id (downloaded with huggingface_hub), or "tiny-random"."""
+    from pathlib import Path
+
+    import torch
+
+    from .pipelines.pipeline_cinedub import CineDubPipeline
+
+    if model == "tiny-random":
+        from .testing import tiny_pipeline
+
+        print(
+            "note: --model tiny-random has random weights: the audio is noise (use a converted model)", file=sys.stderr
+        )
+        pipe = tiny_pipeline()
+    else:
+        if not Path(model).is_dir() and (model.count("/") != 1 or model.startswith((".", "/"))):
+            raise FileNotFoundError(f"--model: no such folder: {model} (nor a hub repo id like org/name)")
+        pipe = CineDubPipeline.from_pretrained(model)
+    pipe.to(device)
+    pipe.transformer.to(getattr(torch, dtype))
+    return pipe
+
+
+def _dub(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    try:
+        video = Path(args.video)
+        if not video.is_file():
+            raise FileNotFoundError(f"VIDEO: no such file: {video}")
+        out_dir = Path(args.out) if args.out else video.parent
+        wav_path, mp4_path = out_dir / f"{video.stem}.wav", out_dir / f"{video.stem}.dubbed.mp4"
+        for path in (wav_path, mp4_path):
+            if path.resolve() == video.resolve():
+                raise ValueError(f"--out: {path} is the input video; choose another --out")
+            if path.exists() and not args.overwrite:
+                raise ValueError(f"{path} exists; pass --overwrite to replace it")
+        transcript = _text_argument(args.transcript, "transcript")
+        sound_prompt = _text_argument(args.sound_prompt, "sound-prompt")
+        references = [r for r in (args.reference_audio or "").split(",") if r]
+        for reference in references:
+            if not Path(reference).is_file():
+                raise FileNotFoundError(f"--reference-audio: no such file: {reference}")
+        reference_audio = None if not references else references[0] if len(references) == 1 else references
+
+        import torch
+
+        from .media import mux_audio, write_wav
+
+        pipe = load_pipeline(args.model, args.device, args.dtype)
+        out = pipe(
+            video=str(video), transcript=transcript, audio_prompt=sound_prompt, reference_audio=reference_audio,
+            task=args.task, num_inference_steps=args.steps, guidance_scale=args.guidance, crop=args.crop,
+            generator=torch.Generator().manual_seed(args.seed),
+        )  # fmt: skip
+        audio = out.audios[0] if not isinstance(out.audios, list) else out.audios[0]
+        out_dir.mkdir(parents=True, exist_ok=True)
+        write_wav(wav_path, audio[0], out.sample_rate)
+        mux_audio(video, audio[0], mp4_path, sample_rate=out.sample_rate)
+    except (ValueError, FileNotFoundError, RuntimeError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 1
+    print(f"wrote {wav_path}\nwrote {mp4_path}")
+    return 0
 
 
 def _range(text: str, name: str, kind=float) -> tuple:

@@ -60,3 +60,79 @@ def make_test_video(
 def bright_column(image: np.ndarray) -> int:
     """The x of the bar `make_test_video` draws: which frame this is (k * 7 mod width)."""
     return int(np.argmax(image.astype(int).sum(axis=(0, 2))))
+
+
+def tiny_pipeline(seed: int = 0):
+    """A `CineDubPipeline` with all seven components tiny and randomly initialised, built offline in seconds.
+
+    Real classes throughout (AutoencoderOobleck with the released 640-sample hop, CineDubTransformer1DModel, the
+    released scheduler, T5Gemma and T5 encoders with byte-level tokenizers, a CLIP image tower and a Synchformer
+    tower); it generates the same 10 s window as the released model. Random weights make noise, not speech.
+    """
+    import torch
+    from diffusers import AutoencoderOobleck, CosineDPMSolverMultistepScheduler
+    from transformers import (
+        ByT5Tokenizer,
+        CLIPVisionConfig,
+        CLIPVisionModelWithProjection,
+        T5Config,
+        T5EncoderModel,
+        T5GemmaConfig,
+        T5GemmaEncoderModel,
+    )
+    from transformers.models.t5gemma.configuration_t5gemma import T5GemmaModuleConfig
+
+    from .conversion import scheduler_config
+    from .models.synchformer import SynchformerVisionModel
+    from .models.transformer_cinedub import CineDubTransformer1DModel
+    from .pipelines.pipeline_cinedub import CineDubPipeline
+
+    torch.manual_seed(seed)
+    vocab = len(ByT5Tokenizer())
+    gemma = T5GemmaModuleConfig(
+        hidden_size=16, intermediate_size=32, num_hidden_layers=1, num_attention_heads=2, num_key_value_heads=1,
+        head_dim=8, vocab_size=vocab,
+    )  # fmt: skip
+    text_encoder = T5GemmaEncoderModel(
+        T5GemmaConfig(encoder=gemma, decoder=gemma.to_dict(), is_encoder_decoder=False, vocab_size=vocab)
+    )
+    audio_text_encoder = T5EncoderModel(
+        T5Config(
+            d_model=16, d_kv=8, d_ff=32, num_layers=1, num_heads=2, vocab_size=vocab, feed_forward_proj="gated-gelu"
+        )
+    )
+    image_encoder = CLIPVisionModelWithProjection(
+        CLIPVisionConfig(
+            hidden_size=32,
+            intermediate_size=64,
+            num_hidden_layers=1,
+            num_attention_heads=2,
+            image_size=32,
+            patch_size=16,
+            projection_dim=32,
+            hidden_act="quick_gelu",
+        )  # fmt: skip
+    )
+    video_encoder = SynchformerVisionModel(
+        image_size=32, patch_size=16, embed_dim=24, num_layers=1, num_attention_heads=2
+    )
+    transformer = CineDubTransformer1DModel(
+        in_channels=4, embed_dim=64, num_layers=2, num_attention_heads=1, cond_dim=32, audio_prompt_embed_dim=16,
+        transcript_embed_dim=16, clip_embed_dim=32, sync_embed_dim=24,
+    )  # fmt: skip
+    vae = AutoencoderOobleck(
+        encoder_hidden_size=8, downsampling_ratios=[4, 8, 20], channel_multiples=[1, 2, 2], decoder_channels=8,
+        decoder_input_channels=4, audio_channels=1, sampling_rate=16000,
+    )  # fmt: skip
+    pipe = CineDubPipeline(
+        vae=vae.eval(),
+        transformer=transformer.eval(),
+        scheduler=CosineDPMSolverMultistepScheduler(**scheduler_config()),
+        text_encoder=text_encoder.eval(),
+        tokenizer=ByT5Tokenizer(),
+        audio_text_encoder=audio_text_encoder.eval(),
+        audio_tokenizer=ByT5Tokenizer(),
+        image_encoder=image_encoder.eval(),
+        video_encoder=video_encoder.eval(),
+    )
+    return pipe

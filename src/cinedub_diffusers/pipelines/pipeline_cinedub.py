@@ -87,6 +87,24 @@ class CineDubPipeline(DiffusionPipeline):
             video_encoder=video_encoder,
         )
 
+    @classmethod
+    def from_pretrained(cls, pretrained_model_name_or_path, **kwargs):
+        """Load from a local folder, or from a hub repo id (fetched with `huggingface_hub.snapshot_download`)."""
+        from pathlib import Path
+
+        folder = Path(pretrained_model_name_or_path)
+        if not folder.is_dir():
+            from huggingface_hub import snapshot_download
+
+            folder = snapshot_download(
+                str(pretrained_model_name_or_path),
+                cache_dir=kwargs.get("cache_dir"),
+                revision=kwargs.pop("revision", None),
+                token=kwargs.get("token"),
+                local_files_only=kwargs.get("local_files_only", False),
+            )
+        return super().from_pretrained(folder, **kwargs)
+
     @property
     def sample_rate(self) -> int:
         return self.vae.config.sampling_rate
@@ -126,7 +144,7 @@ class CineDubPipeline(DiffusionPipeline):
             raise ValueError(
                 f"`callback_on_step_end_tensor_inputs` must be among {self._callback_tensor_inputs}, got {bad}"
             )
-        for i, (transcript, prompt, task, duration) in enumerate(zip(transcripts, audio_prompts, tasks, durations)):
+        for i, (transcript, prompt, task) in enumerate(zip(transcripts, audio_prompts, tasks)):
             has_transcript, has_prompt = transcript is not None, prompt is not None
             if task not in TASKS:
                 raise ValueError(f"`task` must be one of {', '.join(TASKS)}, got {task!r} (row {i})")
@@ -138,6 +156,10 @@ class CineDubPipeline(DiffusionPipeline):
                 raise ValueError(f"row {i}: task v2s takes no `audio_prompt`; use v2sa for speech with effects")
             if task in ("v2a", "v2sa") and not has_prompt:
                 raise ValueError(f"row {i}: task {task} needs an `audio_prompt` describing the sound effects")
+        self._check_durations(durations)
+
+    def _check_durations(self, durations: list[float]) -> None:
+        for i, duration in enumerate(durations):
             if not duration > 0:
                 raise ValueError(f"row {i}: `duration` must be positive, got {duration}")
             if duration > self.window_seconds + 1e-6:
@@ -196,13 +218,30 @@ class CineDubPipeline(DiffusionPipeline):
             prompts, self.audio_text_encoder, self.audio_tokenizer, max_length, "audio_prompt", device
         )
 
-    def encode_video(self, video, device):
-        """CLIP (8 fps) and Synchformer (24 tokens/s) features of a video file."""
+    def encode_video(
+        self, videos: list, durations: list[float], device, crop: str = "center_crop"
+    ) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+        """CLIP (8 per second, L2-normalised) and Synchformer (24 tokens per second) features of each video file."""
+        from ..media import read_frames
+        from ..video_processor import clip_pixel_values, synchformer_pixel_values
+
         if self.image_encoder is None or self.video_encoder is None:
             raise ValueError(
                 "this pipeline has no image_encoder / video_encoder: pass precomputed `clip_embeds` and `sync_embeds`"
             )
-        raise NotImplementedError("feature extraction from video files is not implemented in this version yet")
+        clip_size = self.image_encoder.config.image_size
+        sync_size = self.video_encoder.config.image_size
+        clip_embeds, sync_embeds = [], []
+        for video, duration in zip(videos, durations):
+            frames = read_frames(video, rates=(25, 8), duration=duration)
+            sync_pixels = synchformer_pixel_values(frames[25], size=sync_size, crop=crop)  # [S, 16, 3, H, W]
+            clip_pixels = clip_pixel_values(frames[8], size=clip_size)  # [Tc, 3, H, W]
+            with torch.no_grad():
+                sync = self.video_encoder(sync_pixels[None].to(device, self.video_encoder.dtype))  # [1, S, 8, D]
+                image = self.image_encoder(pixel_values=clip_pixels.to(device, self.image_encoder.dtype)).image_embeds
+            sync_embeds.append(sync[0].flatten(0, 1).float())  # [S * 8, D]
+            clip_embeds.append(torch.nn.functional.normalize(image.float(), dim=-1))  # [Tc, Dc]
+        return clip_embeds, sync_embeds
 
     def encode_reference_audio(self, reference_audio, batch_size: int, generator, device) -> list[torch.Tensor | None]:
         """Pack each row's reference voice(s) as released and encode it with the VAE: `[C, 75]` latents or None.
@@ -281,6 +320,7 @@ class CineDubPipeline(DiffusionPipeline):
         return_dict: bool = True,
         callback_on_step_end: Callable | None = None,
         callback_on_step_end_tensor_inputs: list[str] = ["latents"],  # noqa: B006 (diffusers convention)
+        crop: str = "center_crop",
     ) -> CineDubPipelineOutput | tuple:
         r"""Generate the audio of one clip or a batch.
 
@@ -305,6 +345,7 @@ class CineDubPipeline(DiffusionPipeline):
                 also given, only mark the rows without a transcript / prompt.
             output_type: "np", "pt" or "latent".
             callback_on_step_end: `fn(pipe, step, timestep, callback_kwargs) -> dict` after each step.
+            crop: how video frames reach the Synchformer: "center_crop" (released) or "pad" (letterbox).
 
         Returns:
             `CineDubPipelineOutput` with `audios` trimmed to each row's duration and `sample_rate`.
@@ -313,7 +354,14 @@ class CineDubPipeline(DiffusionPipeline):
         if clip_embeds is None or sync_embeds is None:
             if video is None:
                 raise ValueError("give a `video`, or its precomputed `clip_embeds` and `sync_embeds`")
-            clip_embeds, sync_embeds = self.encode_video(video, device)
+            videos = video if isinstance(video, list | tuple) else [video]
+            if duration is None:
+                from ..media import video_duration
+
+                duration = [video_duration(v) for v in videos]
+            durations = [float(d) for d in _rows(duration, len(videos), "duration")]
+            self._check_durations(durations)
+            clip_embeds, sync_embeds = self.encode_video(videos, durations, device, crop=crop)
         batch_size = clip_embeds.shape[0] if isinstance(clip_embeds, torch.Tensor) else len(clip_embeds)
 
         transcripts = [None if is_no_transcript(t) else t for t in _rows(transcript, batch_size, "transcript")]

@@ -1,0 +1,97 @@
+"""End to end on generated videos with the tiny random pipeline: every task, reference voices, batches, loading,
+and `cinedub dub`."""
+
+import shutil
+import subprocess
+
+import numpy as np
+import pytest
+import torch
+
+from cinedub_diffusers import CineDubPipeline
+from cinedub_diffusers.media import load_audio, video_duration, write_wav
+from cinedub_diffusers.testing import make_test_video, tiny_pipeline
+
+TRANSCRIPT = "A woman says angrily: <S>You're late!<E> A man replies: <S>Traffic.<E>"
+
+
+@pytest.fixture(scope="module")
+def pipe():
+    pipe = tiny_pipeline(seed=0)
+    pipe.set_progress_bar_config(disable=True)
+    return pipe
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    return str(make_test_video(tmp_path_factory.mktemp("media") / "scene.mp4", seconds=3.0, size=(192, 108)))
+
+
+@pytest.mark.parametrize(
+    "kwargs", [dict(audio_prompt="A dog barks twice."), dict(transcript=TRANSCRIPT),
+               dict(transcript=TRANSCRIPT, audio_prompt="Rain on a tin roof.")], ids=["v2a", "v2s", "v2sa"],
+)  # fmt: skip
+def test_every_task_gives_audio_of_the_clips_length(pipe, scene, kwargs):
+    out = pipe(video=scene, num_inference_steps=3, generator=torch.Generator().manual_seed(0), **kwargs)
+    assert out.audios.shape == (1, 1, 48000) and out.sample_rate == 16000  # 3 s of the 10 s window
+    assert np.isfinite(out.audios).all()
+    again = pipe(video=scene, num_inference_steps=3, generator=torch.Generator().manual_seed(0), **kwargs)
+    np.testing.assert_array_equal(out.audios, again.audios)  # `generator` makes it reproducible
+
+
+def test_one_and_two_reference_speakers(pipe, scene, tmp_path):
+    voices = [str(write_wav(tmp_path / f"{n}.wav", 0.3 * np.random.default_rng(i).standard_normal(40000)))
+              for i, n in enumerate("ab")]  # fmt: skip
+    one = pipe(video=scene, transcript=TRANSCRIPT, reference_audio=voices[0], num_inference_steps=2)
+    two = pipe(video=scene, transcript=TRANSCRIPT, reference_audio=voices, num_inference_steps=2)
+    assert one.audios.shape == two.audios.shape == (1, 1, 48000)
+    assert not np.allclose(one.audios, two.audios)
+
+
+def test_mixed_batch_of_tasks_and_references(pipe, scene, tmp_path):
+    voice = str(write_wav(tmp_path / "v.wav", 0.3 * np.random.default_rng(0).standard_normal(30000)))
+    out = pipe(video=[scene, scene, scene], transcript=[None, TRANSCRIPT, TRANSCRIPT],
+               audio_prompt=["Thunder.", None, "Wind."], reference_audio=[None, voice, [voice, voice]],
+               num_inference_steps=2, output_type="pt")  # fmt: skip
+    assert out.audios.shape == (3, 1, 48000) and isinstance(out.audios, torch.Tensor)
+
+
+def test_clip_length_limits(pipe, tmp_path):
+    long = str(make_test_video(tmp_path / "long.mp4", seconds=10.5))
+    with pytest.raises(ValueError, match=r"lasts 10.5\d s but the model generates 10 s"):
+        pipe(video=long, transcript=TRANSCRIPT, num_inference_steps=1)
+    short = str(make_test_video(tmp_path / "short.mp4", seconds=0.5))
+    with pytest.raises(ValueError, match="shorter than one Synchformer segment"):
+        pipe(video=short, transcript=TRANSCRIPT, num_inference_steps=1)
+
+
+def test_save_load_and_a_hub_repo_id_from_a_local_cache(pipe, scene, tmp_path):
+    snapshot = tmp_path / "hub" / "models--cinedub--tiny-random" / "snapshots" / "0123abcd"
+    pipe.save_pretrained(snapshot)
+    (snapshot.parents[1] / "refs").mkdir()
+    (snapshot.parents[1] / "refs" / "main").write_text("0123abcd")
+    for source in (snapshot, "cinedub/tiny-random"):
+        loaded = CineDubPipeline.from_pretrained(source, cache_dir=tmp_path / "hub", local_files_only=True)
+        loaded.set_progress_bar_config(disable=True)
+        a = pipe(video=scene, transcript=TRANSCRIPT, num_inference_steps=2, generator=torch.Generator().manual_seed(1))
+        b = loaded(
+            video=scene, transcript=TRANSCRIPT, num_inference_steps=2, generator=torch.Generator().manual_seed(1)
+        )
+        np.testing.assert_allclose(a.audios, b.audios, atol=1e-6)
+
+
+def test_cinedub_dub_writes_a_wav_and_a_dubbed_copy(tmp_path):
+    video = make_test_video(tmp_path / "scene.mp4", seconds=2.0)
+    before = video.read_bytes()
+    args = [shutil.which("cinedub"), "dub", str(video), "--transcript", TRANSCRIPT, "--model", "tiny-random",
+            "--steps", "2", "--out", str(tmp_path / "out")]  # fmt: skip
+    done = subprocess.run(args, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    assert "random weights" in done.stderr
+    wav, mp4 = tmp_path / "out" / "scene.wav", tmp_path / "out" / "scene.dubbed.mp4"
+    assert len(load_audio(wav)) == 32000
+    assert abs(video_duration(mp4) - video_duration(video)) < 1e-3 and video.read_bytes() == before
+    again = subprocess.run(args, capture_output=True, text=True)
+    assert again.returncode == 1 and "pass --overwrite" in again.stderr
+    missing = subprocess.run(args[:2] + [str(tmp_path / "nope.mp4")] + args[3:], capture_output=True, text=True)
+    assert missing.returncode == 1 and "VIDEO: no such file" in missing.stderr
