@@ -188,3 +188,36 @@ def test_text_encoders_reproduce_the_recorded_t5_states(converted, golden, golde
     assert torch.equal(mask[[0, 2]], golden["condA.t5.attention_mask"]) and not mask[1].any()
     assert_parity("condA.t5.last_hidden_state (fp16 CPU)", embeds[[0, 2]],
                   golden["condA.t5.last_hidden_state_fp16_as_fp32"], tol=5e-3)  # fmt: skip
+
+
+def test_transcript_tokenizer_and_bf16_encoder_reproduce_the_released_states(tmp_path, golden, golden_meta):
+    """The converter's T5Gemma tokenizer gives the released ids (left padding, Metaspace 'first'), and the encoder
+    run in bfloat16, as released, gives the recorded states bit for bit."""
+    from cinedub_diffusers.conversion import convert
+
+    folder = convert(
+        checkpoint=FIXTURES / "official_tiny.ckpt", model_config=FIXTURES / "model_config.json", output=tmp_path / "m",
+        text_encoder=str(FIXTURES / "weights/google/t5gemma-ml-ml-ul2"),
+        audio_text_encoder=str(FIXTURES / "weights/google/flan-t5-base"),
+    )  # fmt: skip
+    # as released: the encoder *loaded* in bfloat16 (transformers keeps its fp32-only modules; a cast would not)
+    pipe = CineDubPipeline.from_pretrained(folder, torch_dtype={"text_encoder": torch.bfloat16, "default": torch.float32})
+    assert pipe.text_encoder.dtype == torch.bfloat16 and pipe.transformer.dtype == torch.float32
+    transcripts = [None if r["trans_cap"] == "none_speech" else r["trans_cap"] for r in golden_meta["metadata"]["A"]]
+    tokens = pipe.tokenizer([t for t in transcripts if t], truncation=True, max_length=20, padding="max_length",
+                            return_tensors="pt")  # fmt: skip
+    assert torch.equal(tokens.input_ids, golden["condA.gemma.input_ids"])
+    embeds, mask = pipe.encode_transcript(transcripts, torch.device("cpu"))
+    assert torch.equal(mask[1:], golden["condA.gemma.attention_mask"])
+    assert_parity(
+        "condA.gemma.last_hidden_state (bf16)", embeds[1:], golden["condA.gemma.last_hidden_state_bf16_as_fp32"]
+    )
+    with torch.no_grad():
+        conditions = pipe.transformer.embed_conditions(
+            transcript_embeds=embeds, transcript_attention_mask=mask, transcript_is_null=torch.tensor(TRANSCRIPT_NULL),
+            clip_embeds=[golden[f"inputs.clip_raw.{i}"] for i in range(3)],
+            sync_embeds=[golden[f"inputs.sync_raw.{i}"] for i in range(3)], seconds_total=torch.ones(3),
+        )  # fmt: skip
+    assert_parity(
+        "condA.trans_cap (tokenizer + bf16 encoder)", conditions.transcript_context, golden["condA.trans_cap"]
+    )

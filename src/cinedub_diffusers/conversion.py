@@ -430,11 +430,42 @@ def _load_encoder(kind: str, path_or_id: str):
         raise ConversionError(f"--{kind}: no such folder: {path_or_id}")
     if kind == "text-encoder":
         model = T5GemmaEncoderModel.from_pretrained(path_or_id, is_encoder_decoder=False, dtype=torch.float32)
-        width = model.config.encoder.hidden_size
+        return model, load_transcript_tokenizer(path_or_id), model.config.encoder.hidden_size
+    model = T5EncoderModel.from_pretrained(path_or_id, dtype=torch.float32)
+    return model, AutoTokenizer.from_pretrained(path_or_id), model.config.d_model
+
+
+def load_transcript_tokenizer(path_or_id: str):
+    """The T5Gemma tokenizer exactly as the released code tokenises (its `tokenizer.json` pipeline, left padding).
+
+    transformers 5's `GemmaTokenizer` rebuilds the pre-tokenizer and drops the tokenizer.json's Metaspace
+    `prepend_scheme="first"`, so the first word loses its "▁" and gets another id; the released tokenizer
+    (GemmaTokenizerFast, transformers 4) pads on the left by its class default. Both are fixed here.
+    """
+    import tokenizers
+    from transformers import PreTrainedTokenizerFast
+
+    folder = Path(path_or_id)
+    if folder.is_dir():
+        tokenizer_file = folder / "tokenizer.json"
+        special = folder / "special_tokens_map.json"
     else:
-        model = T5EncoderModel.from_pretrained(path_or_id, dtype=torch.float32)
-        width = model.config.d_model
-    return model, AutoTokenizer.from_pretrained(path_or_id), width
+        from huggingface_hub import hf_hub_download
+
+        tokenizer_file = Path(hf_hub_download(path_or_id, "tokenizer.json"))
+        special = Path(hf_hub_download(path_or_id, "special_tokens_map.json"))
+    if not tokenizer_file.is_file():
+        raise ConversionError(f"--text-encoder: {tokenizer_file} is missing (the T5Gemma tokenizer)")
+    tokens = json.loads(special.read_text()) if special.is_file() else {}
+    tokens = {k: v["content"] if isinstance(v, dict) else v for k, v in tokens.items() if isinstance(v, str | dict)}
+    return PreTrainedTokenizerFast(
+        tokenizer_object=tokenizers.Tokenizer.from_file(str(tokenizer_file)),
+        bos_token=tokens.get("bos_token", "<bos>"),
+        eos_token=tokens.get("eos_token", "<eos>"),
+        pad_token=tokens.get("pad_token", "<pad>"),
+        unk_token=tokens.get("unk_token", "<unk>"),
+        padding_side="left",
+    )
 
 
 def convert(
