@@ -221,3 +221,26 @@ def test_bfloat16_transformer_weights(tmp_path):
     transformer = CineDubTransformer1DModel.from_pretrained(folder / "transformer", torch_dtype=torch.bfloat16)
     assert transformer.proj_in.weight.dtype == torch.bfloat16
     shutil.rmtree(folder)
+
+
+def test_complete_folder_with_all_seven_components(tmp_path):
+    """Transformer, VAE, scheduler, both text encoders (+ tokenizers), CLIP and Synchformer: one loadable folder."""
+    from cinedub_diffusers import CineDubPipeline, SynchformerVisionModel
+    from cinedub_diffusers.conversion import clip_main, synchformer_main
+    from test_clip_conversion import HEADS, IMAGE, tiny_open_clip_state_dict
+
+    torch.save(tiny_open_clip_state_dict(), tmp_path / "open_clip_pytorch_model.bin")
+    assert clip_main(["--checkpoint", str(tmp_path / "open_clip_pytorch_model.bin"), "--output", str(tmp_path / "clip"),
+                      "--num-heads", str(HEADS), "--image-size", str(IMAGE)]) == 0  # fmt: skip
+    assert synchformer_main(["--checkpoint", str(FIXTURES / "synchformer_tiny_state_dict.pth"), "--output",
+                             str(tmp_path / "synch"), "--num-heads", "2"]) == 0  # fmt: skip
+    folder = _convert(tmp_path / "full", image_encoder=str(tmp_path / "clip"), video_encoder=str(tmp_path / "synch"))
+    index = json.loads((folder / "model_index.json").read_text())
+    assert index["image_encoder"] == ["transformers", "CLIPVisionModelWithProjection"]
+    assert index["video_encoder"] == ["cinedub_diffusers", "SynchformerVisionModel"]
+    pipe = CineDubPipeline.from_pretrained(folder)
+    components = ("vae", "transformer", "scheduler", "text_encoder", "tokenizer", "audio_text_encoder",
+                  "audio_tokenizer", "image_encoder", "video_encoder")  # fmt: skip
+    assert all(getattr(pipe, name) is not None for name in components)
+    assert isinstance(pipe.video_encoder, SynchformerVisionModel)
+    assert "video_encoder" in (folder / "README.md").read_text()

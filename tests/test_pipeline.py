@@ -201,7 +201,9 @@ def test_transcript_tokenizer_and_bf16_encoder_reproduce_the_released_states(tmp
         audio_text_encoder=str(FIXTURES / "weights/google/flan-t5-base"),
     )  # fmt: skip
     # as released: the encoder *loaded* in bfloat16 (transformers keeps its fp32-only modules; a cast would not)
-    pipe = CineDubPipeline.from_pretrained(folder, torch_dtype={"text_encoder": torch.bfloat16, "default": torch.float32})
+    pipe = CineDubPipeline.from_pretrained(
+        folder, torch_dtype={"text_encoder": torch.bfloat16, "default": torch.float32}
+    )
     assert pipe.text_encoder.dtype == torch.bfloat16 and pipe.transformer.dtype == torch.float32
     transcripts = [None if r["trans_cap"] == "none_speech" else r["trans_cap"] for r in golden_meta["metadata"]["A"]]
     tokens = pipe.tokenizer([t for t in transcripts if t], truncation=True, max_length=20, padding="max_length",

@@ -435,6 +435,23 @@ def _load_encoder(kind: str, path_or_id: str):
     return model, AutoTokenizer.from_pretrained(path_or_id), model.config.d_model
 
 
+def _load_visual_encoder(kind: str, path: str):
+    """A folder is loaded as is; a file is converted (open_clip for the image encoder, Synchformer for the video)."""
+    location = Path(path)
+    if location.is_dir():
+        if kind == "image-encoder":
+            from transformers import CLIPVisionModelWithProjection
+
+            return CLIPVisionModelWithProjection.from_pretrained(location, dtype=torch.float32)
+        from .models.synchformer import SynchformerVisionModel
+
+        return SynchformerVisionModel.from_pretrained(location)
+    if not location.is_file():
+        raise ConversionError(f"--{kind}: no such file or folder: {path}")
+    raw = load_checkpoint(location)
+    return convert_clip_state_dict(raw) if kind == "image-encoder" else convert_synchformer_state_dict(raw)
+
+
 def load_transcript_tokenizer(path_or_id: str):
     """The T5Gemma tokenizer exactly as the released code tokenises (its `tokenizer.json` pipeline, left padding).
 
@@ -477,8 +494,14 @@ def convert(
     audio_text_encoder: str | None = None,
     dtype: str = "float32",
     overwrite: bool = False,
+    image_encoder: str | None = None,
+    video_encoder: str | None = None,
 ) -> Path:
-    """Convert a checkpoint into a diffusers folder at `output`, atomically. Returns the folder."""
+    """Convert a checkpoint into a diffusers folder at `output`, atomically. Returns the folder.
+
+    `image_encoder`: an open_clip checkpoint file (converted) or a transformers CLIPVisionModelWithProjection folder;
+    `video_encoder`: MMAudio's synchformer_state_dict.pth (converted) or a SynchformerVisionModel folder.
+    """
     from diffusers import CosineDPMSolverMultistepScheduler
 
     from .model_card import converted_model_card
@@ -503,6 +526,11 @@ def convert(
         encoders["text_encoder"] = _load_encoder("text-encoder", text_encoder)
     if audio_text_encoder:
         encoders["audio_text_encoder"] = _load_encoder("audio-text-encoder", audio_text_encoder)
+    visual = {}
+    if image_encoder:
+        visual["image_encoder"] = _load_visual_encoder("image-encoder", image_encoder)
+    if video_encoder:
+        visual["video_encoder"] = _load_visual_encoder("video-encoder", video_encoder)
     raw = load_checkpoint(checkpoint)
     transformer, vae = convert_state_dict(
         raw,
@@ -530,6 +558,9 @@ def convert(
             tokenizer.save_pretrained(tmp / tokenizer_names[name])
             components[name] = ["transformers", type(model).__name__]
             components[tokenizer_names[name]] = ["transformers", type(tokenizer).__name__]
+        for name, model in visual.items():
+            model.save_pretrained(tmp / name)
+            components[name] = [type(model).__module__.split(".")[0], type(model).__name__]
         model_index = {"_class_name": "CineDubPipeline", "_diffusers_version": _diffusers_version(), **components}
         (tmp / "model_index.json").write_text(json.dumps(model_index, indent=2) + "\n")
         card = converted_model_card(
@@ -563,8 +594,10 @@ def build_parser(prog: str = "convert_cinedub_to_diffusers") -> argparse.Argumen
     parser.add_argument("--use-ema", action="store_true", help="take the EMA DiT tower (the released scripts do not)")
     parser.add_argument("--text-encoder", help="T5Gemma folder or hub id for the transcript, saved alongside")
     parser.add_argument("--audio-text-encoder", help="flan-t5 folder or hub id for the sound prompt, saved alongside")
-    parser.add_argument("--image-encoder", help="CLIP image tower (converted by the pipeline's conversion tools)")
-    parser.add_argument("--video-encoder", help="Synchformer state dict (converted by the pipeline's conversion tools)")
+    parser.add_argument("--image-encoder", help="open_clip DFN5B ViT-H/14-384 checkpoint, or a converted CLIP folder")
+    parser.add_argument(
+        "--video-encoder", help="synchformer_state_dict.pth, or a converted SynchformerVisionModel folder"
+    )
     parser.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"], help="transformer weights dtype")
     parser.add_argument("--overwrite", action="store_true", help="replace a non-empty output folder")
     return parser
@@ -573,9 +606,6 @@ def build_parser(prog: str = "convert_cinedub_to_diffusers") -> argparse.Argumen
 def main(argv: list[str] | None = None, prog: str = "convert_cinedub_to_diffusers") -> int:
     """Command line entry point; returns the exit status (1 with an `error:` line for a bad input)."""
     args = build_parser(prog).parse_args(argv)
-    if args.image_encoder or args.video_encoder:
-        print("error: --image-encoder / --video-encoder are not supported by this converter yet", flush=True)
-        return 2
     try:
         out = convert(
             checkpoint=args.checkpoint,
@@ -586,6 +616,8 @@ def main(argv: list[str] | None = None, prog: str = "convert_cinedub_to_diffuser
             audio_text_encoder=args.audio_text_encoder,
             dtype=args.dtype,
             overwrite=args.overwrite,
+            image_encoder=args.image_encoder,
+            video_encoder=args.video_encoder,
         )
     except ConversionError as error:
         print(f"error: {error}", flush=True)
