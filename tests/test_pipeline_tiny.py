@@ -95,3 +95,37 @@ def test_cinedub_dub_writes_a_wav_and_a_dubbed_copy(tmp_path):
     assert again.returncode == 1 and "pass --overwrite" in again.stderr
     missing = subprocess.run(args[:2] + [str(tmp_path / "nope.mp4")] + args[3:], capture_output=True, text=True)
     assert missing.returncode == 1 and "VIDEO: no such file" in missing.stderr
+
+
+def test_cinedub_batch_runs_released_rows_and_reports_bad_ones(tmp_path):
+    """A CineDub-Synth manifest (released schema) plus broken rows: good rows dubbed, bad ones reported."""
+    import json
+
+    from cinedub_diffusers.synthetic import SynthOptions, generate_corpus
+
+    manifest = generate_corpus(tmp_path / "corpus", 3, seed=2, options=SynthOptions(duration=(2.0, 3.0)), workers=1)
+    rows = [json.loads(line) for line in manifest.read_text().splitlines()]
+    rows[0]["ref_wav"] = (
+        [[rows[0]["video_path"].replace("clip.mp4", "mix.wav"), 0.0, 1.0]] if "ref_wav" in rows[0] else None
+    )
+    rows = [{k: v for k, v in r.items() if v is not None} for r in rows]
+    rows.append({"video_path": "nope.mp4", "trans_cap": "A man says: <S>Hi.<E>", "text_prompt": "clean speech"})
+    rows.append({"video_path": rows[1]["video_path"], "trans_cap": "A man says: <S>Hi.", "text_prompt": "clean speech"})
+    requests = manifest.parent / "requests.jsonl"
+    requests.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    args = [shutil.which("cinedub"), "batch", str(requests), "--out", str(tmp_path / "out"), "--steps", "2"]
+    done = subprocess.run(args, capture_output=True, text=True)
+    assert done.returncode == 2, done.stderr  # some rows failed
+    results = [json.loads(line) for line in (tmp_path / "out" / "results.jsonl").read_text().splitlines()]
+    assert [r["status"] for r in results] == ["ok", "ok", "ok", "error", "error"]
+    assert "no such file" in results[3]["error"] and "without a closing <E>" in results[4]["error"]
+    for result, row in zip(results[:3], rows[:3]):
+        assert result["id"] == row["id"] and result["task"] == row["task"]
+        assert len(load_audio(tmp_path / "out" / result["wav"])) == round(row["dur"] * 16000)
+        assert (tmp_path / "out" / result["mp4"]).is_file()
+
+
+def test_released_mask_range_snapping_matches_the_fixture(golden_meta):
+    from cinedub_diffusers.requests import snap_mask_ranges
+
+    assert [list(r) for r in snap_mask_ranges(golden_meta["mask_ranges_raw"])] == golden_meta["mask_ranges_snapped"]

@@ -43,6 +43,20 @@ def main(argv: list[str] | None = None) -> int:
     dub.add_argument("--crop", default="center_crop", choices=["center_crop", "pad"], help="Synchformer framing")
     dub.add_argument("--out", help="output folder (default: the video's folder)")
     dub.add_argument("--overwrite", action="store_true", help="replace existing outputs")
+    batch = commands.add_parser(
+        "batch",
+        help="dub every row of a released-format REQUESTS.jsonl, with a results.jsonl of statuses",
+        description="Rows use the released inference schema unchanged: video_path, trans_cap ('none_speech' or a "
+        "<S>...<E> transcript), text_prompt ('clean speech' or a caption), optional ref_wav (path, [paths] or "
+        "[[path, start_s, end_s]]), id, dur, task, clip_feature / sync_feature (.npy, optionally [path, ranges]). "
+        "A bad row is reported in results.jsonl and skipped; the others still run.",
+    )
+    batch.add_argument("requests", help="REQUESTS.jsonl (relative paths are resolved from its folder)")
+    batch.add_argument("--out", required=True, help="output folder: <id>.wav, <id>.dubbed.mp4, results.jsonl")
+    for flag in ("--model", "--steps", "--guidance", "--seed", "--device", "--dtype", "--crop"):
+        action = next(a for a in dub._actions if flag in a.option_strings)
+        batch.add_argument(flag, default=action.default, type=action.type, choices=action.choices, help=action.help)
+    batch.add_argument("--overwrite", action="store_true", help="replace existing outputs")
     synth = commands.add_parser(
         "synth",
         help="generate CineDub-Synth, a procedural dialogue + sound-effect corpus with exact ground truth",
@@ -91,6 +105,8 @@ def main(argv: list[str] | None = None) -> int:
         return _dub(parser.parse_args(argv))
     if argv[0] == "synth":
         return _synth(parser.parse_args(argv))
+    if argv[0] == "batch":
+        return _batch(parser.parse_args(argv))
     return 2  # pragma: no cover
 
 
@@ -171,6 +187,96 @@ def _dub(args: argparse.Namespace) -> int:
         return 1
     print(f"wrote {wav_path}\nwrote {mp4_path}")
     return 0
+
+
+def _row_features(row: dict, base, key: str, rate: float):
+    """A row's precomputed `.npy` feature, optionally `[path, [[start_s, end_s], ...]]` to mask (released snapping)."""
+    import numpy as np
+    import torch
+
+    from .models.transformer_cinedub import zero_time_ranges
+    from .requests import snap_mask_ranges
+
+    value = row.get(key) or (row.get("feature") or {}).get(key.split("_")[0])
+    if value is None:
+        return None
+    path, ranges = (value, None) if isinstance(value, str) else (value[0], value[1])
+    features = torch.from_numpy(np.load(base / path)).float()
+    return zero_time_ranges(features, snap_mask_ranges(ranges), rate) if ranges else features
+
+
+def _batch(args: argparse.Namespace) -> int:
+    import json
+    from pathlib import Path
+
+    import torch
+
+    from ._files import write_atomic
+    from .media import mux_audio, write_wav
+    from .requests import validate_request
+    from .transcript import is_no_sound_prompt, is_no_transcript
+
+    requests = Path(args.requests)
+    if not requests.is_file():
+        print(f"error: REQUESTS: no such file: {requests}", file=sys.stderr)
+        return 1
+    out_dir, base = Path(args.out), requests.parent
+    results_path = out_dir / "results.jsonl"
+    if results_path.exists() and not args.overwrite:
+        print(f"error: {results_path} exists; pass --overwrite to replace it", file=sys.stderr)
+        return 1
+    try:
+        pipe = load_pipeline(args.model, args.device, args.dtype)
+    except (ValueError, FileNotFoundError, RuntimeError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 1
+    pipe.set_progress_bar_config(disable=True)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    results = []
+    for number, line in enumerate(requests.read_text().splitlines(), start=1):
+        if not line.strip():
+            continue
+        result = {"line": number}
+        try:
+            row = json.loads(line)
+            task = validate_request(row, row.get("task"))
+            video = base / row["video_path"]
+            clip_id = str(row.get("id") or video.stem)
+            result.update(id=clip_id, task=task)
+            wav_path, mp4_path = out_dir / f"{clip_id}.wav", out_dir / f"{clip_id}.dubbed.mp4"
+            if (wav_path.exists() or mp4_path.exists()) and not args.overwrite:
+                raise ValueError(f"{wav_path.name} exists; pass --overwrite to replace it")
+            clip, sync = _row_features(row, base, "clip_feature", 8), _row_features(row, base, "sync_feature", 24)
+            ref = row.get("ref_wav")
+            if isinstance(ref, str):
+                ref = str(base / ref)
+            elif isinstance(ref, list):
+                ref = [str(base / r) if isinstance(r, str) else (str(base / r[0]), r[1], r[2]) for r in ref]
+                ref = ref if len(ref) > 1 or task != "v2s" else ref[0]
+            out = pipe(
+                video=None if clip is not None and sync is not None else str(video),
+                clip_embeds=None if clip is None or sync is None else [clip],
+                sync_embeds=None if clip is None or sync is None else [sync],
+                transcript=None if is_no_transcript(row.get("trans_cap")) else row["trans_cap"],
+                audio_prompt=None if is_no_sound_prompt(row.get("text_prompt")) else row["text_prompt"],
+                reference_audio=ref, task=task, duration=row.get("dur") or row.get("seconds_total"),
+                num_inference_steps=args.steps, guidance_scale=args.guidance, crop=args.crop,
+                generator=torch.Generator().manual_seed(args.seed),
+            )  # fmt: skip
+            audio = out.audios[0][0]
+            write_wav(wav_path, audio, out.sample_rate)
+            result.update(status="ok", wav=wav_path.name)
+            if video.is_file():
+                mux_audio(video, audio, mp4_path, sample_rate=out.sample_rate)
+                result["mp4"] = mp4_path.name
+        except Exception as error:  # noqa: BLE001 - a bad row is reported and skipped
+            result.update(status="error", error=f"{type(error).__name__}: {error}")
+            print(f"line {number}: {result['error']}", file=sys.stderr)
+        results.append(result)
+    write_atomic(results_path, lambda tmp: tmp.write_text("".join(json.dumps(r) + "\n" for r in results)))
+    failed = sum(r["status"] != "ok" for r in results)
+    print(f"{len(results) - failed} of {len(results)} rows dubbed; results in {results_path}")
+    return 0 if not failed else 2
 
 
 def _range(text: str, name: str, kind=float) -> tuple:

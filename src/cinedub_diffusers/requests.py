@@ -53,3 +53,11 @@ def validate_request(row: dict, task: str | None = None) -> str:
         if not entries or not all(_is_ref_entry(e) for e in entries):
             raise ValueError(f"`ref_wav` must be a path, a list of paths or of [path, start_s, end_s], got {ref!r}")
     return task
+
+
+def snap_mask_ranges(ranges, block: float = 8 / 24) -> list[tuple[float, float]]:
+    """The released snapping of masked time ranges to Synchformer blocks (8 frames at 24 fps), widened by one block
+    on each side: `[floor(s / b) - 1, ceil(e / b) + 1] * b`, clamped at 0."""
+    import math
+
+    return [(max(0.0, (math.floor(s / block) - 1) * block), (math.ceil(e / block) + 1) * block) for s, e in ranges]
