@@ -1,6 +1,8 @@
 """Semantic-bundled transcripts: parse, format, flat, sentinels, and errors that quote the malformed part."""
 
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 from cinedub_diffusers.transcript import (
     BundledTranscript,
@@ -63,3 +65,17 @@ def test_long_transcript_warns_how_much_is_cut():
     with pytest.warns(UserWarning, match=f"the last {expected_cut} tokens are cut"):
         assert long.warn_if_truncated(tokenizer, max_length=196) == expected_cut
     assert BundledTranscript.parse(EXAMPLE).warn_if_truncated(tokenizer) == 0
+
+
+# property-based: any well-formed transcript survives format(parse(x)), and parse(format(segments)) gives them back
+_words = st.text(alphabet=st.characters(blacklist_characters="<>", blacklist_categories=("Cs", "Cc")), min_size=1)
+_segment = st.tuples(_words.map(str.strip), _words.map(str.strip).filter(bool))
+
+
+@given(st.lists(_segment, min_size=1, max_size=5))
+def test_format_parse_round_trip(pairs):
+    transcript = BundledTranscript.from_value(pairs)
+    text = str(transcript)
+    assert BundledTranscript.parse(text) == transcript
+    assert str(BundledTranscript.parse(text)) == text
+    assert transcript.flat() == " ".join(text for _, text in pairs)

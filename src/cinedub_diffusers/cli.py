@@ -142,7 +142,8 @@ def load_pipeline(model: str, device: str = "cpu", dtype: str = "float32"):
             raise FileNotFoundError(f"--model: no such folder: {model} (nor a hub repo id like org/name)")
         pipe = CineDubPipeline.from_pretrained(model)
     pipe.to(device)
-    pipe.transformer.to(getattr(torch, dtype))
+    if dtype != "float32":
+        pipe.transformer.to(getattr(torch, dtype))
     return pipe
 
 
