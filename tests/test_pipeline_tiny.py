@@ -129,3 +129,11 @@ def test_released_mask_range_snapping_matches_the_fixture(golden_meta):
     from cinedub_diffusers.requests import snap_mask_ranges
 
     assert [list(r) for r in snap_mask_ranges(golden_meta["mask_ranges_raw"])] == golden_meta["mask_ranges_snapped"]
+
+
+def test_a_failed_dub_writes_nothing(tmp_path):
+    video = make_test_video(tmp_path / "scene.mp4", seconds=1.0)
+    bad = subprocess.run([shutil.which("cinedub"), "dub", str(video), "--transcript", "A man: <S>unclosed",
+                          "--steps", "1", "--out", str(tmp_path / "out")], capture_output=True, text=True)  # fmt: skip
+    assert bad.returncode == 1 and "without a closing <E>" in bad.stderr
+    assert not (tmp_path / "out").exists() and sorted(p.name for p in tmp_path.iterdir()) == ["scene.mp4"]

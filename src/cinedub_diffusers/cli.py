@@ -123,7 +123,11 @@ def _text_argument(value: str | None, name: str) -> str | None:
 
 
 def load_pipeline(model: str, device: str = "cpu", dtype: str = "float32"):
-    """A converted folder, a hub repo id (downloaded with huggingface_hub), or "tiny-random"."""
+    """A converted folder, a hub repo id (downloaded with huggingface_hub), or "tiny-random".
+
+    On a GPU the text encoders load as released (T5Gemma in bfloat16, flan-T5 in float16); on the CPU everything but
+    the transformer (`dtype`) stays float32.
+    """
     from pathlib import Path
 
     import torch
@@ -140,9 +144,12 @@ def load_pipeline(model: str, device: str = "cpu", dtype: str = "float32"):
     else:
         if not Path(model).is_dir() and (model.count("/") != 1 or model.startswith((".", "/"))):
             raise FileNotFoundError(f"--model: no such folder: {model} (nor a hub repo id like org/name)")
-        pipe = CineDubPipeline.from_pretrained(model)
+        dtypes = {"transformer": getattr(torch, dtype), "default": torch.float32}
+        if device.startswith("cuda"):
+            dtypes.update(text_encoder=torch.bfloat16, audio_text_encoder=torch.float16)
+        pipe = CineDubPipeline.from_pretrained(model, torch_dtype=dtypes)
     pipe.to(device)
-    if dtype != "float32":
+    if model == "tiny-random" and dtype != "float32":
         pipe.transformer.to(getattr(torch, dtype))
     return pipe
 

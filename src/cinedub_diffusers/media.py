@@ -110,7 +110,6 @@ def read_frames(
     path, container = _open_video(path, argument)
     with container:
         stream = container.streams.video[0]
-        stream.thread_type = "AUTO"
         try:
             for frame in container.decode(stream):
                 time = float(frame.pts * stream.time_base) if frame.pts is not None else (frame.time or 0.0)
