@@ -705,10 +705,19 @@ def synchformer_main(argv: list[str] | None = None) -> int:
     parser.add_argument("--num-heads", type=int, default=12, help="attention heads (12 for the released ViT-B/16)")
     parser.add_argument("--overwrite", action="store_true", help="replace a non-empty output folder")
     args = parser.parse_args(argv)
+    return _convert_and_save(
+        args.output,
+        args.overwrite,
+        lambda: convert_synchformer_state_dict(load_checkpoint(args.checkpoint), args.num_heads),
+    )
+
+
+def _convert_and_save(output: str, overwrite: bool, build: Callable) -> int:
+    """Check the output folder, build the model, save it atomically; an `error:` line and status 1 on bad input."""
     try:
-        output = Path(args.output)
-        check_output_folder(output, args.overwrite)
-        model = convert_synchformer_state_dict(load_checkpoint(args.checkpoint), args.num_heads)
+        output = Path(output)
+        check_output_folder(output, overwrite)
+        model = build()
         with staged_folder(output) as tmp:
             model.save_pretrained(tmp)
     except (ConversionError, ValueError) as error:

@@ -139,6 +139,16 @@ def _rotated(frame) -> np.ndarray:
     return np.ascontiguousarray(np.rot90(image, k=rotation // 90)) if rotation % 360 else image
 
 
+def encode_audio(container, stream, samples: np.ndarray, sample_rate: int = SAMPLE_RATE) -> None:
+    """Encode mono float `samples` into an audio `stream` of an output `container`, 1024 samples a frame, and flush."""
+    samples = np.ascontiguousarray(samples, dtype=np.float32)
+    for start in range(0, len(samples), 1024):
+        frame = av.AudioFrame.from_ndarray(samples[None, start : start + 1024], format="fltp", layout="mono")
+        frame.sample_rate, frame.pts = sample_rate, start
+        container.mux(stream.encode(frame))
+    container.mux(stream.encode(None))
+
+
 def mux_audio(
     video_path: str | os.PathLike, audio: np.ndarray, output_path: str | os.PathLike, sample_rate: int = SAMPLE_RATE,
     bit_rate: int = 128000,
@@ -165,12 +175,7 @@ def mux_audio(
                     continue
                 packet.stream = video_out
                 target.mux(packet)
-            for start in range(0, len(samples), 1024):
-                chunk = samples[start : start + 1024]
-                frame = av.AudioFrame.from_ndarray(chunk[None, :], format="fltp", layout="mono")
-                frame.sample_rate, frame.pts = sample_rate, start
-                target.mux(sound.encode(frame))
-            target.mux(sound.encode(None))
+            encode_audio(target, sound, samples, sample_rate)
 
     write_atomic(output_path, write)
     return output_path

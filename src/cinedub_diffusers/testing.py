@@ -48,12 +48,10 @@ def make_test_video(
             t, k = t + step, k + 1
         container.mux(video.encode(None))
         if sound is not None:
+            from .media import encode_audio
+
             tone = (0.2 * np.sin(2 * np.pi * 440 * np.arange(int(seconds * 16000)) / 16000)).astype(np.float32)
-            for start in range(0, len(tone), 1024):
-                chunk = av.AudioFrame.from_ndarray(tone[None, start : start + 1024], format="fltp", layout="mono")
-                chunk.sample_rate, chunk.pts = 16000, start
-                container.mux(sound.encode(chunk))
-            container.mux(sound.encode(None))
+            encode_audio(container, sound, tone, 16000)
     return path
 
 

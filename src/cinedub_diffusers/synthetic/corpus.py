@@ -18,6 +18,7 @@ import numpy as np
 import soundfile as sf
 
 from .._files import check_output_folder, staged_folder, write_atomic
+from ..media import encode_audio
 from . import effects as fx
 from .render import (
     COLORS,
@@ -215,12 +216,7 @@ def _write_mp4(path: Path, frames, num_frames: int, fps: int, size, audio: np.nd
                 frame.pts, frame.time_base = i, Fraction(1, fps)
                 container.mux(video.encode(frame))
             container.mux(video.encode(None))
-            for start in range(0, len(audio), 1024):
-                chunk = audio[start : start + 1024]
-                frame = av.AudioFrame.from_ndarray(chunk[None, :], format="fltp", layout="mono")
-                frame.sample_rate, frame.pts = SAMPLE_RATE, start
-                container.mux(sound.encode(frame))
-            container.mux(sound.encode(None))
+            encode_audio(container, sound, audio, SAMPLE_RATE)
 
     write_atomic(path, write)
 

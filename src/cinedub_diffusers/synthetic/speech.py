@@ -14,9 +14,9 @@ import sys
 import zlib
 from dataclasses import dataclass
 
-import av
 import numpy as np
 
+from ..media import resample
 from . import _espeak_server
 from ._espeak_server import receive, send
 
@@ -91,6 +91,7 @@ class Espeak:
         if self._server.poll() is None:
             self._server.stdin.close()
             self._server.wait(timeout=10)
+        self._server.stdout.close()
 
     def __del__(self):
         try:
@@ -110,7 +111,7 @@ class Espeak:
                 raise ValueError(f"unknown espeak-ng voice {voice!r}; known voices: {', '.join(VOICES)}")
             raise RuntimeError(error)
         native = np.frombuffer(samples, dtype=np.int16)
-        audio = _resample(native.astype(np.float32) / 32768.0, self.native_rate, SAMPLE_RATE)
+        audio = resample(native.astype(np.float32) / 32768.0, self.native_rate, SAMPLE_RATE)
         return Utterance(text, audio, *self._timings(text, len(native)))
 
     def _timings(self, text: str, num_samples: int) -> tuple[tuple[Timed, ...], tuple[Timed, ...]]:
@@ -136,17 +137,6 @@ class Espeak:
             end = min(later) if later else num_samples
             words.append(Timed(label, sample * seconds, end * seconds))
         return tuple(words), phonemes
-
-
-def _resample(audio: np.ndarray, source_rate: int, target_rate: int) -> np.ndarray:
-    """Band-limited resampling with libswresample (deterministic)."""
-    if len(audio) == 0:
-        return audio.astype(np.float32)
-    frame = av.AudioFrame.from_ndarray(audio[None, :].astype(np.float32), format="flt", layout="mono")
-    frame.sample_rate = source_rate
-    resampler = av.AudioResampler(format="flt", layout="mono", rate=target_rate)
-    out = [f.to_ndarray()[0] for f in resampler.resample(frame)] + [f.to_ndarray()[0] for f in resampler.resample(None)]
-    return np.concatenate(out).astype(np.float32)
 
 
 # ----------------------------------------------------------------------------------------------------------------------
