@@ -451,6 +451,7 @@ class CineDubPipeline(DiffusionPipeline):
         use_cfg = bool((scale != 1).any())
         batched = CineDubConditions.cat([conditions, conditions.null()]) if use_cfg else conditions
         dtype = self.transformer.dtype
+        step_kwargs = self._step_kwargs(generator)  # once per call, not per step
         for i, t in enumerate(self.scheduler.timesteps):
             if self.interrupt:
                 break
@@ -465,7 +466,7 @@ class CineDubPipeline(DiffusionPipeline):
                 v = v_null + (v_cond - v_null) * scale
             else:
                 v = self.transformer(model_input.to(dtype), time, batched).sample.float()
-            latents = self.scheduler.step(v, t, latents, **self._step_kwargs(generator), return_dict=False)[0]
+            latents = self.scheduler.step(v, t, latents, **step_kwargs, return_dict=False)[0]
             if callback is not None:
                 step_tensors = {"latents": latents}
                 outputs = callback(self, i, t, {k: step_tensors[k] for k in callback_inputs})
@@ -474,6 +475,7 @@ class CineDubPipeline(DiffusionPipeline):
         return latents
 
     def _step_kwargs(self, generator) -> dict:
+        """Pass `generator` to schedulers whose `step` takes one (the SDE samplers)."""
         import inspect
 
         accepts = "generator" in inspect.signature(self.scheduler.step).parameters
