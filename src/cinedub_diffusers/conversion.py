@@ -131,6 +131,16 @@ class _Source:
                 out[dst] = part.clone()
                 self.origin[(component, dst)] = (src, list(tensor.shape))
 
+    def check_consumed(self, layout: str) -> None:
+        """Fail with the names of the keys the layout expected but did not find, and of those left over."""
+        unexpected = sorted(self.state_dict)
+        if self.missing or unexpected:
+            raise ConversionError(
+                f"the checkpoint does not match the {layout} layout:\n"
+                f"  missing keys ({len(self.missing)}): {self.missing}\n"
+                f"  unexpected keys ({len(unexpected)}): {unexpected}"
+            )
+
     def check_zero(self, key: str) -> None:
         """Consume a buffer that our model has no place for because it is always zero (LayerNorm beta)."""
         tensor = self.take(key)
@@ -405,13 +415,7 @@ def convert_state_dict(
 
     transformer_sd = _convert_transformer(src, transformer_config["num_layers"], transformer.rotary_dim)
     vae_sd = _convert_vae(src, len(vae_config["downsampling_ratios"]))
-    unexpected = sorted(src.state_dict)
-    if src.missing or unexpected:
-        raise ConversionError(
-            "the checkpoint does not match the CineDub layout:\n"
-            f"  missing keys ({len(src.missing)}): {src.missing}\n"
-            f"  unexpected keys ({len(unexpected)}): {unexpected}"
-        )
+    src.check_consumed("CineDub")
     _load_into(transformer, transformer_sd, src, "transformer")
     _load_into(vae, vae_sd, src, "vae")
     return transformer.float().eval(), vae.float().eval()
@@ -681,12 +685,7 @@ def convert_synchformer_state_dict(raw: dict[str, torch.Tensor], num_attention_h
     move("spatial_attn_agg.cls_token", "spatial_pool_token")
     move("spatial_attn_agg.self_attn.in_proj_weight", "spatial_pool.self_attn.in_proj_weight")
     move("spatial_attn_agg.self_attn.in_proj_bias", "spatial_pool.self_attn.in_proj_bias")
-    unexpected = sorted(src.state_dict)
-    if src.missing or unexpected:
-        raise ConversionError(
-            "the checkpoint does not match the Synchformer layout:\n"
-            f"  missing keys ({len(src.missing)}): {src.missing}\n  unexpected keys ({len(unexpected)}): {unexpected}"
-        )
+    src.check_consumed("Synchformer")
     with torch.device("meta"):
         model = SynchformerVisionModel(**config)
     _load_into(model, out, src, "video_encoder")
@@ -785,12 +784,7 @@ def convert_clip_state_dict(
                     src.origin[("image_encoder", f"vision_model.{b}self_attn.{name}_proj.{suffix}")] = (
                         f"{a}attn.in_proj_{suffix}", list(fused.shape))  # fmt: skip
     src.move(out, "image_encoder", "proj", "visual_projection.weight", lambda t: t.T.contiguous())
-    unexpected = sorted(src.state_dict)
-    if src.missing or unexpected:
-        raise ConversionError(
-            "the checkpoint does not match the open_clip ViT layout:\n"
-            f"  missing keys ({len(src.missing)}): {src.missing}\n  unexpected keys ({len(unexpected)}): {unexpected}"
-        )
+    src.check_consumed("open_clip ViT")
     model = CLIPVisionModelWithProjection(config)
     _load_into(model, out, src, "image_encoder")
     return model.float().eval()
