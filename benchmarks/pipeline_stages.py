@@ -63,10 +63,12 @@ def main() -> None:
             with av.open(str(video)) as container:
                 return [f.to_ndarray(format="rgb24") for f in container.decode(video=0)]
 
-        t_all, all_frames = timed(decode_all)
-        t_read, frames = timed(lambda: read_frames(video, rates=(25, 8), duration=10.0))
-        rows.append(("baseline: PyAV decode of all frames", t_all, f"{len(all_frames)} frames"))
-        rows.append(("decode + frame sampling (25 and 8 fps)", t_read, f"{t_read / t_all:.2f}x the baseline"))
+        t_all, all_frames = timed(decode_all, repeats=3)
+        t_read, frames = timed(lambda: read_frames(video, rates=(25, 8), duration=10.0), repeats=3)
+        rows.append(("baseline: PyAV decode of all frames (median of 3)", t_all, f"{len(all_frames)} frames"))
+        rows.append(
+            ("decode + frame sampling, 25 and 8 fps (median of 3)", t_read, f"{t_read / t_all:.2f}x the baseline")
+        )
 
         t_pre, (sync_px, clip_px) = timed(lambda: (synchformer_pixel_values(frames[25]), clip_pixel_values(frames[8])))
         rows.append(("resize / crop / normalise", t_pre, f"sync {tuple(sync_px.shape)}, clip {tuple(clip_px.shape)}"))

@@ -105,7 +105,8 @@ def read_frames(
     """
     duration = video_duration(path, argument) if duration is None else duration
     ticks = {rate: [k / rate for k in range(int(duration * rate + 1e-9))] for rate in rates}
-    picked: dict[float, list] = {rate: [] for rate in rates}
+    out: dict[float, np.ndarray] = {}
+    filled = dict.fromkeys(rates, 0)
     last = None
     path, container = _open_video(path, argument)
     with container:
@@ -113,14 +114,16 @@ def read_frames(
         try:
             for frame in container.decode(stream):
                 time = float(frame.pts * stream.time_base) if frame.pts is not None else (frame.time or 0.0)
-                pending = [rate for rate in rates if len(picked[rate]) < len(ticks[rate])]
-                if not pending:
+                if all(filled[rate] == len(ticks[rate]) for rate in rates):
                     break
                 image = None
-                for rate in pending:
-                    while len(picked[rate]) < len(ticks[rate]) and ticks[rate][len(picked[rate])] <= time + 1e-6:
+                for rate in rates:
+                    while filled[rate] < len(ticks[rate]) and ticks[rate][filled[rate]] <= time + 1e-6:
                         image = image if image is not None else _rotated(frame)
-                        picked[rate].append(image)
+                        if rate not in out:  # written in place: no list of frames, no stacking copy
+                            out[rate] = np.empty((len(ticks[rate]), *image.shape), np.uint8)
+                        out[rate][filled[rate]] = image
+                        filled[rate] += 1
                 last = frame
         except av.error.InvalidDataError:
             raise ValueError(f"{argument}: {path} is corrupt (decoding failed)") from None
@@ -128,9 +131,10 @@ def read_frames(
         raise ValueError(f"{argument}: {path} has no decodable video frames")
     tail = _rotated(last)
     for rate in rates:  # ticks after the last frame's timestamp (rounding at the end) take the last frame
-        picked[rate] += [tail] * (len(ticks[rate]) - len(picked[rate]))
-    empty = np.zeros((0, *tail.shape), np.uint8)
-    return {rate: np.stack(picked[rate]) if picked[rate] else empty for rate in rates}
+        if rate not in out:
+            out[rate] = np.empty((len(ticks[rate]), *tail.shape), np.uint8)
+        out[rate][filled[rate] :] = tail
+    return out
 
 
 def _rotated(frame) -> np.ndarray:
