@@ -54,6 +54,8 @@ def test_mixed_batch_of_tasks_and_references(pipe, scene, tmp_path):
                audio_prompt=["Thunder.", None, "Wind."], reference_audio=[None, voice, [voice, voice]],
                num_inference_steps=2, output_type="pt")  # fmt: skip
     assert out.audios.shape == (3, 1, 48000) and isinstance(out.audios, torch.Tensor)
+    shared = pipe(video=[scene, scene], transcript=TRANSCRIPT, reference_audio=voice, num_inference_steps=1)
+    assert shared.audios.shape == (2, 1, 48000)  # one voice for every row
 
 
 def test_clip_length_limits(pipe, tmp_path):

@@ -255,8 +255,10 @@ class CineDubPipeline(DiffusionPipeline):
             waves = reference_audio.reshape(batch_size, 1, -1)
             present = list(range(batch_size))
         else:
-            entries = reference_audio if isinstance(reference_audio, list) and batch_size > 1 else [reference_audio]
-            entries = _rows(entries, batch_size, "reference_audio")
+            if isinstance(reference_audio, list) and batch_size > 1:
+                entries = _rows(reference_audio, batch_size, "reference_audio")  # one entry per row
+            else:
+                entries = [reference_audio] * batch_size  # one voice (or one pair) for every row
             present = [i for i, e in enumerate(entries) if e is not None]
             if not present:
                 return [None] * batch_size
