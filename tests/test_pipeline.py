@@ -14,9 +14,8 @@ from diffusers import (
 
 from cinedub_diffusers import CineDubPipeline
 from cinedub_diffusers.conversion import scheduler_config
-from cinedub_diffusers.models.transformer_cinedub import zero_time_ranges
 from conftest import FIXTURES, assert_parity
-from test_parity_conditioners import AUDIO_PROMPT_NULL, TRANSCRIPT_NULL, _full_batch
+from test_parity_conditioners import TRANSCRIPT_NULL, golden_inputs
 
 # k-diffusion's sample_dpmpp_2m on the same sigmas, as diffusers writes it
 DPMPP_2M = dict(
@@ -33,20 +32,11 @@ def pipe(converted):
 
 def golden_request(golden, golden_meta, case: str) -> dict:
     """The fixture's rows as pipeline arguments: raw features (row 1 masked as requested) and encoder states."""
-    ranges = golden_meta["mask_ranges_snapped"]
-    clip = [golden[f"inputs.clip_raw.{i}"] for i in range(3)]
-    sync = [golden[f"inputs.sync_raw.{i}"] for i in range(3)]
-    clip[1], sync[1] = zero_time_ranges(clip[1], ranges, 8), zero_time_ranges(sync[1], ranges, 24)
     rows = golden_meta["metadata"][case]
     return dict(
+        **golden_inputs(golden, golden_meta, case),
         transcript=[r["trans_cap"] for r in rows],  # "none_speech" marks row 0
         audio_prompt=[r["text_prompt"] for r in rows],  # "clean speech" marks row 1
-        transcript_embeds=_full_batch(golden[f"cond{case}.gemma.last_hidden_state_bf16_as_fp32"], TRANSCRIPT_NULL),
-        transcript_attention_mask=_full_batch(golden[f"cond{case}.gemma.attention_mask"], TRANSCRIPT_NULL),
-        audio_prompt_embeds=_full_batch(golden[f"cond{case}.t5.last_hidden_state_fp16_as_fp32"], AUDIO_PROMPT_NULL),
-        audio_prompt_attention_mask=_full_batch(golden[f"cond{case}.t5.attention_mask"], AUDIO_PROMPT_NULL),
-        clip_embeds=clip,
-        sync_embeds=sync,
         duration=[r["seconds_total"] for r in rows],
         num_inference_steps=golden_meta["sampling"][case]["steps"],
         guidance_scale=golden_meta["sampling"][case]["cfg_scale"],

@@ -16,7 +16,6 @@ from cinedub_diffusers.synthetic.speech import SAMPLE_RATE, Espeak
 from cinedub_diffusers.transcript import BundledTranscript
 
 SEED, CLIPS = 7, 6
-MEASURED: dict[str, float] = {}
 
 
 @pytest.fixture(scope="module")
@@ -152,7 +151,6 @@ def test_energy_speech_activity_agrees_with_word_timings(corpus):
         for word in row["words"]:
             truth[int(word["start"] * 100) : int(np.ceil(word["end"] * 100))] = True
         ious.append((active & truth).sum() / (active | truth).sum())
-    MEASURED["speech_activity_iou_min"] = min(ious)
     print(f"\nenergy-VAD vs word timings IoU: min {min(ious):.3f}, mean {np.mean(ious):.3f} over {len(ious)} clips")
     assert min(ious) > 0.8
 
