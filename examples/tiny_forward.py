@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """Load a converted CineDub folder and run one transformer forward on the golden fixture's conditioning.
 
-    python examples/tiny_forward.py demo-output/cinedub-tiny --fixtures ../shared/fixtures/official_tiny
+    python examples/tiny_forward.py demo-output/cinedub-tiny --fixtures tests/fixtures/official_tiny
 
 Embeds the fixture's raw encoder outputs (case B: sound prompt, transcript, CLIP and Synchformer features,
 reference-voice latents) with `embed_conditions`, runs the DiT at sigma = 1 with and without the CFG null, and
@@ -25,7 +25,7 @@ from cinedub_diffusers.models.transformer_cinedub import zero_time_ranges  # noq
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("folder", type=Path, help="a folder written by `cinedub convert`")
-    parser.add_argument("--fixtures", type=Path, default=Path("../shared/fixtures/official_tiny"))
+    parser.add_argument("--fixtures", type=Path, default=Path("tests/fixtures/official_tiny"))
     args = parser.parse_args()
 
     transformer = CineDubTransformer1DModel.from_pretrained(args.folder / "transformer")

@@ -5,7 +5,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
 export HF_HUB_OFFLINE=1
-FIXTURES="${CINEDUB_FIXTURES:-../shared/fixtures/official_tiny}"
+FIXTURES=tests/fixtures/official_tiny
 
 cinedub synth --out demo-output/synth --clips 1 --seed 0 --duration 4 --speakers 2 --no-sfx --overwrite
 TRANSCRIPT=$(python -c "import json; print(json.loads(open('demo-output/synth/manifest.jsonl').readline())['trans_cap'])")

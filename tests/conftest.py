@@ -14,9 +14,11 @@ import torch  # noqa: E402
 from safetensors.torch import load_file  # noqa: E402
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
-FIXTURES = Path(os.environ.get("CINEDUB_FIXTURES", REPO_ROOT.parent / "shared" / "fixtures" / "official_tiny"))
-if not (FIXTURES / "README.md").is_file():
-    raise RuntimeError(f"golden fixtures not found at {FIXTURES}; set CINEDUB_FIXTURES to the official_tiny folder")
+# The golden fixtures live in the repository (tests/fixtures/, each with its README), so a fresh clone runs alone.
+FIXTURES_ROOT = REPO_ROOT / "tests" / "fixtures"
+FIXTURES = FIXTURES_ROOT / "official_tiny"
+FIXTURES_10S = FIXTURES_ROOT / "official_10s"
+RELEASED_PREPROCESSING = FIXTURES_ROOT / "released_preprocessing"
 
 # Widths of the tiny encoders the fixture's checkpoint was built with (their configs say so too).
 TINY_T5_WIDTH, TINY_T5GEMMA_WIDTH = 24, 40
