@@ -110,6 +110,15 @@ def zero_time_ranges(frames: torch.Tensor, ranges: Sequence[tuple[float, float]]
     return frames
 
 
+def released_resampled_length(length: int, source_rate: float, target_rate: float) -> int:
+    """Frames after resampling `length` frames from `source_rate` to `target_rate` per second, as released.
+
+    The released conditioner computes `(lengths.float() * (target / source)).long()` in float32, so 240 frames at
+    24 per second give 249 (not 250), 120 give 124 and 216 give 224; the window is then zero-padded.
+    """
+    return int((torch.tensor(length, dtype=torch.float32) * (target_rate / source_rate)).long())
+
+
 def pad_or_truncate(x: torch.Tensor, length: int) -> torch.Tensor:
     """Zero-pad or cut `[B, T, D]` along T to `length`."""
     if x.shape[1] >= length:
@@ -541,7 +550,7 @@ class CineDubTransformer1DModel(ModelMixin, ConfigMixin, PeftAdapterMixin, Atten
         if sync.shape[0] != batch_size:
             raise ValueError(f"`sync_embeds` has {sync.shape[0]} rows but `clip_embeds` has {batch_size}")
         sync = replace_zero_frames(sync, sync_lengths, embedder.sync_mask_token)
-        resampled_length = sync.shape[1] * cfg.latent_frame_rate // cfg.sync_frame_rate
+        resampled_length = released_resampled_length(sync.shape[1], cfg.sync_frame_rate, cfg.latent_frame_rate)
         sync = F.interpolate(sync.transpose(1, 2), size=resampled_length, mode="nearest-exact").transpose(1, 2)
         sync = embedder.sync_proj(pad_or_truncate(sync, cfg.sample_frames))  # [B, 250, cond_dim]
 
