@@ -1,10 +1,23 @@
-"""Synchformer and CLIP inputs from frames: shapes, ranges, crop vs pad, segments, and the too-short error."""
+"""Synchformer and CLIP inputs from frames: exact to the released torchvision preprocessing; shapes, crop vs pad,
+segments, and the too-short error."""
+
+import json
 
 import numpy as np
 import pytest
 import torch
+from PIL import Image
+from safetensors.torch import load_file
 
-from cinedub_diffusers.video_processor import CLIP_MEAN, clip_pixel_values, synchformer_pixel_values
+from cinedub_diffusers.video_processor import (
+    CLIP_MEAN,
+    clip_pixel_values,
+    resize_for_clip,
+    resize_for_synchformer,
+    short_side_size,
+    synchformer_pixel_values,
+)
+from conftest import RELEASED_PREPROCESSING
 
 
 def _frames(n, h=72, w=128):
@@ -39,3 +52,50 @@ def test_too_short_for_one_segment():
         synchformer_pixel_values(_frames(15))
     with pytest.raises(ValueError, match="crop must be"):
         synchformer_pixel_values(_frames(16), crop="zoom")
+
+
+FRAME_NAMES = ("f176x144", "f322x242", "f640x480", "f1280x720", "f720x1280")
+
+
+@pytest.fixture(scope="module")
+def released_preprocessing() -> dict[str, torch.Tensor]:
+    return load_file(str(RELEASED_PREPROCESSING / "released_preprocessing.safetensors"))
+
+
+def _fixture_frame(name: str) -> np.ndarray:
+    return np.asarray(Image.open(RELEASED_PREPROCESSING / f"{name}.png").convert("RGB"))
+
+
+@pytest.mark.parametrize("name", FRAME_NAMES)
+def test_resized_frames_equal_torchvision_uint8_bit_for_bit(released_preprocessing, name):
+    frame = _fixture_frame(name)
+    clip = resize_for_clip(frame)  # [384, 384, 3]
+    sync = resize_for_synchformer(frame)  # [224, 224, 3]
+    assert torch.equal(torch.from_numpy(clip).permute(2, 0, 1), released_preprocessing[f"{name}.clip_resized_uint8"])
+    assert torch.equal(
+        torch.from_numpy(sync).permute(2, 0, 1), released_preprocessing[f"{name}.sync_resized_cropped_uint8"]
+    )
+    # a stack resizes as its frames do one by one
+    assert np.array_equal(resize_for_synchformer(np.stack([frame, frame]))[1], sync)
+
+
+@pytest.mark.parametrize("name", FRAME_NAMES)
+def test_short_side_resize_truncates_the_long_side_as_torchvision(name):
+    meta = json.loads((RELEASED_PREPROCESSING / "meta.json").read_text())["frames"][name]
+    assert list(short_side_size(meta["height"], meta["width"], 224)) == meta["sync_resized_size_before_crop"]
+
+
+def test_model_inputs_equal_the_released_float_inputs(released_preprocessing):
+    frame = _fixture_frame("f322x242")
+    clip = clip_pixel_values(frame[None])[0]
+    sync = synchformer_pixel_values(np.repeat(frame[None], 16, axis=0))[0, 0]
+    torch.testing.assert_close(clip, released_preprocessing["f322x242.clip_pixel_values"], rtol=0, atol=1e-6)
+    torch.testing.assert_close(sync, released_preprocessing["f322x242.sync_pixel_values"], rtol=0, atol=1e-6)
+
+
+def test_frames_resized_while_decoding_give_the_same_inputs():
+    frames = (np.arange(20 * 60 * 80 * 3) % 251).astype(np.uint8).reshape(20, 60, 80, 3)
+    pre_resized = np.stack([resize_for_synchformer(f, size=32) for f in frames])
+    assert torch.equal(synchformer_pixel_values(pre_resized, size=32), synchformer_pixel_values(frames, size=32))
+    pre_clip = np.stack([resize_for_clip(f, size=48) for f in frames])
+    assert torch.equal(clip_pixel_values(pre_clip, size=48), clip_pixel_values(frames, size=48))
