@@ -45,7 +45,6 @@ def test_sentinels_mean_absent():
         ("A: one<E>", "<E> without a matching <S>"),
         ("A: <S>one", "<S> without a closing <E>"),
         ("A: <S>  <E>", "empty utterance"),
-        ("A: <S>one<E> and then silence", "text after the last <E> would be lost: 'and then silence'"),
         ("Just words", "no <S>...<E> utterance"),
     ],
 )
@@ -53,6 +52,42 @@ def test_malformed_transcripts_raise_and_quote(text, message):
     with pytest.raises(ValueError, match=message.replace("(", r"\(").replace(".", r"\.")) as error:
         BundledTranscript.parse(text)
     assert any(part in str(error.value) for part in ("'", '"'))
+
+
+# The first rows of the authors' examples/v2sa.jsonl and examples/v2s.jsonl (dalision/cinedub_infer), verbatim.
+RELEASED_V2SA = (
+    "A young woman with an American accent speaks in a clear, medium-pitched, contemplative tone: <S>uh E minor... "
+    "hair... and there.<E> A man with a medium-low pitched voice responds in a preparatory tone: <S>All right, here we "
+    "go.<E> He clears his throat. As a guitar chord plays, the woman exclaims with a bright, enthusiastic voice: "
+    "<S>That sounds so good!<E> Over audience applause."
+)
+RELEASED_V2S = (
+    "A man with a smooth baritone voice speaks in a calm, announcer-like tone, saying: <S>with an all-day livestream "
+    "extravaganza.<E> Then, a second man with a higher-pitched, slightly nasal voice interjects excitedly and at a "
+    "fast pace: <S>That's right, we're doing it again! The second annual GMM all-day livestream. We're putting "
+    "together eight<E>"
+)
+
+
+def test_released_rows_parse_and_reach_the_encoder_as_written():
+    transcript = BundledTranscript.parse(RELEASED_V2SA)
+    assert [s.text for s in transcript.segments] == ["uh E minor... hair... and there.", "All right, here we go.",
+                                                     "That sounds so good!"]  # fmt: skip
+    assert transcript.segments[2].description.startswith("He clears his throat. As a guitar chord plays")
+    assert transcript.trailing == "Over audience applause."
+    # the pipeline encodes str(BundledTranscript.from_value(text)): the user's text, byte for byte
+    for text in (RELEASED_V2SA, RELEASED_V2S, "  Narration first. A: <S>one<E>  then more.\n", "A:<S> spaced <E>"):
+        assert str(BundledTranscript.from_value(text)) == text
+    assert BundledTranscript.parse(RELEASED_V2S).trailing == ""
+
+
+def test_trailing_narration_survives_formatting_from_segments():
+    parsed = BundledTranscript.parse("A:   <S>one<E>   and then silence")
+    rebuilt = BundledTranscript(parsed.segments, parsed.trailing)  # no raw text: formatted
+    assert str(rebuilt) == "A: <S>one<E> and then silence"
+    assert BundledTranscript.parse(str(rebuilt)) == parsed == rebuilt
+    with pytest.raises(ValueError, match="contains a <S> or <E>"):
+        BundledTranscript((), "oops <E>")
 
 
 def test_long_transcript_warns_how_much_is_cut():

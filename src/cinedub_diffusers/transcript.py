@@ -6,6 +6,15 @@
     >>> str(t)
     "A woman says angrily: <S>You're late!<E> A man replies: <S>Traffic.<E>"
 
+Narration outside the utterances (before, between, and after the last one) is part of the released format:
+
+    >>> t = BundledTranscript.parse("A woman exclaims: <S>So good!<E> Over audience applause.")
+    >>> t.trailing
+    'Over audience applause.'
+
+`str()` of a parsed transcript is the text exactly as written (what the encoder reads, as released); a transcript
+built from segments is formatted `description <S>text<E> ...`.
+
 The released sentinels mean "absent": `none_speech` (no transcript) and `clean speech` (no sound prompt), compared
 after `strip().lower()` as the released code does.
 """
@@ -15,7 +24,7 @@ from __future__ import annotations
 import re
 import warnings
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 START, END = "<S>", "<E>"
 NO_TRANSCRIPT = "none_speech"
@@ -54,9 +63,18 @@ class TranscriptSegment:
 
 @dataclass(frozen=True)
 class BundledTranscript:
-    """A speaker-annotated transcript: segments in chronological order."""
+    """A speaker-annotated transcript: segments in chronological order, then any narration after the last one.
+
+    `raw` is the text it was parsed from (None when built from segments): `str()` returns it unchanged.
+    """
 
     segments: tuple[TranscriptSegment, ...]
+    trailing: str = ""
+    raw: str | None = field(default=None, compare=False, repr=False)
+
+    def __post_init__(self):
+        if START in self.trailing or END in self.trailing:
+            raise ValueError(f"the trailing narration {self.trailing!r} contains a <S> or <E> delimiter")
 
     @classmethod
     def parse(cls, text: str) -> BundledTranscript:
@@ -83,10 +101,12 @@ class BundledTranscript:
         if open_at is not None:
             raise ValueError(f"<S> without a closing <E>: {_quote(text, open_at, len(text))}")
         trailing = text[description_start:].strip()
-        if trailing:
-            where = "text with no <S>...<E> utterance" if not segments else "text after the last <E>"
-            raise ValueError(f"{where} would be lost: {trailing!r}; wrap what is said in <S>...<E>")
-        return cls(tuple(segments))
+        if not segments:
+            raise ValueError(
+                f"no <S>...<E> utterance in {_quote(text, 0, len(text))}: wrap what is said in <S>...<E>, "
+                "e.g. 'A man says: <S>Hello.<E>'"
+            )
+        return cls(tuple(segments), trailing, raw=text)
 
     @classmethod
     def from_value(
@@ -108,7 +128,9 @@ class BundledTranscript:
         return cls(tuple(segments))
 
     def __str__(self) -> str:
-        return " ".join(str(segment) for segment in self.segments)
+        if self.raw is not None:
+            return self.raw
+        return " ".join([str(segment) for segment in self.segments] + ([self.trailing] if self.trailing else []))
 
     def flat(self) -> str:
         """The utterances alone, in order (the paper's flat-transcript ablation: no speaker descriptions)."""
