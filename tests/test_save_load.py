@@ -1,0 +1,73 @@
+"""A saved pipeline loads in a new process (which has imported nothing but `cinedub_diffusers`), for every component
+class the package ships, and `cinedub dub --model FOLDER` runs on it."""
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+
+import pytest
+
+from cinedub_diffusers.testing import make_test_video, tiny_pipeline
+from conftest import FIXTURES
+
+LOAD_IN_FRESH_PROCESS = """
+import json, sys
+from cinedub_diffusers import CineDubPipeline
+pipe = CineDubPipeline.from_pretrained(sys.argv[1])
+print(json.dumps({name: type(component).__name__ for name, component in pipe.components.items()}))
+"""
+SHIPPED_CLASSES = {"CineDubTransformer1DModel", "SynchformerVisionModel", "CineDubAutoencoderOobleck"}
+
+
+def _fresh_python(*args: str) -> subprocess.CompletedProcess:
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "TRANSFORMERS_OFFLINE": "1"}
+    return subprocess.run([sys.executable, *args], capture_output=True, text=True, env=env, timeout=300)
+
+
+@pytest.fixture(scope="module")
+def saved_folders(tmp_path_factory) -> dict[str, object]:
+    """The tiny random pipeline, and a pipeline converted from the official fixture, loaded and saved again."""
+    from cinedub_diffusers import CineDubPipeline
+    from cinedub_diffusers.conversion import convert
+
+    root = tmp_path_factory.mktemp("saved")
+    tiny_pipeline().save_pretrained(root / "tiny")
+    converted = convert(
+        checkpoint=str(FIXTURES / "official_tiny.ckpt"),
+        model_config=str(FIXTURES / "model_config.json"),
+        output=root / "converted",
+        text_encoder=str(FIXTURES / "weights/google/t5gemma-ml-ml-ul2"),
+        audio_text_encoder=str(FIXTURES / "weights/google/flan-t5-base"),
+    )
+    CineDubPipeline.from_pretrained(converted).save_pretrained(root / "resaved")
+    return {"tiny": root / "tiny", "resaved": root / "resaved"}
+
+
+@pytest.mark.parametrize("name", ["tiny", "resaved"])
+def test_saved_pipeline_loads_in_a_fresh_interpreter(saved_folders, name):
+    folder = saved_folders[name]
+    recorded = json.loads((folder / "model_index.json").read_text())
+    done = _fresh_python("-c", LOAD_IN_FRESH_PROCESS, str(folder))
+    assert done.returncode == 0, done.stderr[-2000:]
+    loaded = json.loads(done.stdout.strip().splitlines()[-1])
+    for component, (_, class_name) in ((k, v) for k, v in recorded.items() if isinstance(v, list) and v[1]):
+        assert loaded[component] == class_name, component
+    # between them the two folders hold every component class the package ships
+    if name == "tiny":
+        assert {"CineDubTransformer1DModel", "SynchformerVisionModel"} <= set(loaded.values())
+    else:
+        assert "CineDubAutoencoderOobleck" in loaded.values()
+
+
+def test_cinedub_dub_runs_on_a_saved_folder_in_a_fresh_process(saved_folders, tmp_path):
+    video = make_test_video(tmp_path / "scene.mp4", seconds=1.0)
+    cli = shutil.which("cinedub")
+    done = subprocess.run(
+        [cli, "dub", str(video), "--transcript", "A man says: <S>Hi.<E>", "--model", str(saved_folders["tiny"]),
+         "--steps", "1", "--out", str(tmp_path / "out")],
+        capture_output=True, text=True, timeout=300, env={**os.environ, "HF_HUB_OFFLINE": "1"},
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert (tmp_path / "out" / "scene.wav").is_file()
