@@ -1,5 +1,7 @@
 """Gradient checkpointing, LoRA, attention backends, the shared-branch ablation, and save / load."""
 
+from dataclasses import fields, replace
+
 import pytest
 import torch
 from peft import LoraConfig
@@ -138,3 +140,23 @@ def test_conditions_batching_helpers():
     assert conditions.to(torch.float64).audio_context.dtype == torch.float64
     with pytest.raises(ValueError, match="with and without reference latents"):
         CineDubConditions.cat([conditions, _random_conditions(model, reference=False)])
+
+
+@pytest.mark.parametrize("reference", [True, False])
+def test_conditions_select_rows(reference):
+    model = CineDubTransformer1DModel(**TINY)
+    conditions = CineDubConditions.cat([_random_conditions(model, reference=reference)] * 2)  # 4 rows
+    conditions = replace(conditions, audio_context=conditions.audio_context + torch.arange(4.0)[:, None, None])
+    for rows in ([3, 0], torch.tensor([3, 0]), torch.tensor([False, True, False, True])):
+        expected = [3, 0] if not (isinstance(rows, torch.Tensor) and rows.dtype == torch.bool) else [1, 3]
+        selected = conditions.select(rows)
+        assert selected.batch_size == 2
+        for field in fields(conditions):
+            value = getattr(conditions, field.name)
+            if value is None:
+                assert getattr(selected, field.name) is None
+            else:
+                assert torch.equal(getattr(selected, field.name), value[expected]), field.name
+    assert conditions.select([]).batch_size == 0
+    with pytest.raises(ValueError, match="bool row mask"):
+        conditions.select(torch.tensor([True, False]))

@@ -178,6 +178,19 @@ class CineDubConditions:
         """Repeat each row `repeats` times (several waveforms per prompt)."""
         return self._map(lambda t: t.repeat_interleave(repeats, dim=0))
 
+    def select(self, rows: Sequence[int] | torch.Tensor) -> CineDubConditions:
+        """The conditions of `rows` (a list of indices, a `LongTensor` or a bool mask `[B]`), in that order."""
+        if isinstance(rows, torch.Tensor):
+            index = rows.to(device=self.audio_context.device)
+            if index.dtype == torch.bool:
+                if index.shape != (self.batch_size,):
+                    raise ValueError(f"a bool row mask must be shaped [{self.batch_size}], got {tuple(index.shape)}")
+                index = index.nonzero().flatten()
+        else:
+            index = torch.as_tensor(list(rows), dtype=torch.long, device=self.audio_context.device)
+        index = index.long().reshape(-1)
+        return self._map(lambda t: t.index_select(0, index.to(t.device)))
+
     @staticmethod
     def cat(conditions: Sequence[CineDubConditions]) -> CineDubConditions:
         """Concatenate along the batch, e.g. `CineDubConditions.cat([cond, cond.null()])` for a batched CFG pass."""
