@@ -13,7 +13,7 @@ from diffusers import (
 )
 
 from cinedub_diffusers import CineDubPipeline
-from cinedub_diffusers.conversion import scheduler_config
+from cinedub_diffusers.pipelines.pipeline_cinedub import released_scheduler_config as scheduler_config
 from conftest import FIXTURES, assert_parity
 from test_parity_conditioners import TRANSCRIPT_NULL, golden_inputs
 
@@ -68,8 +68,10 @@ def test_seeded_generator_follows_the_released_rng_order(pipe, golden, golden_me
     waves = torch.stack([golden[f"inputs.audio_prompt_wave.{i}"] for i in range(3)])  # packed [3, 1, 192]
     seed = golden_meta["sampling"]["B"]["seed"]
     out = pipe(**request, reference_audio=waves, generator=torch.Generator().manual_seed(seed), output_type="pt")
-    for i, audio in enumerate(out.audios):  # rows last 2.0, 1.5, 1.2 of the tiny model's 2 "seconds" (400 samples)
-        assert audio.shape == (1, round(request["duration"][i] / 2.0 * 400))
+    assert out.audio_lengths == [round(d / 2.0 * 400) for d in request["duration"]]  # of the tiny 2 s (400 samples)
+    for i, length in enumerate(out.audio_lengths):
+        audio = out.audios[i, :, :length]
+        assert not out.audios[i, :, length:].any()  # zero after the row's clip
         assert_parity(f"sampleB.audio_decoded[{i}]", audio, golden["sampleB.audio_decoded"][i, :, : audio.shape[-1]],
                       tol=SAMPLING_TOL)  # fmt: skip
 
@@ -83,7 +85,7 @@ def test_schedulers_swap_in_with_from_config(converted, golden, golden_meta, sch
     assert pipe.scheduler.config.prediction_type == "v_prediction"
     request = {**golden_request(golden, golden_meta, "A"), "num_inference_steps": 4}
     out = pipe(**request, generator=torch.Generator().manual_seed(0), output_type="np")
-    assert [a.shape for a in out.audios] == [(1, 400), (1, 300), (1, 240)]  # trimmed to 2.0, 1.5, 1.2 of 2 s
+    assert out.audios.shape == (3, 1, 400) and out.audio_lengths == [400, 300, 240]  # 2.0, 1.5, 1.2 of 2 s
     assert all(np.isfinite(a).all() and np.abs(a).max() > 0 for a in out.audios)
 
 
@@ -133,7 +135,7 @@ def test_callback_can_interrupt(pipe, golden, golden_meta):
 @pytest.mark.parametrize(
     "override, message",
     [
-        (dict(task="v2a"), "task v2a takes no transcript"),
+        (dict(task="v2a"), "row 1: a v2a request needs no transcript"),
         (dict(duration=2.5), "the model generates 2 s at a time"),
         (dict(output_type="wav"), "`output_type` must be"),
         (dict(transcript=["x", "y"]), "has 2 entries but the batch has 3 rows"),
@@ -160,7 +162,7 @@ def test_converted_folder_loads_as_a_pipeline(tmp_path, golden, golden_meta):
     for key in ("transcript_embeds", "transcript_attention_mask", "audio_prompt_embeds", "audio_prompt_attention_mask"):
         request.pop(key)  # encode the texts with the folder's own encoders
     out = pipe(**{**request, "num_inference_steps": 2}, generator=torch.Generator().manual_seed(0))
-    assert [a.shape for a in out.audios] == [(1, 400), (1, 300), (1, 240)]
+    assert out.audios.shape == (3, 1, 400) and out.audio_lengths == [400, 300, 240]
     json.loads((folder / "model_index.json").read_text())
 
 

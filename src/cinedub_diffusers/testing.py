@@ -80,10 +80,9 @@ def tiny_pipeline(seed: int = 0):
     )
     from transformers.models.t5gemma.configuration_t5gemma import T5GemmaModuleConfig
 
-    from .conversion import scheduler_config
     from .models.synchformer import SynchformerVisionModel
     from .models.transformer_cinedub import CineDubTransformer1DModel
-    from .pipelines.pipeline_cinedub import CineDubPipeline
+    from .pipelines.pipeline_cinedub import CineDubPipeline, released_scheduler_config
 
     torch.manual_seed(seed)
     vocab = len(ByT5Tokenizer())
@@ -125,7 +124,7 @@ def tiny_pipeline(seed: int = 0):
     pipe = CineDubPipeline(
         vae=vae.eval(),
         transformer=transformer.eval(),
-        scheduler=CosineDPMSolverMultistepScheduler(**scheduler_config()),
+        scheduler=CosineDPMSolverMultistepScheduler(**released_scheduler_config()),
         text_encoder=text_encoder.eval(),
         tokenizer=ByT5Tokenizer(),
         audio_text_encoder=audio_text_encoder.eval(),

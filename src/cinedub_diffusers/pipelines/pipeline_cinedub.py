@@ -3,26 +3,78 @@
 
 from __future__ import annotations
 
+import copy
+import inspect
 import math
+import warnings
 from collections.abc import Callable
+from dataclasses import replace
 
 import numpy as np
 import torch
 from diffusers import AutoencoderOobleck, DiffusionPipeline
-from diffusers.models.modeling_utils import ModelMixin  # noqa: F401  (diffusers looks this name up in the module)
+from diffusers.callbacks import MultiPipelineCallbacks, PipelineCallback
 from diffusers.utils import logging
 from diffusers.utils.torch_utils import randn_tensor
+from tqdm.auto import tqdm
 
+from ..media import read_frames, video_duration, video_frame_rate
+from ..models.synchformer import SynchformerVisionModel
 from ..models.transformer_cinedub import CineDubConditions, CineDubTransformer1DModel
 from ..reference_audio import pack_multi, pack_single
+from ..requests import resolve_task
 from ..transcript import BundledTranscript, is_no_sound_prompt, is_no_transcript
+from ..video_processor import clip_pixel_values, resize_for_clip, resize_for_synchformer, synchformer_pixel_values
 from .pipeline_output import CineDubPipelineOutput
 
 logger = logging.get_logger(__name__)
 
-TASKS = ("v2a", "v2s", "v2sa")
-_PRECOMPUTED = "<precomputed embeds>"  # marks rows whose text is given as encoder states
 DEFAULT_GUIDANCE = {"v2a": 2.5, "v2s": 7.0, "v2sa": 7.0}  # the released per-task defaults
+CONDITION_TENSORS = ("audio_context", "transcript_context", "global_embeds", "sync_embeds")
+SYNCHFORMER_SEGMENTS_PER_PASS = 8  # segments are independent: encoded in chunks (progress, bounded memory)
+CLIP_FRAMES_PER_PASS = 16
+
+
+def released_scheduler_config() -> dict:
+    """The released sampler: DPM-Solver++(2M) SDE, v-objective, sigma 1000 -> 0.03 log-linear, final sigma 0
+    (`CosineDPMSolverMultistepScheduler(**released_scheduler_config())`)."""
+    return {
+        "sigma_min": 0.03,
+        "sigma_max": 1000.0,
+        "sigma_data": 1.0,
+        "sigma_schedule": "exponential",
+        "solver_order": 2,
+        "prediction_type": "v_prediction",
+        "solver_type": "midpoint",
+        "final_sigmas_type": "zero",
+    }
+
+
+# The model's noise schedule in the terms of diffusers' discrete (alphas_cumprod) schedulers: the continuous cosine
+# schedule (alpha = cos(pi t / 2)), v-prediction, and no clipping of the predicted sample (audio latents are unbounded).
+VP_SCHEDULER_OVERRIDES = {
+    "beta_schedule": "squaredcos_cap_v2",
+    "prediction_type": "v_prediction",
+    "clip_sample": False,
+    "thresholding": False,
+    "timestep_spacing": "trailing",
+}
+
+
+def scheduler_for(scheduler_cls, config: dict | None = None, **overrides):
+    """A diffusers scheduler of class `scheduler_cls` configured for CineDub.
+
+    `XScheduler.from_config(pipe.scheduler.config)` carries over `prediction_type="v_prediction"` but not the schedule:
+    a discrete scheduler (DDPM, DDIM, PNDM, Euler, LMS, Heun, DPM-Solver, UniPC, DEIS, ...) then falls back to its
+    default linear betas (sigma_max 157 instead of the model's 1000) and DDPM/DDIM clip the sample to [-1, 1]. This
+    sets the keys of `VP_SCHEDULER_OVERRIDES` that the class accepts (the cosine schedule, v-prediction, no clipping,
+    "trailing" spacing so the first step starts at full noise), then `overrides`.
+
+        pipe.scheduler = scheduler_for(DDIMScheduler, pipe.scheduler.config)
+    """
+    accepted = set(inspect.signature(scheduler_cls.__init__).parameters)
+    settings = {**dict(config or {}), **{k: v for k, v in VP_SCHEDULER_OVERRIDES.items() if k in accepted}}
+    return scheduler_cls.from_config({k: v for k, v in settings.items() if k in accepted}, **overrides)
 
 
 def model_time(sigma: torch.Tensor) -> torch.Tensor:
@@ -39,19 +91,31 @@ def _rows(value, batch_size: int, name: str) -> list:
     return [value] * batch_size
 
 
+def _has_text(value, is_sentinel: Callable[[str | None], bool]) -> bool:
+    return not is_sentinel(value) if value is None or isinstance(value, str) else True
+
+
+def _select(value, rows: list[int]):
+    """Rows of a batched tensor or a per-row list; None stays None."""
+    if value is None:
+        return None
+    return value[rows] if isinstance(value, torch.Tensor) else [value[i] for i in rows]
+
+
 class CineDubPipeline(DiffusionPipeline):
     r"""Dub a video: sound effects (v2a), speech from a semantic-bundled transcript (v2s), or both (v2sa).
 
     Components:
         vae (`AutoencoderOobleck`): 16 kHz mono waveform VAE.
         transformer (`CineDubTransformer1DModel`): the DiT with its condition embedder.
-        scheduler: any diffusers scheduler; the released sampler is `CosineDPMSolverMultistepScheduler`.
+        scheduler: any diffusers scheduler; the released sampler is `CosineDPMSolverMultistepScheduler`. Build others
+            with `scheduler_for(XScheduler, pipe.scheduler.config)`.
         text_encoder / tokenizer: T5Gemma encoder for the transcript.
         audio_text_encoder / audio_tokenizer: flan-T5 encoder for the sound prompt.
         image_encoder / video_encoder: CLIP and Synchformer towers (optional when features are passed).
     """
 
-    model_cpu_offload_seq = "text_encoder->audio_text_encoder->image_encoder->video_encoder->transformer->vae"
+    model_cpu_offload_seq = "image_encoder->video_encoder->text_encoder->audio_text_encoder->transformer->vae"
     _optional_components = [
         "text_encoder",
         "tokenizer",
@@ -60,7 +124,7 @@ class CineDubPipeline(DiffusionPipeline):
         "image_encoder",
         "video_encoder",
     ]
-    _callback_tensor_inputs = ["latents"]
+    _callback_tensor_inputs = ["latents", *CONDITION_TENSORS]
 
     def __init__(
         self,
@@ -72,7 +136,7 @@ class CineDubPipeline(DiffusionPipeline):
         audio_text_encoder=None,
         audio_tokenizer=None,
         image_encoder=None,
-        video_encoder=None,
+        video_encoder: SynchformerVisionModel | None = None,
     ):
         super().__init__()
         self.register_modules(
@@ -116,6 +180,22 @@ class CineDubPipeline(DiffusionPipeline):
         return cfg.sample_frames / cfg.latent_frame_rate
 
     @property
+    def guidance_scale(self) -> float | list[float]:
+        """The classifier-free guidance of the running call (one value, or one per row); a callback may set
+        `pipe._guidance_scale` (e.g. to 0 to stop guiding, as diffusers' CFG cut-off callbacks do)."""
+        return self._guidance_scale
+
+    @property
+    def do_classifier_free_guidance(self) -> bool:
+        """Guidance runs when some row's scale is above 1; rows at or below 1 take the conditional prediction."""
+        guidance = self._guidance_scale
+        return any(g > 1 for g in (guidance if isinstance(guidance, list) else [guidance]))
+
+    @property
+    def attention_kwargs(self) -> dict | None:
+        return self._attention_kwargs
+
+    @property
     def interrupt(self) -> bool:
         return getattr(self, "_interrupt", False)
 
@@ -131,12 +211,19 @@ class CineDubPipeline(DiffusionPipeline):
         self,
         batch_size: int,
         transcripts: list,
-        audio_prompts: list,
-        tasks: list[str],
+        has_transcript: list[bool],
+        has_prompt: list[bool],
+        tasks: list[str | None],
         durations: list[float],
+        frame_seconds: list[float],
+        guidance: list[float | None],
+        num_inference_steps: int,
+        num_waveforms_per_prompt: int,
+        generator,
         output_type: str,
         callback_on_step_end_tensor_inputs: list[str],
-    ) -> None:
+    ) -> list[str]:
+        """Check every argument before any encoder runs; return each row's task (given or inferred)."""
         if output_type not in ("np", "pt", "latent"):
             raise ValueError(f"`output_type` must be 'np', 'pt' or 'latent', got {output_type!r}")
         bad = [k for k in callback_on_step_end_tensor_inputs if k not in self._callback_tensor_inputs]
@@ -144,37 +231,44 @@ class CineDubPipeline(DiffusionPipeline):
             raise ValueError(
                 f"`callback_on_step_end_tensor_inputs` must be among {self._callback_tensor_inputs}, got {bad}"
             )
-        for i, (transcript, prompt, task) in enumerate(zip(transcripts, audio_prompts, tasks)):
-            has_transcript, has_prompt = transcript is not None, prompt is not None
-            if task not in TASKS:
-                raise ValueError(f"`task` must be one of {', '.join(TASKS)}, got {task!r} (row {i})")
-            if task == "v2a" and has_transcript:
-                raise ValueError(f"row {i}: task v2a takes no transcript; use v2s or v2sa, or drop the transcript")
-            if task in ("v2s", "v2sa") and not has_transcript:
-                raise ValueError(f"row {i}: task {task} needs a `transcript` (semantic-bundled: 'who <S>what<E>')")
-            if task == "v2s" and has_prompt:
-                raise ValueError(f"row {i}: task v2s takes no `audio_prompt`; use v2sa for speech with effects")
-            if task in ("v2a", "v2sa") and not has_prompt:
-                raise ValueError(f"row {i}: task {task} needs an `audio_prompt` describing the sound effects")
-        self._check_durations(durations)
+        if isinstance(num_inference_steps, bool) or not isinstance(num_inference_steps, int) or num_inference_steps < 1:
+            raise ValueError(f"`num_inference_steps` must be a positive integer, got {num_inference_steps!r}")
+        if not isinstance(num_waveforms_per_prompt, int) or num_waveforms_per_prompt < 1:
+            raise ValueError(f"`num_waveforms_per_prompt` must be a positive integer, got {num_waveforms_per_prompt!r}")
+        if isinstance(generator, list) and len(generator) != batch_size * num_waveforms_per_prompt:
+            raise ValueError(
+                f"`generator` is a list of {len(generator)} but the call makes {batch_size * num_waveforms_per_prompt}"
+                " waveforms (rows x num_waveforms_per_prompt): give one generator per waveform, or a single one"
+            )
+        for i, scale in enumerate(guidance):
+            if scale is not None and not (isinstance(scale, int | float) and math.isfinite(scale) and scale >= 0):
+                raise ValueError(f"row {i}: `guidance_scale` must be a number >= 0 (1 = no guidance), got {scale!r}")
+        resolved = []
+        for i, (transcript, task) in enumerate(zip(transcripts, tasks)):
+            try:
+                resolved.append(resolve_task(has_transcript[i], has_prompt[i], task, "`transcript`", "`audio_prompt`"))
+                if has_transcript[i] and transcript is not None:
+                    BundledTranscript.from_value(transcript)  # syntax, before any encoder runs
+            except ValueError as error:
+                raise ValueError(f"row {i}: {error}") from None
+        self._check_durations(durations, frame_seconds)
+        return resolved
 
-    def _check_durations(self, durations: list[float]) -> None:
-        for i, duration in enumerate(durations):
+    def _check_durations(self, durations: list[float], frame_seconds: list[float]) -> None:
+        """Clips may last the model's window plus one source frame (a "10 s" clip of 300 frames at 29.97 fps lasts
+        10.01 s); `seconds_total` is then clamped to the window, as released."""
+        for i, (duration, slack) in enumerate(zip(durations, frame_seconds)):
             if not duration > 0:
                 raise ValueError(f"row {i}: `duration` must be positive, got {duration}")
-            if duration > self.window_seconds + 1e-6:
+            if duration > self.window_seconds + slack + 1e-6:
                 raise ValueError(
                     f"row {i}: the clip lasts {duration:.2f} s but the model generates {self.window_seconds:g} s at "
                     "a time; cut the video into clips of at most that length"
                 )
 
-    @staticmethod
-    def _infer_task(transcript, prompt) -> str:
-        if transcript is not None:
-            return "v2sa" if prompt is not None else "v2s"
-        if prompt is not None:
-            return "v2a"
-        raise ValueError("give a `transcript` (speech), an `audio_prompt` (sound effects), or both")
+    # ------------------------------------------------------------------------------------------------------------------
+    # Encoders
+    # ------------------------------------------------------------------------------------------------------------------
 
     def _encode_text(self, texts: list[str | None], encoder, tokenizer, max_length: int, name: str, device):
         """Encode the rows that have text as one sub-batch (as the released conditioners do); others stay zero."""
@@ -186,19 +280,19 @@ class CineDubPipeline(DiffusionPipeline):
         tokens = tokenizer(
             [texts[i] for i in rows], truncation=True, max_length=max_length, padding="max_length", return_tensors="pt"
         )
-        with torch.no_grad():
-            states = encoder(
-                input_ids=tokens.input_ids.to(device), attention_mask=tokens.attention_mask.to(device)
-            ).last_hidden_state.float()
+        states = encoder(
+            input_ids=tokens.input_ids.to(device), attention_mask=tokens.attention_mask.to(device)
+        ).last_hidden_state.float()  # [len(rows), max_length, D]
         embeds = torch.zeros(len(texts), max_length, states.shape[-1], device=device)
         mask = torch.zeros(len(texts), max_length, dtype=torch.long, device=device)
         embeds[rows], mask[rows] = states, tokens.attention_mask.to(device)
         return embeds, mask
 
+    @torch.no_grad()
     def encode_transcript(
-        self, transcripts: list[str | None], device
+        self, transcripts: list[str | BundledTranscript | None], device
     ) -> tuple[torch.Tensor | None, torch.Tensor | None]:
-        """T5Gemma states `[B, 196, 1152]` and mask for the rows with a transcript (validated and re-formatted)."""
+        """T5Gemma states `[B, 196, 1152]` and mask for the rows with a transcript, encoded as the user wrote it."""
         max_length = self.transformer.config.transcript_max_length
         texts = []
         for text in transcripts:
@@ -211,6 +305,7 @@ class CineDubPipeline(DiffusionPipeline):
             texts.append(str(transcript))
         return self._encode_text(texts, self.text_encoder, self.tokenizer, max_length, "transcript", device)
 
+    @torch.no_grad()
     def encode_audio_prompt(self, prompts: list[str | None], device) -> tuple[torch.Tensor | None, torch.Tensor | None]:
         """flan-T5 states `[B, 128, 768]` and mask for the rows with a sound prompt."""
         max_length = self.transformer.config.audio_prompt_max_length
@@ -218,36 +313,65 @@ class CineDubPipeline(DiffusionPipeline):
             prompts, self.audio_text_encoder, self.audio_tokenizer, max_length, "audio_prompt", device
         )
 
+    def _progress(self, total: int, desc: str):
+        config = {**self._progress_bar_config} if hasattr(self, "_progress_bar_config") else {}
+        config.setdefault("desc", desc)
+        return tqdm(total=total, **config)
+
+    @torch.no_grad()
     def encode_video(
         self, videos: list, durations: list[float], device, crop: str = "center_crop"
     ) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
-        """CLIP (8 per second, L2-normalised) and Synchformer (24 tokens per second) features of each video file."""
-        from ..media import read_frames
-        from ..video_processor import clip_pixel_values, synchformer_pixel_values
+        """CLIP (8 per second, L2-normalised) and Synchformer (24 tokens per second) features of each video file.
 
+        Frames are resized as they are decoded (uint8, as released), so memory is bounded by the model inputs.
+        """
         if self.image_encoder is None or self.video_encoder is None:
             raise ValueError(
                 "this pipeline has no image_encoder / video_encoder: pass precomputed `clip_embeds` and `sync_embeds`"
             )
         clip_size = self.image_encoder.config.image_size
         sync_size = self.video_encoder.config.image_size
+        transforms = {
+            25: lambda frame: resize_for_synchformer(frame, sync_size, crop),
+            8: lambda frame: resize_for_clip(frame, clip_size),
+        }
         clip_embeds, sync_embeds = [], []
         for video, duration in zip(videos, durations):
-            frames = read_frames(video, rates=(25, 8), duration=duration)
+            frames = read_frames(video, rates=(25, 8), duration=duration, transforms=transforms)
             sync_pixels = synchformer_pixel_values(frames[25], size=sync_size, crop=crop)  # [S, 16, 3, H, W]
             clip_pixels = clip_pixel_values(frames[8], size=clip_size)  # [Tc, 3, H, W]
-            with torch.no_grad():
-                sync = self.video_encoder(sync_pixels[None].to(device, self.video_encoder.dtype))  # [1, S, 8, D]
-                image = self.image_encoder(pixel_values=clip_pixels.to(device, self.image_encoder.dtype)).image_embeds
-            sync_embeds.append(sync[0].flatten(0, 1).float())  # [S * 8, D]
-            clip_embeds.append(torch.nn.functional.normalize(image.float(), dim=-1))  # [Tc, Dc]
+            sync_embeds.append(self._encode_synchformer(sync_pixels, device))  # [S * 8, D]
+            clip_embeds.append(self._encode_clip(clip_pixels, device))  # [Tc, Dc]
         return clip_embeds, sync_embeds
 
+    def _encode_synchformer(self, pixels: torch.Tensor, device) -> torch.Tensor:
+        """`[S, 16, 3, H, W]` segments -> `[S * 8, D]` tokens, a few segments per pass (segments are independent)."""
+        tokens = []
+        with self._progress(len(pixels), "Synchformer segments") as bar:
+            for chunk in pixels.split(SYNCHFORMER_SEGMENTS_PER_PASS):
+                out = self.video_encoder(chunk[None].to(device, self.video_encoder.dtype))  # [1, s, 8, D]
+                tokens.append(out[0].flatten(0, 1).float())
+                bar.update(len(chunk))
+        return torch.cat(tokens)
+
+    def _encode_clip(self, pixels: torch.Tensor, device) -> torch.Tensor:
+        """`[Tc, 3, H, W]` frames -> L2-normalised `[Tc, Dc]` image embeddings."""
+        embeds = []
+        with self._progress(len(pixels), "CLIP frames") as bar:
+            for chunk in pixels.split(CLIP_FRAMES_PER_PASS):
+                image = self.image_encoder(pixel_values=chunk.to(device, self.image_encoder.dtype)).image_embeds
+                embeds.append(torch.nn.functional.normalize(image.float(), dim=-1))
+                bar.update(len(chunk))
+        return torch.cat(embeds)
+
+    @torch.no_grad()
     def encode_reference_audio(self, reference_audio, batch_size: int, generator, device) -> list[torch.Tensor | None]:
         """Pack each row's reference voice(s) as released and encode it with the VAE: `[C, 75]` latents or None.
 
         A row takes one speaker (a path, a waveform, or `(path, start_s, end_s)`) or a list of one or two; a
-        `[B, 1, N]` tensor is taken as already packed waveforms. The VAE noise is drawn over the whole batch at once.
+        `[B, 1, N]` tensor is taken as already packed waveforms. With one generator the VAE noise is drawn over the
+        whole batch at once (as released); with a list, each row draws from its own.
         """
         if reference_audio is None:
             return [None] * batch_size
@@ -267,32 +391,30 @@ class CineDubPipeline(DiffusionPipeline):
             ]
             waves = torch.from_numpy(np.stack(packed))[:, None]
         waves = waves.to(device=device, dtype=self.vae.dtype)
-        with torch.no_grad():
-            posterior = self.vae.encode(waves).latent_dist
-        latents = posterior.sample(generator=generator)  # mean + std * noise
+        posterior = self.vae.encode(waves).latent_dist
+        latents = posterior.sample(generator=_select(generator, present) if isinstance(generator, list) else generator)
         out: list[torch.Tensor | None] = [None] * batch_size
         for j, i in enumerate(present):
             out[i] = latents[j]
         return out
 
-    def prepare_latents(self, batch_size: int, generator, latents, device, dtype) -> torch.Tensor:
-        """Initial noise scaled to the first sigma (x0 = randn * sigma_max, as released)."""
+    def prepare_latents(self, batch_size: int, generator, latents, device) -> torch.Tensor:
+        """Initial noise `[B, C, T]`, unit variance, scaled by the scheduler's `init_noise_sigma` (float32)."""
         cfg = self.transformer.config
         shape = (batch_size, cfg.in_channels, cfg.sample_frames)
         if latents is None:
             latents = randn_tensor(shape, generator=generator, device=device, dtype=torch.float32)
         elif latents.shape != shape:
             raise ValueError(f"`latents` must have shape {shape}, got {tuple(latents.shape)}")
-        sigmas = getattr(self.scheduler, "sigmas", None)
-        scale = float(sigmas[0]) if sigmas is not None and len(sigmas) else float(self.scheduler.init_noise_sigma)
-        return (latents.to(device=device, dtype=torch.float32) * scale).to(dtype)
+        return latents.to(device=device, dtype=torch.float32) * float(self.scheduler.init_noise_sigma)
 
-    def _model_time(self, timestep) -> torch.Tensor:
+    @staticmethod
+    def _model_time(scheduler, timestep) -> torch.Tensor:
         """t for the transformer from the scheduler's own noise level, whatever its timestep numbering."""
-        sigmas, index = getattr(self.scheduler, "sigmas", None), getattr(self.scheduler, "step_index", None)
+        sigmas, index = getattr(scheduler, "sigmas", None), getattr(scheduler, "step_index", None)
         if sigmas is not None and index is not None:
             return model_time(sigmas[index])
-        alphas = self.scheduler.alphas_cumprod[int(timestep)]
+        alphas = scheduler.alphas_cumprod[int(timestep)]
         return model_time(torch.sqrt((1 - alphas) / alphas))
 
     # ------------------------------------------------------------------------------------------------------------------
@@ -310,6 +432,7 @@ class CineDubPipeline(DiffusionPipeline):
         duration: float | list[float] | None = None,
         num_inference_steps: int = 100,
         guidance_scale: float | list[float] | None = None,
+        num_waveforms_per_prompt: int = 1,
         generator: torch.Generator | list[torch.Generator] | None = None,
         latents: torch.Tensor | None = None,
         sync_embeds=None,
@@ -320,7 +443,8 @@ class CineDubPipeline(DiffusionPipeline):
         audio_prompt_attention_mask: torch.Tensor | None = None,
         output_type: str = "np",
         return_dict: bool = True,
-        callback_on_step_end: Callable | None = None,
+        attention_kwargs: dict | None = None,
+        callback_on_step_end: Callable | PipelineCallback | MultiPipelineCallbacks | None = None,
         callback_on_step_end_tensor_inputs: list[str] = ["latents"],  # noqa: B006 (diffusers convention)
         crop: str = "center_crop",
     ) -> CineDubPipelineOutput | tuple:
@@ -330,155 +454,209 @@ class CineDubPipeline(DiffusionPipeline):
             video: a video path (or a list, one per row). Needs `image_encoder` and `video_encoder`, or pass
                 `clip_embeds` / `sync_embeds`.
             transcript: semantic-bundled transcript(s), e.g. `"A man says: <S>Hello.<E>"`; `None` or
-                `"none_speech"` marks a row without speech.
+                `"none_speech"` marks a row without speech. The encoder reads it as written.
             audio_prompt: sound-effect caption(s); `None` or `"clean speech"` marks a row without one.
             reference_audio: the voice(s) to clone, per row: one speaker or a list of two (packed into 3 s as
                 released), or a `[B, 1, N]` tensor of packed waveforms.
             task: "v2a", "v2s" or "v2sa" (per row or for all); inferred from what each row has when omitted.
             duration: seconds of each clip (default: the video's, else the model's window). The model always
-                generates its whole window with `seconds_total = min(duration, window)`; the output is trimmed.
+                generates its whole window with `seconds_total = min(duration, window)`; the output is trimmed. A clip
+                may last the window plus one source frame.
             num_inference_steps: denoising steps (the released demo uses 100).
             guidance_scale: classifier-free guidance; `None` is the released default per task (2.5 for v2a, 7.0 for
-                speech).
-            generator: for reproducibility. The reference-voice VAE noise is drawn first, then the initial noise.
-            latents: `[B, C, T]` unit-variance initial noise (scaled by the first sigma here).
+                speech). Rows at or below 1 take the conditional prediction alone.
+            num_waveforms_per_prompt: takes per row, each from its own noise (outputs are row-major).
+            generator: one generator, or one per waveform (rows x takes), for reproducibility. The reference-voice
+                VAE noise is drawn first, then the initial noise, then the sampler's noise (as released).
+            latents: `[B * takes, C, T]` unit-variance initial noise (scaled by the scheduler's `init_noise_sigma`).
             sync_embeds / clip_embeds: per-row `[T_i, D]` features (24 / 8 per second) or padded `[B, T, D]`.
             transcript_embeds / audio_prompt_embeds (+ masks): encoder states for every row; the text lists, if
                 also given, only mark the rows without a transcript / prompt.
             output_type: "np", "pt" or "latent".
-            callback_on_step_end: `fn(pipe, step, timestep, callback_kwargs) -> dict` after each step.
+            attention_kwargs: passed to the transformer's attention (e.g. `{"scale": 0.5}` for a LoRA's strength).
+            callback_on_step_end: `fn(pipe, step, timestep, callback_kwargs) -> dict` after each step, or a
+                diffusers `PipelineCallback` / `MultiPipelineCallbacks`. `callback_kwargs` holds the tensors named in
+                `callback_on_step_end_tensor_inputs` (`latents` and the condition tensors, full batch).
             crop: how video frames reach the Synchformer: "center_crop" (released) or "pad" (letterbox).
 
         Returns:
-            `CineDubPipelineOutput` with `audios` trimmed to each row's duration and `sample_rate`.
+            `CineDubPipelineOutput`: `audios` `[B * takes, 1, samples]`, zero past each row's `audio_lengths` (a row is
+            trimmed to its duration), and `sample_rate`; or the latents with `output_type="latent"`.
         """
+        if isinstance(callback_on_step_end, PipelineCallback | MultiPipelineCallbacks):
+            callback_on_step_end_tensor_inputs = callback_on_step_end.tensor_inputs
         device = self._execution_device
-        if clip_embeds is None or sync_embeds is None:
-            if video is None:
-                raise ValueError("give a `video`, or its precomputed `clip_embeds` and `sync_embeds`")
-            videos = video if isinstance(video, list | tuple) else [video]
-            if duration is None:
-                from ..media import video_duration
 
-                duration = [video_duration(v) for v in videos]
-            durations = [float(d) for d in _rows(duration, len(videos), "duration")]
-            self._check_durations(durations)
-            clip_embeds, sync_embeds = self.encode_video(videos, durations, device, crop=crop)
-        batch_size = clip_embeds.shape[0] if isinstance(clip_embeds, torch.Tensor) else len(clip_embeds)
-
-        transcripts = [None if is_no_transcript(t) else t for t in _rows(transcript, batch_size, "transcript")]
+        # 0. Rows: what each row has
+        videos = None if video is None else list(video) if isinstance(video, list | tuple) else [video]
+        use_video = clip_embeds is None or sync_embeds is None
+        if use_video and videos is None:
+            raise ValueError("give a `video`, or its precomputed `clip_embeds` and `sync_embeds`")
+        if videos is not None:
+            batch_size = len(videos)
+        else:
+            batch_size = clip_embeds.shape[0] if isinstance(clip_embeds, torch.Tensor) else len(clip_embeds)
+        transcripts = _rows(transcript, batch_size, "transcript")
+        prompts = _rows(audio_prompt, batch_size, "audio_prompt")
+        has_transcript = [_has_text(t, is_no_transcript) for t in transcripts]
+        has_prompt = [_has_text(p, is_no_sound_prompt) for p in prompts]
         if transcript_embeds is not None and transcript is None:
-            transcripts = [_PRECOMPUTED] * batch_size
-        prompts = [None if is_no_sound_prompt(p) else p for p in _rows(audio_prompt, batch_size, "audio_prompt")]
+            has_transcript = [True] * batch_size  # precomputed states for every row
         if audio_prompt_embeds is not None and audio_prompt is None:
-            prompts = [_PRECOMPUTED] * batch_size
-        tasks = [t if t is not None else self._infer_task(tr, p)
-                 for t, tr, p in zip(_rows(task, batch_size, "task"), transcripts, prompts)]  # fmt: skip
-        durations = [
-            float(d) if d is not None else self.window_seconds for d in _rows(duration, batch_size, "duration")
-        ]
-        self.check_inputs(
-            batch_size, transcripts, prompts, tasks, durations, output_type, callback_on_step_end_tensor_inputs
-        )
-        guidance = [g if g is not None else DEFAULT_GUIDANCE[t]
-                    for g, t in zip(_rows(guidance_scale, batch_size, "guidance_scale"), tasks)]  # fmt: skip
+            has_prompt = [True] * batch_size
+        if duration is None and videos is not None:
+            duration = [video_duration(v) for v in videos]
+        durations = [self.window_seconds if d is None else float(d) for d in _rows(duration, batch_size, "duration")]
+        frame_seconds = [1 / video_frame_rate(v) for v in videos] if videos is not None else [0.0] * batch_size
+        guidance = _rows(guidance_scale, batch_size, "guidance_scale")
 
-        # 1. Encode (once per call)
-        if transcript_embeds is None:
-            transcript_embeds, transcript_attention_mask = self.encode_transcript(transcripts, device)
-        if audio_prompt_embeds is None:
-            audio_prompt_embeds, audio_prompt_attention_mask = self.encode_audio_prompt(prompts, device)
-        references = self.encode_reference_audio(reference_audio, batch_size, generator, device)
-        # 2. Prepare latents (after the reference noise, as released)
-        self._num_inference_steps = num_inference_steps
-        self.scheduler.set_timesteps(num_inference_steps, device=device)
-        dtype = self.transformer.dtype
-        latents = self.prepare_latents(batch_size, generator, latents, device, torch.float32)
-
-        # 3. Rows with and without a reference voice run as separate groups: each row gets what it would alone.
-        groups = [[i for i in range(batch_size) if (references[i] is not None) == has] for has in (False, True)]
-        groups = [g for g in groups if g]
-        self._num_timesteps = len(self.scheduler.timesteps)
+        # 1. Check inputs (before any encoder runs)
+        tasks = self.check_inputs(
+            batch_size, transcripts, has_transcript, has_prompt, _rows(task, batch_size, "task"), durations,
+            frame_seconds, guidance, num_inference_steps, num_waveforms_per_prompt, generator, output_type,
+            callback_on_step_end_tensor_inputs,
+        )  # fmt: skip
+        self._guidance_scale = [g if g is not None else DEFAULT_GUIDANCE[t] for g, t in zip(guidance, tasks)]
+        self._attention_kwargs = attention_kwargs
         self._interrupt = False
-        with self.progress_bar(total=self._num_timesteps * len(groups)) as progress_bar:
-            for rows in groups:
-                index = torch.tensor(rows, device=device)
-                conditions = self.transformer.embed_conditions(
-                    audio_prompt_embeds=None if audio_prompt_embeds is None else audio_prompt_embeds[index],
-                    audio_prompt_attention_mask=None
-                    if audio_prompt_attention_mask is None
-                    else audio_prompt_attention_mask[index],
-                    transcript_embeds=None if transcript_embeds is None else transcript_embeds[index],
-                    transcript_attention_mask=None
-                    if transcript_attention_mask is None
-                    else transcript_attention_mask[index],
-                    clip_embeds=clip_embeds[index]
-                    if isinstance(clip_embeds, torch.Tensor)
-                    else [clip_embeds[i] for i in rows],
-                    sync_embeds=sync_embeds[index]
-                    if isinstance(sync_embeds, torch.Tensor)
-                    else [sync_embeds[i] for i in rows],
-                    seconds_start=torch.zeros(len(rows)),
-                    seconds_total=torch.tensor([min(durations[i], self.window_seconds) for i in rows]),
-                    reference_latents=torch.stack([references[i] for i in rows])
-                    if references[rows[0]] is not None
-                    else None,
-                    audio_prompt_is_null=torch.tensor([prompts[i] is None for i in rows]),
-                    transcript_is_null=torch.tensor([transcripts[i] is None for i in rows]),
-                ).to(device=device, dtype=dtype)
-                scale = torch.tensor([guidance[i] for i in rows], device=device).view(-1, 1, 1)
-                latents[index] = self._denoise(latents[index], conditions, scale, generator, progress_bar,
-                                               callback_on_step_end, callback_on_step_end_tensor_inputs)  # fmt: skip
 
-        # 4. Decode and trim
+        # 2. Encode (once per call)
+        if use_video:
+            clip_embeds, sync_embeds = self.encode_video(videos, durations, device, crop=crop)
+        if transcript_embeds is None:
+            texts = [t if has else None for t, has in zip(transcripts, has_transcript)]
+            transcript_embeds, transcript_attention_mask = self.encode_transcript(texts, device)
+        if audio_prompt_embeds is None:
+            texts = [p if has else None for p, has in zip(prompts, has_prompt)]
+            audio_prompt_embeds, audio_prompt_attention_mask = self.encode_audio_prompt(texts, device)
+        references = self.encode_reference_audio(
+            reference_audio, batch_size, self._prompt_generators(generator, num_waveforms_per_prompt), device
+        )
+        # Rows with and without a reference voice are embedded as separate groups (each as it would be alone); the
+        # reference latents stay apart from the other conditions until a group's step.
+        groups = [[i for i in range(batch_size) if (references[i] is not None) == has] for has in (False, True)]
+        row_conditions: list[CineDubConditions | None] = [None] * batch_size
+        for rows in (rows for rows in groups if rows):
+            conditions = self.transformer.embed_conditions(
+                audio_prompt_embeds=_select(audio_prompt_embeds, rows),
+                audio_prompt_attention_mask=_select(audio_prompt_attention_mask, rows),
+                transcript_embeds=_select(transcript_embeds, rows),
+                transcript_attention_mask=_select(transcript_attention_mask, rows),
+                clip_embeds=_select(clip_embeds, rows),
+                sync_embeds=_select(sync_embeds, rows),
+                seconds_start=torch.zeros(len(rows)),
+                seconds_total=torch.tensor([min(durations[i], self.window_seconds) for i in rows]),
+                audio_prompt_is_null=torch.tensor([not has_prompt[i] for i in rows]),
+                transcript_is_null=torch.tensor([not has_transcript[i] for i in rows]),
+            )
+            for j, i in enumerate(rows):
+                row_conditions[i] = conditions.select([j])
+
+        # 3. Prepare timesteps and latents: each row repeated for its takes (row-major)
+        takes = num_waveforms_per_prompt
+        waveform_rows = [i for i in range(batch_size) for _ in range(takes)]
+        conditions = CineDubConditions.cat([row_conditions[i] for i in waveform_rows])
+        conditions = conditions.to(device=device, dtype=self.transformer.dtype)
+        reference_latents = {w: references[i] for w, i in enumerate(waveform_rows) if references[i] is not None}
+        self._guidance_scale = [self._guidance_scale[i] for i in waveform_rows]
+        if len(set(self._guidance_scale)) == 1:
+            self._guidance_scale = self._guidance_scale[0]
+        durations = [durations[i] for i in waveform_rows]
+        self.scheduler.set_timesteps(num_inference_steps, device=device)
+        timesteps = self.scheduler.timesteps
+        self._num_timesteps = len(timesteps)
+        latents = self.prepare_latents(len(waveform_rows), generator, latents, device)
+
+        # 4. Denoise: one timestep loop; each group steps its own copy of the scheduler (multistep solvers keep
+        # per-trajectory history), so callbacks see the whole batch at every step.
+        groups = [[w for w in range(len(waveform_rows)) if (w in reference_latents) == has] for has in (False, True)]
+        groups = [rows for rows in groups if rows]
+        schedulers = [copy.deepcopy(self.scheduler) for _ in groups]
+        step_kwargs = [self._step_kwargs(_select(generator, rows) if isinstance(generator, list) else generator)
+                       for rows in groups]  # fmt: skip
+        group_references = [
+            torch.stack([reference_latents[w] for w in rows]).to(device, self.transformer.dtype)
+            if rows[0] in reference_latents
+            else None
+            for rows in groups
+        ]
+        with self.progress_bar(total=len(timesteps)) as progress_bar, warnings.catch_warnings():
+            # torchsde's Brownian tree warns about float32 rounding at the interval ends (ts within 1e-7 of them)
+            warnings.filterwarnings("ignore", message="Should have t[ab][<>]=t[01]", module="torchsde")
+            for step, t in enumerate(timesteps):
+                if self.interrupt:
+                    break
+                for rows, scheduler, kwargs, reference in zip(groups, schedulers, step_kwargs, group_references):
+                    index = torch.tensor(rows, device=device)
+                    group = replace(conditions.select(index), reference_latents=reference)
+                    latents[index] = self._denoise_step(scheduler, latents[index], t, group, rows, kwargs)
+                if callback_on_step_end is not None:
+                    latents, conditions = self._run_callback(
+                        callback_on_step_end, callback_on_step_end_tensor_inputs, step, t, latents, conditions
+                    )
+                progress_bar.update()
+
+        # 5. Decode and trim
+        lengths = [round(min(d, self.window_seconds) / self.window_seconds * self._window_samples) for d in durations]
         if output_type == "latent":
             audios = latents
         else:
-            audio = self.vae.decode(latents.to(self.vae.dtype)).sample.float()  # [B, 1, window samples]
-            lengths = [round(d / self.window_seconds * audio.shape[-1]) for d in durations]
-            trimmed = [audio[i, :, :n] for i, n in enumerate(lengths)]
-            if len(set(lengths)) == 1:
-                audios = torch.stack(trimmed)
-                audios = audios.cpu().numpy() if output_type == "np" else audios
-            else:
-                audios = [a.cpu().numpy() if output_type == "np" else a for a in trimmed]
+            audios = self.vae.decode(latents.to(self.vae.dtype)).sample.float()  # [B, 1, window samples]
+            keep = torch.arange(audios.shape[-1], device=audios.device)[None, :] < torch.tensor(lengths)[:, None]
+            audios = (audios * keep[:, None].to(audios.device))[..., : max(lengths)]
+            audios = audios.cpu().numpy() if output_type == "np" else audios
         self.maybe_free_model_hooks()
         if not return_dict:
             return (audios,)
-        return CineDubPipelineOutput(audios=audios, sample_rate=self.sample_rate)
+        return CineDubPipelineOutput(audios=audios, sample_rate=self.sample_rate, audio_lengths=lengths)
 
-    def _denoise(self, latents, conditions, scale, generator, progress_bar, callback, callback_inputs):
-        """The scheduler loop for one group of rows, CFG as one batched [cond; null] pass."""
-        self.scheduler.set_timesteps(self._num_inference_steps, device=latents.device)
-        use_cfg = bool((scale != 1).any())
-        batched = CineDubConditions.cat([conditions, conditions.null()]) if use_cfg else conditions
+    @property
+    def _window_samples(self) -> int:
+        cfg = self.transformer.config
+        return cfg.sample_frames * math.prod(self.vae.config.downsampling_ratios)
+
+    @staticmethod
+    def _prompt_generators(generator, takes: int):
+        """One generator per prompt row (its first take's) from a per-waveform list; a single one as it is."""
+        return generator[::takes] if isinstance(generator, list) else generator
+
+    def _denoise_step(self, scheduler, latents, t, conditions: CineDubConditions, rows: list[int], step_kwargs):
+        """One scheduler step for one group of rows, CFG as one batched [cond; null] pass."""
+        model_input = scheduler.scale_model_input(latents, t)
+        time = self._model_time(scheduler, t).to(latents.device).expand(latents.shape[0])
         dtype = self.transformer.dtype
-        step_kwargs = self._step_kwargs(generator)  # once per call, not per step
-        for i, t in enumerate(self.scheduler.timesteps):
-            if self.interrupt:
-                break
-            model_input = self.scheduler.scale_model_input(latents, t)
-            time = self._model_time(t).to(latents.device).expand(latents.shape[0])
-            if use_cfg:
-                v_cond, v_null = (
-                    self.transformer(torch.cat([model_input, model_input]).to(dtype), torch.cat([time, time]), batched)
-                    .sample.float()
-                    .chunk(2)
-                )
-                v = v_null + (v_cond - v_null) * scale
-            else:
-                v = self.transformer(model_input.to(dtype), time, batched).sample.float()
-            latents = self.scheduler.step(v, t, latents, **step_kwargs, return_dict=False)[0]
-            if callback is not None:
-                step_tensors = {"latents": latents}
-                outputs = callback(self, i, t, {k: step_tensors[k] for k in callback_inputs})
-                latents = outputs.pop("latents", latents)
-            progress_bar.update()
-        return latents
+        guidance = self._guidance_scale
+        scale = [guidance[w] for w in rows] if isinstance(guidance, list) else [guidance] * len(rows)
+        scale = torch.tensor(scale, device=latents.device, dtype=torch.float32).view(-1, 1, 1)
+        if bool((scale > 1).any()):
+            batched = CineDubConditions.cat([conditions, conditions.null()])
+            v_cond, v_null = (
+                self.transformer(
+                    torch.cat([model_input, model_input]).to(dtype),
+                    torch.cat([time, time]),
+                    batched,
+                    attention_kwargs=self.attention_kwargs,
+                )  # fmt: skip
+                .sample.float()
+                .chunk(2)
+            )
+            v = torch.where(scale > 1, v_null + (v_cond - v_null) * scale, v_cond)
+        else:
+            v = self.transformer(
+                model_input.to(dtype), time, conditions, attention_kwargs=self.attention_kwargs
+            ).sample.float()
+        return scheduler.step(v, t, latents, **step_kwargs, return_dict=False)[0]
+
+    def _run_callback(self, callback, tensor_inputs, step, t, latents, conditions):
+        tensors = {"latents": latents, **{name: getattr(conditions, name) for name in CONDITION_TENSORS}}
+        outputs = callback(self, step, t, {name: tensors[name] for name in tensor_inputs})
+        latents = outputs.pop("latents", latents)
+        changed = {name: outputs[name] for name in CONDITION_TENSORS if name in outputs}
+        if changed:
+            conditions = replace(conditions, **changed)
+        return latents, conditions
 
     def _step_kwargs(self, generator) -> dict:
-        """Pass `generator` to schedulers whose `step` takes one (the SDE samplers)."""
-        import inspect
-
+        """Pass `generator` (one, or a list with one per row) to schedulers whose `step` takes one (SDE samplers)."""
         accepts = "generator" in inspect.signature(self.scheduler.step).parameters
-        return {"generator": generator} if accepts and not isinstance(generator, list) else {}
+        return {"generator": generator} if accepts and generator is not None else {}

@@ -12,10 +12,12 @@ class CineDubPipelineOutput(BaseOutput):
     """Output of `CineDubPipeline`.
 
     Args:
-        audios: `[B, 1, samples]` waveforms trimmed to each row's duration (a list of `[1, samples_i]` when the rows'
-            durations differ), or the latents `[B, C, T]` with `output_type="latent"`.
+        audios: `[B, 1, samples]` waveforms (numpy or torch), `samples` the longest row's; each row is its clip's
+            duration long (`audio_lengths`) and zero after it. With `output_type="latent"`, the latents `[B, C, T]`.
         sample_rate: samples per second of `audios`.
+        audio_lengths: samples of each row's clip (`audios[i, :, :audio_lengths[i]]` is row i trimmed).
     """
 
-    audios: np.ndarray | torch.Tensor | list
+    audios: np.ndarray | torch.Tensor
     sample_rate: int
+    audio_lengths: list[int] | None = None
