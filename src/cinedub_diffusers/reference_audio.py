@@ -1,10 +1,15 @@
 """Packing one or two reference voices into the released 3 s prompt (OFFICIAL_REFERENCE section 7).
 
-Each file is peak-normalised as a whole (`x / (max|x| + 1e-8)`), then cut to `[start, end]` seconds if given.
+Each file is peak-normalised as a whole (`x / (max|x| + 1e-8)`), then cut to samples
+`[max(0, int(start * 16000)), int(end * 16000))` if `(start, end)` seconds are given.
 One speaker: the first 48,000 samples (3 s at 16 kHz), zero-padded. Two speakers: each is capped at 32,000 samples;
-if both caps reach 24,000 they get 24,000 each; if the caps fit in 48,000 each keeps its cap; otherwise the shorter
-keeps its cap and the longer fills to 48,000. Lengths are floored to multiples of 640 (one latent frame), taken from
-the start, concatenated `[speaker 1][speaker 2]` and zero-padded to 48,000. Entries past the second are ignored.
+if both caps reach the even split they get it each; if the caps fit in 48,000 each keeps its cap; otherwise the
+shorter keeps its cap and the longer fills to 48,000. Lengths are floored to multiples of 640 (one latent frame), taken
+from the start, concatenated `[speaker 1][speaker 2]` and zero-padded to 48,000. Entries past the second are ignored.
+
+Every budget is a whole number of 640-sample blocks, computed as released: `int(seconds * 16000 / 640) * 640`. So
+the even split of 1.5 s is 37 blocks, 23,680 samples (not 24,000): two speakers of 23,680 and 30,000 samples get
+23,680 each, not 23,680 and 24,320.
 """
 
 from __future__ import annotations
@@ -16,9 +21,17 @@ import numpy as np
 
 from .media import SAMPLE_RATE, load_audio
 
-PROMPT_SAMPLES = 48000
-SPEAKER_CAP, SPLIT = 32000, 24000
-HOP = 640
+HOP = 640  # one latent frame of the VAE
+
+
+def _blocks(seconds: float) -> int:
+    """A budget of `seconds`, in whole 640-sample blocks at 16 kHz (the released constants' rule)."""
+    return int(seconds * SAMPLE_RATE / HOP) * HOP
+
+
+PROMPT_SAMPLES = _blocks(3.0)  # 48000
+SPEAKER_CAP = _blocks(2.0)  # 32000
+SPLIT = _blocks(1.5)  # 23680: the even split of two speakers (1.5 s is 37.5 blocks, truncated)
 
 ReferenceEntry = str | os.PathLike | np.ndarray | tuple | list
 
@@ -32,7 +45,7 @@ def _load_entry(entry: ReferenceEntry) -> np.ndarray:
     audio = np.asarray(audio, dtype=np.float32).reshape(-1)
     audio = audio / (np.abs(audio).max() + 1e-8)
     if start is not None:
-        audio = audio[int(start * SAMPLE_RATE) : int(end * SAMPLE_RATE)]
+        audio = audio[max(0, int(float(start) * SAMPLE_RATE)) : int(float(end) * SAMPLE_RATE)]
     return audio
 
 
