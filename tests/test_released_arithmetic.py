@@ -245,8 +245,9 @@ def _kept_samples(out) -> list[int]:
 
 def test_clip_frame_count_for_every_grid_duration_near_a_frame_matches_the_released_reader(tmp_path):
     video = make_test_video(tmp_path / "ten_seconds.mp4", seconds=10.0, fps=8, size=(16, 16), audio=False)
-    # the count int(d * 8) can only flip where d * 8 is near a whole number: every such grid duration, and a sample
-    near_a_frame = [k / 100 for k in range(1, 1001) if (8 * k) % 100 in (0, 4, 8, 92, 96) or k % 25 == 3]
+    # the count int(d * 8) can only flip where d * 8 is near a whole number: every such grid duration, and a sample.
+    # Below 1/8 s the released reader gets no frame at all and fails the batch ("Failed to read video").
+    near_a_frame = [k / 100 for k in range(13, 1001) if (8 * k) % 100 in (0, 4, 8, 92, 96) or k % 25 == 3]
     assert len(near_a_frame) > 200
     for duration in near_a_frame:
         frames = read_frames(video, rates=(8,), duration=duration)[8]
