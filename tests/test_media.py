@@ -11,13 +11,13 @@ from cinedub_diffusers.testing import bright_column, make_test_video
 
 
 @pytest.mark.parametrize("fps", [25, 30, 60])
-def test_frames_at_a_rate_are_the_first_at_or_after_each_tick(tmp_path, fps):
+def test_frames_at_a_rate_are_the_frame_shown_at_each_tick(tmp_path, fps):
     path = make_test_video(tmp_path / "v.mp4", seconds=2.0, fps=fps, size=(160, 96))
     frames = read_frames(path, rates=(25, 8))
     assert frames[25].shape == (50, 96, 160, 3) and frames[8].shape == (16, 96, 160, 3)
     for rate in (25, 8):
         for i, image in enumerate(frames[rate]):
-            k = int(np.ceil(i / rate * fps - 1e-6))  # index of the first source frame at or after the tick
+            k = int(fps * (i / rate) + 1e-5)  # the released rule: source frame floor(fps * t + 1e-5)
             assert bright_column(image) == (k * 7) % 160, (rate, i)
 
 
@@ -27,10 +27,12 @@ def test_variable_frame_rate(tmp_path):
     while t < 2.0 - 1e-9:
         times.append((t, k))
         t, k = t + (0.5 if k % 2 == 0 else 1.5) / 20, k + 1
-    frames = read_frames(path, rates=(25,), duration=2.0)[25]
-    for i, image in enumerate(frames):
-        expected = next((k for time, k in times if time >= i / 25 - 1e-6), times[-1][1])
-        assert bright_column(image) == (expected * 7) % 160, i
+    images = read_frames(path, rates=(25,), duration=2.0)[25]
+    frames = [bright_column(image) * 23 % 160 for image in images]  # k from (k * 7) % 160: 7 * 23 = 1 (mod 160)
+    shown = [[k for time, k in times if time <= i / 25 + 1e-6][-1] for i in range(50)]  # the frame shown at the tick
+    # ffmpeg's constant-rate conversion at the tbr (40/s here), which the released reader reads (test_frame_sampling
+    # checks this clip tick for tick against moviepy), shows each frame within one slot of its time
+    assert len(frames) == 50 and frames == sorted(frames) and all(abs(f - s) <= 1 for f, s in zip(frames, shown))
 
 
 @pytest.mark.parametrize("size", [(96, 160), (102, 58)], ids=["portrait", "small-even"])
@@ -90,7 +92,7 @@ def test_clear_errors(tmp_path):
     with pytest.raises(FileNotFoundError, match="video: no such file"):
         read_frames(tmp_path / "missing.mp4", rates=(25,))
     (tmp_path / "notes.mp4").write_text("this is not a video")
-    with pytest.raises(ValueError, match="is not a media file"):
+    with pytest.raises(ValueError, match="notes.mp4: container: not a media file"):
         read_frames(tmp_path / "notes.mp4", rates=(25,))
     write_wav(tmp_path / "tone.wav", np.zeros(1600, np.float32))
     with pytest.raises(ValueError, match="has no video stream"):

@@ -5,9 +5,11 @@ from __future__ import annotations
 import heapq
 import io
 import os
-from collections.abc import Iterable, Iterator
+from collections import deque
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass
+from fractions import Fraction
 from pathlib import Path
 
 import av
@@ -45,17 +47,17 @@ def load_audio(path: str | os.PathLike, sample_rate: int = SAMPLE_RATE, argument
     Channels are averaged, as the released loader does.
     """
     path = _check_file(path, argument)
-    try:
-        with av.open(str(path)) as container:
-            if not container.streams.audio:
-                raise ValueError(f"{argument}: {path} has no audio track")
-            stream = container.streams.audio[0]
+    with _open_media(path, argument) as container:
+        if not container.streams.audio:
+            raise ValueError(f"{argument}: {path} has no audio track")
+        stream = container.streams.audio[0]
+        try:
             # float planar at the target rate, channels kept (then averaged, as the released loader does)
             resampler = av.AudioResampler(format="fltp", layout=stream.layout.name, rate=sample_rate)
             chunks = [f.to_ndarray() for frame in container.decode(stream) for f in resampler.resample(frame)]
             chunks += [f.to_ndarray() for f in resampler.resample(None)]
-    except (av.error.InvalidDataError, UnicodeDecodeError):
-        raise ValueError(f"{argument}: {path} is not a media file PyAV can read") from None
+        except av.error.FFmpegError as error:
+            raise ValueError(f"{argument}: {path}: {_describe(stream)}: {_av_problem(error)}") from None
     if not chunks:
         raise ValueError(f"{argument}: {path} holds no audio samples")
     return np.concatenate(chunks, axis=1).mean(axis=0).astype(np.float32)
@@ -77,69 +79,372 @@ def write_wav(path: str | os.PathLike, audio: np.ndarray, sample_rate: int = SAM
 SYNCHFORMER_SEGMENT_SECONDS = 16 / 25  # one Synchformer segment: 16 frames at 25 fps
 
 
+def _av_problem(error: av.error.FFmpegError) -> str:
+    """FFmpeg's message for a PyAV error, with the libav call PyAV names and libav's last log line when there are."""
+    message = error.strerror or f"error {error.errno}"
+    if isinstance(error.filename, str) and error.filename.endswith("()"):  # e.g. "avcodec_send_packet()"
+        message = f"{message} in {error.filename}"
+    if error.log and str(error.log[2]).strip():
+        message = f"{message} ({str(error.log[2]).strip()})"
+    return message
+
+
+def _describe(stream) -> str:
+    """`video stream #0 (h264)`: how an error names the stream it happened in."""
+    codec = stream.codec_context.name if stream.codec_context is not None else "no decoder"
+    return f"{stream.type} stream #{stream.index} ({codec})"
+
+
+def _open_media(path: Path, argument: str):
+    """`av.open`, with any PyAV error as one line naming the argument and the file."""
+    try:
+        return av.open(str(path))
+    except UnicodeDecodeError:
+        raise ValueError(f"{argument}: {path}: container: not a media file PyAV can read") from None
+    except av.error.FFmpegError as error:
+        what = "not a media file PyAV can read: " if isinstance(error, av.error.InvalidDataError) else ""
+        raise ValueError(f"{argument}: {path}: container: {what}{_av_problem(error)}") from None
+
+
 def _open_video(path: str | os.PathLike, argument: str):
     path = _check_file(path, argument)
-    try:
-        container = av.open(str(path))
-    except (av.error.InvalidDataError, UnicodeDecodeError):
-        raise ValueError(f"{argument}: {path} is not a media file PyAV can read") from None
+    container = _open_media(path, argument)
     if not container.streams.video:
         container.close()
         raise ValueError(f"{argument}: {path} has no video stream")
     return path, container
 
 
+# Frames are read as the released code reads them, with moviepy 1.0.3: `clip.get_frame(i / fps)` for
+# `i < int(clip.duration * fps)`. moviepy reads ffmpeg's constant-rate output (`ffmpeg -i FILE -f image2pipe ...`:
+# -vsync cfr at the stream's guessed frame rate, time counted from the file's start time) and returns pipe frame
+# `int(clip.fps * t + 1e-5)` (past the end, the last one it read), where `clip.fps` is the tbr ffmpeg prints (snapped to
+# x*1000/1001) and `clip.duration` the "Duration:" it prints (to 1/100 s). `_ConstantRateSlots` replays that
+# conversion on the decoded frames' timestamps: on a constant-rate source, tick t takes source frame
+# floor(fps * t + 1e-5), the frame shown at t; on a variable-rate one, the frame ffmpeg's conversion shows at t.
+# Only when the tbr is not the pipe's rate (a variable-rate stream whose timestamps fit no rate up to 210/s, say tbr
+# 90000) does moviepy index the pipe at another rate. Where every tick then jumps over 100 frames, moviepy restarts
+# ffmpeg with a seek at each tick and returns the first frame at or after t, which `_ShownAt` reproduces; otherwise
+# it would run off the pipe's end, and `_ShownAt` takes the frame shown at t, measured from the first frame.
+
+_MOVIEPY_SNAPPED = (23, 24, 25, 30, 50)  # moviepy replaces a frame rate within 0.01 of x*1000/1001 by x*1000/1001
+_REORDER_WINDOW = 4  # frames held back to hand them on in presentation order (packed B-frames come out of order)
+
+
+@dataclass(frozen=True)
+class _Timeline:
+    duration: float | None  # moviepy's clip.duration: the container's, to 1/100 s
+    fps: float  # moviepy's clip.fps: the tbr ffmpeg prints, snapped
+    rate: Fraction  # the rate of ffmpeg's constant-rate output (av_guess_frame_rate)
+    origin: int  # microseconds: ffmpeg's input start time, which it subtracts from every timestamp
+
+
+def _printed_seconds(microseconds: int) -> float:
+    """A duration as ffmpeg prints it ("Duration: 00:00:02.56", to the nearest 1/100 s) and moviepy parses it back."""
+    seconds, rest = divmod(microseconds + 5000, 1_000_000)
+    minutes, seconds = divmod(seconds, 60)
+    hours, minutes = divmod(minutes, 60)
+    parts = (float(hours), float(minutes), float(f"{seconds}.{100 * rest // 1_000_000:02d}"))
+    return sum(factor * part for factor, part in zip((1, 60, 3600), reversed(parts)))  # moviepy's cvsecs
+
+
+def _printed_frame_rate(rate: Fraction) -> float:
+    """A frame rate as ffmpeg prints it ("29.97 tbr", dump.c print_fps) and moviepy 1.0.3 parses and snaps it."""
+    value = float(rate)
+    hundredths = int(np.rint(np.float32(value * 100)))  # lrintf
+    if not hundredths:
+        fps = float(f"{value:1.4f}")
+    elif hundredths % 100:
+        fps = float(f"{value:3.2f}")
+    elif hundredths % 100_000:
+        fps = float(f"{value:1.0f}")
+    else:
+        fps = float(f"{value / 1000:1.0f}") * 1000
+    coef = 1000.0 / 1001.0
+    for x in _MOVIEPY_SNAPPED:
+        if fps != x and abs(fps - x * coef) < 0.01:
+            fps = x * coef
+    return fps
+
+
+def _timeline(container, stream) -> _Timeline:
+    if container.duration is not None:
+        duration = _printed_seconds(container.duration)
+    elif stream.duration is not None and stream.time_base is not None:
+        duration = _printed_seconds(int(round(stream.duration * stream.time_base * 1_000_000)))
+    else:
+        duration = None
+    tbr = stream.base_rate or stream.average_rate  # moviepy reads the tbr, else the fps
+    return _Timeline(
+        duration=duration,
+        fps=_printed_frame_rate(Fraction(tbr)) if tbr else 25.0,
+        rate=Fraction(stream.guessed_rate) if stream.guessed_rate else Fraction(25),  # ffmpeg's fallback is 25
+        origin=container.start_time if container.start_time is not None else 0,
+    )
+
+
+def _follows_pipe(timeline: _Timeline) -> bool:
+    """Whether moviepy's frame rate is the rate of the pipe it reads (always, but for some variable-rate streams)."""
+    return abs(timeline.fps / float(timeline.rate) - 1) < 1e-3
+
+
+def _slots(container, stream, timeline: _Timeline, rates: tuple[float, ...]) -> _ConstantRateSlots | _ShownAt:
+    if _follows_pipe(timeline):
+        return _ConstantRateSlots(timeline.rate, stream.time_base, timeline.origin, len(container.streams) == 1)
+    if all(timeline.fps / rate > 101 for rate in rates):  # moviepy seeks at every tick (a jump of over 100 frames)
+        return _ShownAt(stream.time_base, origin=timeline.origin)
+    return _ShownAt(stream.time_base)
+
+
+def _probe(path: str | os.PathLike, argument: str) -> tuple[Path, _Timeline]:
+    path, container = _open_video(path, argument)
+    with container:
+        return path, _timeline(container, container.streams.video[0])
+
+
 def video_duration(path: str | os.PathLike, argument: str = "video") -> float:
-    """Seconds of the video stream (the container's duration when the stream does not say)."""
+    """The released clip duration: the container's duration to 1/100 s, as ffmpeg prints it and moviepy reads it
+    (the video stream's when the container states none)."""
+    path, timeline = _probe(path, argument)
+    if timeline.duration is None:
+        raise ValueError(f"{argument}: {path} does not state its duration")
+    return timeline.duration
+
+
+def video_start_time(path: str | os.PathLike, argument: str = "video") -> float:
+    """Seconds on the file's timeline where tick 0 of `read_frames` (and so sample 0 of a dub) lies, as ffmpeg counts:
+    the file's start time (the earliest start of its streams: when the audio starts before the video, the first frame
+    shows from then on), or, in a file holding only the video stream (or a stream moviepy does not read at its
+    pipe's rate), the first frame's time."""
     path, container = _open_video(path, argument)
     with container:
         stream = container.streams.video[0]
-        if stream.duration is not None and stream.time_base is not None:
-            return float(stream.duration * stream.time_base)
-        if container.duration is not None:
-            return container.duration / 1e6
-    raise ValueError(f"{argument}: {path} does not state its duration")
+        timeline = _timeline(container, stream)
+        slots = _slots(container, stream, timeline, (25, 8))  # the released rates
+        try:
+            if next(_pipe(container, stream, slots), None) is None:
+                raise ValueError(f"{argument}: {path}: {_describe(stream)}: no decodable video frames")
+        except av.error.FFmpegError as error:
+            raise ValueError(f"{argument}: {path}: {_describe(stream)}: {_av_problem(error)}") from None
+        if isinstance(slots, _ShownAt):
+            return float(slots.start * slots.out_base)
+        return timeline.origin / 1_000_000 + float(slots.start * slots.out_base)
+
+
+def video_frame_rate(path: str | os.PathLike, argument: str = "video") -> float:
+    """The released clip frame rate (moviepy's `clip.fps`): ffmpeg's printed tbr, snapped to x*1000/1001 for x in
+    23, 24, 25, 30, 50. Tick t takes pipe frame int(rate * t + 1e-5)."""
+    return _probe(path, argument)[1].fps
+
+
+def _rescale(value: int, source: Fraction, target: Fraction) -> int:
+    """av_rescale_q: `value * source / target`, rounded to the nearest integer, halves away from zero."""
+    numerator, denominator = value * source.numerator * target.denominator, source.denominator * target.numerator
+    quotient, remainder = divmod(abs(numerator), denominator)
+    quotient += 2 * remainder >= denominator
+    return quotient if numerator >= 0 else -quotient
+
+
+def _llrintf(value: float) -> int:
+    return int(np.rint(np.float32(value)))  # C's llrintf: to single precision, then to the nearest even
+
+
+class _ConstantRateSlots:
+    """ffmpeg's constant-rate conversion (fftools video_sync_process, -vsync cfr): each frame, in presentation order,
+    fills the next `copies` output slots, the first `previous` of them with the frame before it. In a file of one
+    stream ffmpeg picks its "vscfr" variant: the output starts at the first frame instead of the file's start."""
+
+    def __init__(self, rate: Fraction, time_base: Fraction, origin: int, from_first_frame: bool):
+        self.time_base, self.out_base = Fraction(time_base), 1 / Fraction(rate)
+        self.from_first_frame = from_first_frame
+        self.offset = _rescale(-origin, Fraction(1, 1_000_000), self.time_base)  # ffmpeg's input ts_offset
+        self.extra_bits = min(max(29 - (self.out_base.denominator.bit_length() - 1), 0), 16)
+        self.fine_base = Fraction(self.out_base.numerator, self.out_base.denominator << self.extra_bits)
+        self.default_duration = _rescale(1, self.out_base, self.time_base)  # one output frame, as the filter sets
+        self.start = self.next = 0  # the first output slot; the next one
+        self.history = [0, 0, 0]
+
+    def push(self, pts: int, duration: int | None) -> tuple[int, int]:
+        """`(previous, copies)` for a frame at `pts` lasting `duration` (stream time base)."""
+        sync = _rescale(pts + self.offset, self.time_base, self.fine_base) / (1 << self.extra_bits)
+        if sync != int(sync):  # ffmpeg nudges off exact midpoints
+            sync += (1.0 if sync > 0 else -1.0) / (1 << 17)
+        duration = duration if duration and duration > 0 else self.default_duration
+        length = duration * (self.time_base.numerator / self.time_base.denominator)
+        length /= self.out_base.numerator / self.out_base.denominator
+        delta0 = sync - self.next  # drift between the frame and the slot it would take
+        delta = delta0 + length
+        previous, copies = 0, 1
+        if delta0 < 0 < delta:
+            delta0 = 0.0  # clipped: the frame starts in the next slot
+        if self.from_first_frame and self.next == self.start == 0 and delta0 >= 0.5:  # vscfr: no leading copies
+            delta, delta0 = length, 0.0
+            self.start = self.next = int(np.rint(sync))
+        if delta < -1.1:
+            copies = 0
+        elif delta > 1.1:
+            copies = _llrintf(delta)
+            if delta0 > 1.1:
+                previous = _llrintf(delta0 - 0.6)
+        self.history = [previous, *self.history[:2]]
+        self.next += copies
+        return previous, copies
+
+    def flush(self) -> int:
+        """Slots the last frame fills at the end of the stream."""
+        copies = sorted(self.history)[1]
+        self.history = [copies, *self.history[:2]]
+        self.next += copies
+        return copies
+
+
+def _pipe(container, stream, slots: _ConstantRateSlots) -> Iterator[tuple[_Decoded, int]]:
+    """ffmpeg's constant-rate output of the video stream, as runs `(frame, end)`: the output frames before index `end`
+    show `frame`. The decoder hands frames on in presentation order; their timestamps are sorted within a few frames,
+    since some decoders attach them out of order (packed B-frames in AVI)."""
+    previous = None  # the frame handed on last (ffmpeg's last_frame)
+
+    def runs(pts: int, frame) -> Iterator[tuple[_Decoded, int]]:
+        nonlocal previous
+        decoded = _Decoded(frame)
+        before, copies = slots.push(pts, frame.duration)
+        end = slots.next - slots.start
+        before = before if previous is not None else 0  # the first frame fills its leading slots itself
+        if before:
+            yield previous, end - copies + before
+        if copies > before:
+            yield decoded, end
+        previous = decoded
+
+    frames, times, last_pts = deque(), [], None
+    for frame in container.decode(stream):
+        pts = frame.pts if frame.pts is not None else frame.best_effort_timestamp
+        if pts is None:  # as ffmpeg does: the previous frame's time plus its duration
+            pts = 0 if last_pts is None else last_pts + (frame.duration or slots.default_duration)
+        last_pts = pts
+        frames.append(frame)
+        heapq.heappush(times, pts)
+        if len(frames) > _REORDER_WINDOW:
+            yield from runs(heapq.heappop(times), frames.popleft())
+    while frames:
+        yield from runs(heapq.heappop(times), frames.popleft())
+    if previous is not None and slots.flush():
+        yield previous, slots.next - slots.start
+
+
+class _ShownAt:
+    """`_ConstantRateSlots`' interface with 1 µs slots: the frame shown at t, measured from the first frame, or, given
+    the file's start time `origin` (µs), the first frame at or after t, as ffmpeg's accurate seek to t returns."""
+
+    out_base = Fraction(1, 1_000_000)
+
+    def __init__(self, time_base: Fraction, origin: int | None = None):
+        self.time_base, self.origin = Fraction(time_base), origin
+        self.default_duration = 1
+        self.start = self.next = None
+
+    def push(self, pts: int, duration: int | None) -> tuple[int, int]:
+        time = _rescale(pts, self.time_base, self.out_base)
+        if self.start is None:
+            self.start = self.next = time if self.origin is None else self.origin
+        gap = max(time - self.next, 0)
+        self.next += gap + 1
+        if self.origin is not None:  # at or after: this frame from just after the one before
+            return 0, gap + 1
+        return gap, gap + 1  # shown at: the frame before until this one starts
+
+    def flush(self) -> int:
+        self.next += 1 << 62  # the last frame shows on
+        return 1 << 62
+
+
+class _Decoded:
+    """One decoded frame, converted to RGB (rotated upright) at most once and transformed at most once per rate."""
+
+    __slots__ = ("frame", "rgb", "images")
+
+    def __init__(self, frame):
+        self.frame, self.rgb, self.images = frame, None, {}
+
+    def image(self, rate: float, transform: Callable[[np.ndarray], np.ndarray] | None) -> np.ndarray:
+        image = self.images.get(rate)
+        if image is None:
+            if self.rgb is None:
+                self.rgb, self.frame = _rotated(self.frame), None
+            image = self.images[rate] = self.rgb if transform is None else np.asarray(transform(self.rgb))
+        return image
 
 
 def read_frames(
-    path: str | os.PathLike, rates: tuple[float, ...], duration: float | None = None, argument: str = "video"
+    path: str | os.PathLike,
+    rates: tuple[float, ...],
+    duration: float | None = None,
+    argument: str = "video",
+    transforms: Mapping[float, Callable[[np.ndarray], np.ndarray]] | None = None,
 ) -> dict[float, np.ndarray]:
-    """Decode once and sample RGB frames at each rate: for tick k / rate (k < int(duration * rate)), the first decoded
-    frame at or after the tick. Constant and variable frame rates alike; rotation metadata is applied.
+    """Decode once and sample frames at each rate exactly as the released reader does (moviepy 1.0.3 on ffmpeg):
+    ticks `t = i / rate` for `i < int(duration * rate)`, `duration` defaulting to `video_duration(path)`; tick t takes
+    the frame ffmpeg's constant-rate output shows at `int(video_frame_rate(path) * t + 1e-5)`, time counted from
+    `video_start_time(path)` (the last frame past the end). Frames are taken in presentation order, rotation metadata
+    is applied, variable frame rates are followed.
 
-    Returns `{rate: uint8 [n, H, W, 3]}`.
+    `transforms` maps a rate to a function from one uint8 `[H, W, 3]` RGB frame to a fixed-shape array (a resize, say),
+    applied as frames are decoded, so memory stays bounded by the outputs. Returns `{rate: [n, H, W, 3] uint8}`, or the
+    transformed frames stacked for the rates with a transform.
     """
-    duration = video_duration(path, argument) if duration is None else duration
-    ticks = {rate: [k / rate for k in range(int(duration * rate + 1e-9))] for rate in rates}
-    out: dict[float, np.ndarray] = {}
-    filled = dict.fromkeys(rates, 0)
-    last = None
+    transforms = transforms or {}
     path, container = _open_video(path, argument)
     with container:
         stream = container.streams.video[0]
-        try:
-            for frame in container.decode(stream):
-                time = float(frame.pts * stream.time_base) if frame.pts is not None else (frame.time or 0.0)
-                if all(filled[rate] == len(ticks[rate]) for rate in rates):
+        timeline = _timeline(container, stream)
+        duration = timeline.duration if duration is None else duration
+        if duration is None:
+            raise ValueError(f"{argument}: {path} does not state its duration")
+        pipe = _follows_pipe(timeline)
+        wanted: dict[float, list[int]] = {}  # for each rate, the pipe slot each tick reads (non-decreasing)
+        for rate in rates:
+            ticks = []
+            for i in range(int(duration * rate)):
+                t = i / rate
+                if t >= duration:
                     break
-                image = None
-                for rate in rates:
-                    while filled[rate] < len(ticks[rate]) and ticks[rate][filled[rate]] <= time + 1e-6:
-                        image = image if image is not None else _rotated(frame)
-                        if rate not in out:  # written in place: no list of frames, no stacking copy
-                            out[rate] = np.empty((len(ticks[rate]), *image.shape), np.uint8)
-                        out[rate][filled[rate]] = image
-                        filled[rate] += 1
-                last = frame
-        except av.error.InvalidDataError:
-            raise ValueError(f"{argument}: {path} is corrupt (decoding failed)") from None
-    if last is None:
-        raise ValueError(f"{argument}: {path} has no decodable video frames")
-    tail = _rotated(last)
-    for rate in rates:  # ticks after the last frame's timestamp (rounding at the end) take the last frame
-        if rate not in out:
-            out[rate] = np.empty((len(ticks[rate]), *tail.shape), np.uint8)
-        out[rate][filled[rate] :] = tail
+                ticks.append(int(timeline.fps * t + 0.00001) if pipe else int(t * 1_000_000 + 0.5))
+            wanted[rate] = ticks
+        filled = dict.fromkeys(rates, 0)
+        out: dict[float, np.ndarray] = {}
+
+        def show(decoded: _Decoded, end: int) -> None:  # pipe slots before `end` hold `decoded`
+            for rate, ticks in wanted.items():
+                k = filled[rate]
+                while k < len(ticks) and ticks[k] < end:
+                    image = decoded.image(rate, transforms.get(rate))
+                    if rate not in out:  # written in place: no list of frames, no stacking copy
+                        out[rate] = np.empty((len(ticks), *image.shape), image.dtype)
+                    elif image.shape != out[rate].shape[1:]:
+                        raise ValueError(f"{argument}: {path}: {_describe(stream)}: frame shape changes from "
+                                         f"{out[rate].shape[1:]} to {image.shape} mid-stream")  # fmt: skip
+                    out[rate][k] = image
+                    k += 1
+                filled[rate] = k
+
+        last = None
+        try:
+            for decoded, end in _pipe(container, stream, _slots(container, stream, timeline, tuple(rates))):
+                show(decoded, end)
+                last = decoded
+                if all(filled[rate] == len(wanted[rate]) for rate in rates):
+                    break
+        except av.error.FFmpegError as error:
+            raise ValueError(f"{argument}: {path}: {_describe(stream)}: {_av_problem(error)}") from None
+        if last is None:
+            raise ValueError(f"{argument}: {path}: {_describe(stream)}: no decodable video frames")
+        for rate, ticks in wanted.items():  # past the pipe's end, moviepy repeats the last frame it read for that rate
+            k = filled[rate]  # > 0: tick 0 reads the first output frame
+            if k < len(ticks):
+                out[rate][k:] = out[rate][k - 1]
+            elif rate not in out:  # no ticks at this rate
+                image = last.image(rate, transforms.get(rate))
+                out[rate] = np.empty((0, *image.shape), image.dtype)
     return out
 
 
