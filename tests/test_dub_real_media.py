@@ -112,6 +112,28 @@ def test_the_audio_starts_where_the_video_starts(tmp_path, name):
     assert got["columns"][0] == 0 and got["start"] == pytest.approx(got["first"], abs=1e-3)
 
 
+def _onset(path: Path) -> float:
+    """Seconds into a file's audio track where the sound first rises above a whisper."""
+    with av.open(str(path)) as container:
+        frames = list(container.decode(container.streams.audio[0]))
+        samples = np.concatenate([f.to_ndarray()[0] for f in frames])
+        return float(frames[0].time) + int(np.argmax(np.abs(samples) > 0.1)) / frames[0].sample_rate
+
+
+def test_the_audio_stays_in_step_with_the_picture(tmp_path):
+    """Item 14: sample 0 of the dub lies at `audio_start` on the input's timeline (default: `video_start_time`, tick 0
+    of the frames the model saw); what comes before the first frame is dropped, so a sound made 0.5 s after the first
+    frame is heard 0.5 s after it."""
+    video = make_case("mp4_cut_at_2s", tmp_path)  # frames from 2.0 s
+    audio = np.zeros(5 * 16000, np.float32)
+    audio[40000:41600] = 0.5 * np.sin(2 * np.pi * 1000 * np.arange(1600) / 16000)  # at 2.5 s on the file's timeline
+    dub = mux_audio(video, audio, tmp_path / "cut.dubbed.mp4", audio_start=0.0)
+    _check_dub(dub, decoded_video(video), "mp4")
+    assert _onset(dub) == pytest.approx(0.5, abs=0.01)
+    dub = mux_audio(video, audio[32000:], tmp_path / "cut.dubbed.mkv", audio_start=2.0)
+    assert _onset(dub) == pytest.approx(0.5, abs=0.01)
+
+
 def _old_mux(video: Path, output: Path, drop_dtsless: bool) -> Path:
     """What `mux_audio` wrote before: video packets without a dts dropped, AAC from 0 whatever the video's start."""
     with av.open(str(video)) as source, av.open(str(output), "w", format="mp4") as target:

@@ -464,7 +464,7 @@ _DUB_SUFFIXES = {**{c: c for c in DUB_CONTAINERS}, "m4v": "mp4"}  # an output su
 
 @contextmanager
 def _libav_messages() -> Iterator[None]:
-    """Keep libav's error messages (so an `FFmpegError` can say what went wrong) without printing them."""
+    """Keep libav's error messages (so `_av_problem` can say what went wrong) without printing them."""
     previous = av.logging.get_level()
     if previous is None or previous < av.logging.ERROR:
         av.logging.set_level(av.logging.ERROR)
@@ -473,13 +473,6 @@ def _libav_messages() -> Iterator[None]:
             yield
     finally:
         av.logging.set_level(previous)
-
-
-def _problem(error: av.error.FFmpegError) -> str:
-    """An FFmpeg error in a few words: its name, and libav's own message when it logged one."""
-    message = " ".join(str(error.log[2]).split()) if getattr(error, "log", None) else ""
-    name = error.strerror or type(error).__name__
-    return f"{name} ({message})" if message else name
 
 
 def _audio_encoder(container: str) -> str | None:
@@ -639,7 +632,7 @@ def verify_dub(
         if len(dub.streams.video) != 1 or len(dub.streams.audio) != 1:
             raise RuntimeError(f"{label}: holds {len(dub.streams.video)} video, {len(dub.streams.audio)} audio streams")
         video, sound = dub.streams.video[0], dub.streams.audio[0]
-        what = f"{label}: video stream #{video.index} ({video.codec_context.name})"
+        what = f"{label}: {_describe(video)}"
         samples, rate, video_packets = 0, sound.codec_context.sample_rate, []
         try:
             for packet in [*dub.demux(video, sound), None]:
@@ -650,13 +643,13 @@ def verify_dub(
                         samples, rate = samples + frame.samples, frame.sample_rate
             got = _decode_video(video, video_packets)
         except av.error.FFmpegError as error:
-            raise RuntimeError(f"{what}: does not decode: {_problem(error)}") from None
+            raise RuntimeError(f"{what}: does not decode: {_av_problem(error)}") from None
         tolerance = max(got.tick, source.tick) + 1e-6
         if got.frames != source.frames:
             raise RuntimeError(f"{what}: {got.frames} frames decode, the input has {source.frames}")
         if abs(got.seconds - source.seconds) > tolerance:
             raise RuntimeError(f"{what}: lasts {got.seconds:.3f} s, the input's video {source.seconds:.3f} s")
-        what = f"{label}: audio stream #{sound.index} ({sound.codec_context.name})"
+        what = f"{label}: {_describe(sound)}"
         padding = (sound.codec_context.frame_size or 1024) / rate
         if not audio_seconds - 2 / rate <= samples / rate <= audio_seconds + padding + 2 / rate:
             raise RuntimeError(f"{what}: {samples / rate:.3f} s of audio decode, {audio_seconds:.3f} s were written")
@@ -668,13 +661,15 @@ def verify_dub(
 
 def mux_audio(
     video_path: str | os.PathLike, audio: np.ndarray, output_path: str | os.PathLike, sample_rate: int = SAMPLE_RATE,
-    bit_rate: int = 128000,
+    bit_rate: int = 128000, audio_start: float | None = None,
 ) -> Path:  # fmt: skip
     """Write a copy of the video with `audio` as its only audio track, in the container the output's suffix names
     (.mp4, .mkv, .webm or .mov; `choose_dub_container` picks one that holds the input's video).
 
     Every video packet is copied, not re-encoded, on a timeline moved to start at 0; the audio (AAC, Opus in webm)
     starts there too, trimmed or zero-padded to the video's length (its first frame's start to its last frame's end).
+    `audio_start` is where sample 0 of `audio` lies on the input's timeline (default: `video_start_time`, where
+    `read_frames` puts its tick 0): audio from before the first frame is dropped, so sound and picture stay in step.
     The file is written under a temporary name and checked (`verify_dub`) before it is renamed into place: on any
     failure nothing is left, and the error is one line naming the file, the stream and the problem.
     """
@@ -685,20 +680,24 @@ def mux_audio(
     if container is None:
         raise ValueError(f"--out: {output_path}: a dub is written as .mp4 (.m4v), .mkv, .webm or .mov")
     audio = np.asarray(audio, np.float32).reshape(-1)
-    write_atomic(
-        output_path, lambda tmp: _write_dub(video_path, audio, tmp, output_path, container, sample_rate, bit_rate)
-    )
+    audio_start = video_start_time(video_path) if audio_start is None else audio_start
+
+    def write(tmp: Path) -> None:
+        _write_dub(video_path, audio, audio_start, tmp, output_path, container, sample_rate, bit_rate)
+
+    write_atomic(output_path, write)
     return output_path
 
 
 def _write_dub(
-    video_path: Path, audio: np.ndarray, tmp: Path, output_path: Path, container: str, sample_rate: int, bit_rate: int
-) -> None:
+    video_path: Path, audio: np.ndarray, audio_start: float, tmp: Path, output_path: Path, container: str,
+    sample_rate: int, bit_rate: int,
+) -> None:  # fmt: skip
     """`mux_audio`'s work, into `tmp` (errors name `output_path`)."""
     path, source = _open_video(video_path, "video")
     with source:
         video_in = source.streams.video[0]
-        where = f"{path}: video stream #{video_in.index} ({video_in.codec_context.name})"
+        where = f"{path}: {_describe(video_in)}"
         if not _holds(container, video_in):
             raise _cannot_hold(container, video_in, path, f"--out: {output_path}")
         try:
@@ -706,11 +705,13 @@ def _write_dub(
                 packets = [p for p in source.demux(video_in) if p.buffer_size]  # only the flush packet is skipped
                 reference = _decode_video(video_in, packets)
         except av.error.FFmpegError as error:
-            raise ValueError(f"video: {where}: {_problem(error)}") from None
+            raise ValueError(f"video: {where}: {_av_problem(error)}") from None
         if not reference.frames:
             raise ValueError(f"video: {where}: no decodable video frames")
         offset = min((p.pts for p in packets if p.pts is not None), default=0)
         samples = np.zeros(int(round(reference.seconds * sample_rate)), np.float32)
+        skip = int(round((reference.start - audio_start) * sample_rate))  # audio from before the first frame: dropped
+        audio = audio[skip:] if skip >= 0 else np.concatenate([np.zeros(-skip, np.float32), audio])
         samples[: min(len(samples), len(audio))] = audio[: len(samples)]
         stage = f"{output_path}: creating the file"  # the header: PyAV opens the file only then
         try:
@@ -733,5 +734,5 @@ def _write_dub(
                     target.mux_one(packet)  # interleaved above: an error is the packet's own, not a buffered one's
                 stage = f"{output_path}: finishing the file"
         except av.error.FFmpegError as error:
-            raise RuntimeError(f"{stage}: {_problem(error)}") from None
+            raise RuntimeError(f"{stage}: {_av_problem(error)}") from None
     verify_dub(tmp, reference, len(samples) / sample_rate, label=output_path)
