@@ -58,3 +58,70 @@ def test_cinedub_synth_writes_a_corpus_and_refuses_to_overwrite(tmp_path):
     assert again.returncode == 1 and "pass --overwrite" in again.stderr
     bad = subprocess.run(args[:10] + ["--speakers", "4"], capture_output=True, text=True)
     assert bad.returncode == 1 and "--speakers must be within 1-3" in bad.stderr
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# `cinedub dub` end to end, in process (tiny-random: random weights, what is tested is the command)
+# ----------------------------------------------------------------------------------------------------------------------
+
+# the demo's own clip's transcript (scripts/demo.sh, cinedub synth --seed 0): 237 bytes for tiny-random's ByT5
+DEMO_TRANSCRIPT = (
+    "The red round character on the left, an American man with a low, husky voice, says: <S>Let me see the map.<E> "
+    "The blue triangle character on the right, an American woman with a soft voice, speaks quickly: <S>Set white in "
+    "V one again.<E>"
+)
+
+
+def test_dub_takes_features_an_output_file_name_and_says_what_it_drops(tmp_path, capfd):
+    """--clip-features / --sync-features replace the frames (a 0.4 s clip, too short to encode, dubs with them);
+    `--out NAME.mp4` names the dubbed video (NAME.wav beside it, no folder); a third voice is dropped and 0.2 s voices
+    warn; none of our own noise (tiny-random's truncation warning, diffusers' float32-modules warning) is printed."""
+    import warnings
+
+    import numpy as np
+    import soundfile as sf
+
+    from cinedub_diffusers.cli import main
+    from cinedub_diffusers.media import load_audio, video_duration
+    from cinedub_diffusers.testing import make_test_video
+
+    video = make_test_video(tmp_path / "short.mp4", seconds=0.4, size=(64, 48))
+    np.save(tmp_path / "clip.npy", np.zeros((3, 32), np.float32))
+    np.save(tmp_path / "sync.npy", np.zeros((10, 24), np.float32))
+    sf.write(tmp_path / "tiny.wav", 0.1 * np.sin(np.arange(3200) / 7), 16000)
+    voices = ",".join(str(tmp_path / "tiny.wav") for _ in range(3))
+    argv = ["dub", str(video), "--transcript", DEMO_TRANSCRIPT, "--steps", "1", "--guidance", "1", "--dtype",
+            "bfloat16", "--reference-audio", voices, "--out", str(tmp_path / "my_dub.mp4"),
+            "--clip-features", str(tmp_path / "clip.npy"), "--sync-features", str(tmp_path / "sync.npy")]  # fmt: skip
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        assert main(argv) == 0, capfd.readouterr().err
+    err = capfd.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir() if p.stem == "my_dub") == ["my_dub.mp4", "my_dub.wav"]
+    assert len(load_audio(tmp_path / "my_dub.wav")) == round(video_duration(video) * 16000)
+    assert f"warning: --reference-audio: the model clones at most 2 voices; ignoring {tmp_path / 'tiny.wav'}" in err
+    assert "warning: --reference-audio: the voices (0.20 s and 0.20 s) fill only 0.40 s of the 3 s" in err
+    assert "kept in float32" not in err and "Traceback" not in err
+    assert not [w for w in caught if "tokens long" in str(w.message)]
+    assert main(argv) == 1 and "my_dub.wav exists; pass --overwrite" in capfd.readouterr().err
+
+
+def test_dub_loads_a_saved_model_without_deprecation_noise(tmp_path, capfd):
+    """A converted folder loads with `dtype=` (no `torch_dtype` FutureWarning) and one loading bar, not one per
+    text encoder."""
+    import warnings
+
+    from cinedub_diffusers.cli import main
+    from cinedub_diffusers.testing import make_test_video, tiny_pipeline
+
+    tiny_pipeline().save_pretrained(tmp_path / "model")
+    video = make_test_video(tmp_path / "scene.mp4", seconds=1.0, size=(64, 48))
+    argv = ["dub", str(video), "--transcript", "A man says: <S>Hi.<E>", "--steps", "1", "--guidance", "1",
+            "--model", str(tmp_path / "model"), "--out", str(tmp_path / "out")]  # fmt: skip
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        assert main(argv) == 0, capfd.readouterr().err
+    err = capfd.readouterr().err
+    assert not [w for w in caught if "torch_dtype" in str(w.message)]
+    assert "Loading pipeline components" in err and "Loading weights" not in err
+    assert (tmp_path / "out" / "scene.wav").is_file()

@@ -393,6 +393,28 @@ def _load_into(model: torch.nn.Module, state_dict: dict, src: _Source, component
     model.load_state_dict(state_dict, strict=True, assign=True)
 
 
+def _check_encoder_widths(state_dict: dict, config: dict, model_config: dict, given: dict) -> None:
+    """A text-encoder width the checkpoint's projection does not take: name the encoder flag, not the config."""
+    conditioners = {c["id"]: c["config"] for c in model_config["model"]["conditioning"]["configs"]}
+    encoders = {"audio_prompt": conditioners["text_prompt"]["t5_model_name"],
+                "transcript": conditioners["trans_cap"]["model_name"]}  # fmt: skip
+    for name, flag, what in (("audio_prompt", "--audio-text-encoder", "sound-prompt"),
+                             ("transcript", "--text-encoder", "transcript")):  # fmt: skip
+        weight, expected = state_dict.get(f"condition_embedder.{name}_proj.weight"), config[f"{name}_embed_dim"]
+        if weight is None or weight.shape[1] == expected:
+            continue
+        if given[name] is None:
+            raise ConversionError(
+                f"{flag} is missing: the checkpoint's {what} projection takes {weight.shape[1]}-wide encoder states, "
+                f"and without {flag} the width of {encoders[name]} ({expected}) is assumed; pass {flag} with the "
+                "encoder the checkpoint was trained with"
+            )
+        raise ConversionError(
+            f"{flag}: that encoder gives {expected}-wide states, but the checkpoint's {what} projection takes "
+            f"{weight.shape[1]}; pass the encoder the checkpoint was trained with"
+        )
+
+
 def convert_state_dict(
     raw: dict[str, torch.Tensor],
     model_config: dict,
@@ -414,6 +436,8 @@ def convert_state_dict(
         vae = vae_cls(**vae_config)
 
     transformer_sd = _convert_transformer(src, transformer_config["num_layers"], transformer.rotary_dim)
+    given = {"audio_prompt": audio_prompt_embed_dim, "transcript": transcript_embed_dim}
+    _check_encoder_widths(transformer_sd, transformer_config, model_config, given)
     vae_sd = _convert_vae(src, len(vae_config["downsampling_ratios"]))
     src.check_consumed("CineDub")
     _load_into(transformer, transformer_sd, src, "transformer")
@@ -506,10 +530,6 @@ def convert(
     `image_encoder`: an open_clip checkpoint file (converted) or a transformers CLIPVisionModelWithProjection folder;
     `video_encoder`: MMAudio's synchformer_state_dict.pth (converted) or a SynchformerVisionModel folder.
     """
-    from diffusers import CosineDPMSolverMultistepScheduler
-
-    from .model_card import converted_model_card
-
     output = Path(output)
     try:
         check_output_folder(output, overwrite)
@@ -524,6 +544,18 @@ def convert(
         raise ConversionError(f"--model-config: {config_path} is not valid JSON ({error})") from None
     if dtype not in ("float32", "bfloat16"):
         raise ConversionError(f"--dtype must be float32 or bfloat16, got {dtype!r}")
+    if not Path(checkpoint).is_file():  # every path checked before the first (slow) load
+        raise ConversionError(f"--checkpoint: no such file: {checkpoint}")
+    for flag, value in (("--text-encoder", text_encoder), ("--audio-text-encoder", audio_text_encoder)):
+        if value and os.sep in value and not Path(value).is_dir():
+            raise ConversionError(f"{flag}: no such folder: {value}")
+    for flag, value in (("--image-encoder", image_encoder), ("--video-encoder", video_encoder)):
+        if value and not Path(value).exists():
+            raise ConversionError(f"{flag}: no such file or folder: {value}")
+
+    from diffusers import CosineDPMSolverMultistepScheduler
+
+    from .model_card import converted_model_card
 
     encoders = {}
     if text_encoder:
