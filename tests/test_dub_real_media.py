@@ -19,6 +19,7 @@ from _media_corpus import (
     decoded_audio,
     decoded_video,
     make_case,
+    write_clip,
     write_duplicate_timestamps,
 )
 from cinedub_diffusers.cli import main
@@ -84,6 +85,18 @@ def test_a_named_container_that_cannot_hold_the_video_says_which_can(tmp_path):
         choose_dub_container(h264, "webm")
     with pytest.raises(ValueError, match=r"^--container: 'avi' is not one of auto, mp4, mkv, webm, mov$"):
         choose_dub_container(h264, "avi")
+
+
+def test_a_raw_stream_without_timestamps_is_refused_before_the_model(tmp_path, capsys):
+    """A raw H.264 elementary stream has no timestamps to put the audio against: one line, before the model loads."""
+    raw = write_clip(tmp_path / "raw.h264", "h264", "libx264")
+    with pytest.raises(
+        ValueError, match=r"^video: .*raw\.h264: video stream #0 \(h264\): its frames have no timestamps"
+    ):
+        choose_dub_container(raw)
+    code, err = _dub(raw, tmp_path / "out", capsys)
+    assert code == 1 and "its frames have no timestamps" in err and "random weights" not in err
+    assert not (tmp_path / "out").exists()
 
 
 def test_the_output_suffix_names_the_container(tmp_path):

@@ -459,6 +459,7 @@ def _rotated(frame) -> np.ndarray:
 # ----------------------------------------------------------------------------------------------------------------------
 
 DUB_CONTAINERS = {"mp4": "mp4", "mkv": "matroska", "webm": "webm", "mov": "mov"}  # extension: libavformat muxer
+_NO_TIMESTAMPS = "its frames have no timestamps (a raw stream?): remux it into mp4 or mkv first"
 _DUB_SUFFIXES = {**{c: c for c in DUB_CONTAINERS}, "m4v": "mp4"}  # an output suffix: the container it is written in
 
 
@@ -537,6 +538,12 @@ def choose_dub_container(video_path: str | os.PathLike, container: str | None = 
     path, source = _open_video(video_path, "video")
     with source:
         stream = source.streams.video[0]
+        try:
+            first = next((p for p in source.demux(stream) if p.buffer_size), None)
+        except av.error.FFmpegError:
+            first = None  # an unreadable file: the frame reader says why
+        if first is not None and first.pts is None and first.dts is None:
+            raise ValueError(f"video: {path}: {_describe(stream)}: {_NO_TIMESTAMPS}")
         if container not in (None, "auto"):
             if _holds(container, stream):
                 return container
@@ -708,6 +715,8 @@ def _write_dub(
             raise ValueError(f"video: {where}: {_av_problem(error)}") from None
         if not reference.frames:
             raise ValueError(f"video: {where}: no decodable video frames")
+        if reference.start == float("inf"):
+            raise ValueError(f"video: {where}: {_NO_TIMESTAMPS}")
         offset = min((p.pts for p in packets if p.pts is not None), default=0)
         samples = np.zeros(int(round(reference.seconds * sample_rate)), np.float32)
         skip = int(round((reference.start - audio_start) * sample_rate))  # audio from before the first frame: dropped
