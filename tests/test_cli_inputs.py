@@ -46,8 +46,8 @@ def _error(capsys, argv: list[str], code: int = 1) -> str:
         assert exit.code == code
     err = capsys.readouterr().err
     assert LOADED not in err and "Traceback" not in err, err
-    lines = [line for line in err.splitlines() if "error:" in line]
-    assert len(lines) == 1, err
+    lines = err.splitlines()
+    assert len(lines) == 1 and "error: " in lines[0], err  # one line: no usage block, no traceback
     return lines[0]
 
 

@@ -61,8 +61,15 @@ def main(argv: list[str] | None = None) -> int:
         return 130
 
 
+class _Parser(argparse.ArgumentParser):
+    """Usage errors as one line naming the command's --help, not the whole usage block."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see `{self.prog} --help`)\n")
+
+
 def _main(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="cinedub",
         description="CineDub video dubbing, the diffusers way.",
         epilog="Run `cinedub COMMAND --help` for the options of a command.",
@@ -386,7 +393,6 @@ def _dub(args: argparse.Namespace) -> int:
                 raise ValueError(f"--transcript: {error}") from None
         task = resolve_task(has_transcript, has_prompt, args.task, "--transcript", "--sound-prompt")
         info = model_info(args.model)
-        check_device(args.device)
         if (args.clip_features is None) != (args.sync_features is None):
             raise ValueError(
                 "--clip-features and --sync-features go together: give both, or neither to encode the video"
@@ -413,6 +419,7 @@ def _dub(args: argparse.Namespace) -> int:
             references, warnings = check_reference_audio(references, "--reference-audio")
             notes += warnings
         reference_audio = None if not references else references[0] if len(references) == 1 else references
+        check_device(args.device)  # last: it imports torch (seconds), the checks above need not
     except (ValueError, FileNotFoundError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 1
@@ -756,6 +763,13 @@ def _synth(args: argparse.Namespace) -> int:
             speech_to_effects_db=_range(args.speech_to_effects_db, "speech-to-effects-db"),
             tasks=tuple(t.strip() for t in args.tasks.split(",") if t.strip()),
         )
+        from pathlib import Path
+
+        from ._files import check_output_folder
+
+        if args.clips < 1:
+            raise ValueError(f"--clips must be at least 1, got {args.clips}")
+        check_output_folder(Path(args.out), args.overwrite, flag="--out")  # before the progress bar starts
         start = time.perf_counter()
         with tqdm(total=args.clips, desc="clips", unit="clip") as bar:
             manifest = generate_corpus(
