@@ -114,3 +114,17 @@ def test_format_parse_round_trip(pairs):
     assert BundledTranscript.parse(text) == transcript
     assert str(BundledTranscript.parse(text)) == text
     assert transcript.flat() == " ".join(text for _, text in pairs)
+
+
+def test_the_pipeline_encodes_the_transcript_as_written():
+    """Two spellings of one structure reach the encoder as two texts: nothing is re-formatted on the way."""
+    import torch
+
+    from cinedub_diffusers.testing import tiny_pipeline
+
+    pipe = tiny_pipeline()
+    as_written, tidy = "A man:<S>Hi.<E>   Applause.", "A man: <S>Hi.<E> Applause."
+    assert BundledTranscript.parse(as_written) == BundledTranscript.parse(tidy)  # the same segments and narration
+    (a, _), (b, _) = (pipe.encode_transcript([text], "cpu") for text in (as_written, tidy))
+    assert not torch.equal(a, b)
+    assert torch.equal(a, pipe.encode_transcript([as_written], "cpu")[0])
