@@ -238,3 +238,15 @@ def test_converting_without_the_text_encoders_names_the_missing_flag(raw_checkpo
         convert_state_dict(raw_checkpoint, model_config, audio_prompt_embed_dim=TINY_T5_WIDTH)
     with pytest.raises(ConversionError, match="--audio-text-encoder: that encoder gives 16-wide states, but .* 24"):
         convert_state_dict(raw_checkpoint, model_config, audio_prompt_embed_dim=16)
+
+
+def test_batch_refuses_an_unusable_run_before_any_row(capsys, media, tmp_path):
+    requests = tmp_path / "requests.jsonl"
+    requests.write_text(json.dumps({"video_path": str(media / "clip.mp4"), "trans_cap": TRANSCRIPT}) + "\n")
+    batch = ["batch", str(requests), "--steps", "1"]
+    assert "--out: cannot create" in _error(capsys, [*batch, "--out", str(media / "file.txt" / "out")])
+    assert "--out: cannot write in" in _error(capsys, [*batch, "--out", str(_unwritable(tmp_path) / "out")])
+    assert "REQUESTS: no such file" in _error(capsys, ["batch", str(tmp_path / "nope.jsonl"), "--out", "x"])
+    line = _error(capsys, [*batch, "--out", str(tmp_path / "out"), "--resume", "--overwrite"], code=2)
+    assert "--resume keeps the rows done, --overwrite redoes them" in line
+    assert not (tmp_path / "out").exists()
