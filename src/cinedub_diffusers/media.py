@@ -125,7 +125,7 @@ def _open_video(path: str | os.PathLike, argument: str):
 # Only when the tbr is not the pipe's rate (a variable-rate stream whose timestamps fit no rate up to 210/s, say tbr
 # 90000) does moviepy index the pipe at another rate. Where every tick then jumps over 100 frames, moviepy restarts
 # ffmpeg with a seek at each tick and returns the first frame at or after t, which `_ShownAt` reproduces; otherwise
-# it would run off the pipe's end, and `_ShownAt` takes the frame shown at t, measured from the first frame.
+# it runs off the pipe's end (a frozen frame), and `_ShownAt` takes the frame shown at t, from the first frame instead.
 
 _MOVIEPY_SNAPPED = (23, 24, 25, 30, 50)  # moviepy replaces a frame rate within 0.01 of x*1000/1001 by x*1000/1001
 _REORDER_WINDOW = 4  # frames held back to hand them on in presentation order (packed B-frames come out of order)
@@ -214,8 +214,8 @@ def video_duration(path: str | os.PathLike, argument: str = "video") -> float:
 def video_start_time(path: str | os.PathLike, argument: str = "video") -> float:
     """Seconds on the file's timeline where tick 0 of `read_frames` (and so sample 0 of a dub) lies, as ffmpeg counts:
     the file's start time (the earliest start of its streams: when the audio starts before the video, the first frame
-    shows from then on), or, in a file holding only the video stream (or a stream moviepy does not read at its
-    pipe's rate), the first frame's time."""
+    shows from then on), or, in a file holding only the video stream, the first frame's time (and where moviepy would
+    not read the pipe at its rate, the file's start when it seeks at every tick, else the first frame's time)."""
     path, container = _open_video(path, argument)
     with container:
         stream = container.streams.video[0]
@@ -384,9 +384,10 @@ def read_frames(
 ) -> dict[float, np.ndarray]:
     """Decode once and sample frames at each rate exactly as the released reader does (moviepy 1.0.3 on ffmpeg):
     ticks `t = i / rate` for `i < int(duration * rate)`, `duration` defaulting to `video_duration(path)`; tick t takes
-    the frame ffmpeg's constant-rate output shows at `int(video_frame_rate(path) * t + 1e-5)`, time counted from
-    `video_start_time(path)` (the last frame past the end). Frames are taken in presentation order, rotation metadata
-    is applied, variable frame rates are followed.
+    frame `int(video_frame_rate(path) * t + 1e-5)` of ffmpeg's constant-rate output, time counted from
+    `video_start_time(path)` (past its end, the last frame taken). On a constant-rate source that is the frame shown
+    at t. Frames are taken in presentation order, rotation metadata is applied, variable frame rates are followed (see
+    the notes before `_Timeline` for the streams whose tbr is not the pipe's rate).
 
     `transforms` maps a rate to a function from one uint8 `[H, W, 3]` RGB frame to a fixed-shape array (a resize, say),
     applied as frames are decoded, so memory stays bounded by the outputs. Returns `{rate: [n, H, W, 3] uint8}`, or the
