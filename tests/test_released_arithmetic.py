@@ -22,9 +22,15 @@ import torch
 import torch.nn.functional as F
 
 from cinedub_diffusers.conversion import diffusers_configs
-from cinedub_diffusers.media import read_frames
+from cinedub_diffusers.media import load_audio, read_frames
 from cinedub_diffusers.models.transformer_cinedub import CineDubTransformer1DModel, zero_time_ranges
-from cinedub_diffusers.reference_audio import pack_multi, pack_single
+from cinedub_diffusers.reference_audio import (
+    load_reference,
+    pack_multi,
+    pack_single,
+    resample_as_released,
+    resampled_length,
+)
 from cinedub_diffusers.requests import snap_mask_ranges
 from cinedub_diffusers.testing import make_test_video, tiny_pipeline
 from cinedub_diffusers.video_processor import synchformer_pixel_values
@@ -399,6 +405,80 @@ def test_cut_ranges_on_the_grid_take_the_released_samples():
                 torch.from_numpy(wave[::-1].copy()), 0.25, 2.0)]  # fmt: skip
             ours = pack_multi([(wave, start, end), (wave[::-1].copy(), 0.25, 2.0)])
             np.testing.assert_array_equal(ours, released_multi_prompt(clips).numpy(), err_msg=f"{start}, {end}")
+
+
+def released_resampled_length(length: int, source_rate: int, target_rate: int = SAMPLE_RATE) -> int:
+    """torchaudio `functional._apply_sinc_resample_kernel` (called by inference.py `_load_one_ref_clip` and
+    `_load_audio_prompt_tensor` when a file is not 16 kHz): `torch.ceil(torch.as_tensor(new * n / orig)).long()` on
+    the gcd-reduced rates; `torch.as_tensor` of a Python float is float32."""
+    common = math.gcd(source_rate, target_rate)
+    new, orig = target_rate // common, source_rate // common
+    return int(torch.ceil(torch.as_tensor(new * length / orig)).long())
+
+
+def windowed_sinc(x: np.ndarray, source_rate: int, target_rate: int, length: int) -> np.ndarray:
+    """The interpolation torchaudio's default resampler computes, summed directly in float64: with s, t the reduced
+    rates and c = 0.99 min(s, t), y[j] = c / s * sum_i x[i] sinc(u) cos(pi u / 12)^2 over |u| <= 6,
+    u = c (i / s - j / t). (The released resampler builds its filter in float32: u is off by up to ~1e-4.)"""
+    common = math.gcd(source_rate, target_rate)
+    s, t = source_rate // common, target_rate // common
+    c = 0.99 * min(s, t)
+    j = np.arange(length)[:, None]
+    reach = math.ceil(6 * s / c) + 1  # every input sample with |u| <= 6 lies within `reach` of j * s / t
+    i = (j * s) // t + np.arange(-reach, reach + 1)[None, :]
+    u = c * (i / s - j / t)
+    near = (i >= 0) & (i < len(x)) & (np.abs(u) <= 6)
+    samples = np.where(near, x[np.clip(i, 0, len(x) - 1)], 0.0)
+    return c / s * np.sum(samples * np.sinc(u) * np.cos(np.pi * u / 12) ** 2, axis=1)
+
+
+RATES = [8000, 11025, 12000, 22050, 24000, 32000, 44100, 48000, 96000]
+
+
+def test_resampled_reference_lengths_follow_the_released_float32_ceiling():
+    for rate in RATES:
+        lengths = list(range(1, 200)) + [200101]  # 200101 at 44.1 kHz: 72599.0023 rounds to 72599.0 in float32
+        for budget in (640, 23680, 24000, 32000, 48000):  # source lengths landing on and beside every budget
+            first = budget * rate // SAMPLE_RATE
+            lengths += list(range(first - 4, first + 5))
+        for n in lengths:
+            assert resampled_length(n, rate) == released_resampled_length(n, rate), (rate, n)
+    assert resampled_length(200101, 44100) == 72599 == math.ceil(160 * 200101 / 441) - 1
+    for rate in RATES:  # and what the resampler returns is that many samples
+        for n in (1, 2, 3, 441, 1000, 4097):
+            assert resample_as_released(torch.zeros(2, n), rate).shape == (2, released_resampled_length(n, rate))
+
+
+@pytest.mark.parametrize("rate", [8000, 22050, 44100, 48000])
+def test_reference_resampling_is_the_released_windowed_sinc(rate: int):
+    x = np.random.default_rng(rate).uniform(-0.8, 0.8, 1500).astype(np.float32)
+    ours = resample_as_released(torch.from_numpy(x)[None], rate)[0].numpy()
+    expected = windowed_sinc(x.astype(np.float64), rate, SAMPLE_RATE, released_resampled_length(len(x), rate))
+    np.testing.assert_allclose(ours, expected, rtol=0, atol=1e-4)  # a 1% wrong cut-off is off by ~1e-2
+
+
+def test_a_48khz_stereo_reference_packs_to_the_released_lengths(tmp_path):
+    import soundfile as sf
+
+    # 71038 samples at 48 kHz come out as ceil(71038 / 3) = 23680 samples at 16 kHz, the even split exactly: one
+    # sample fewer (libswresample gives 23679) would floor to 23040 and drop a latent frame of the voice
+    left, right = _wave(71038, 1), _wave(71038, 2)
+    sf.write(tmp_path / "a.wav", np.stack([left, right], axis=1), 48000, subtype="FLOAT")
+    sf.write(tmp_path / "b.wav", _wave(30000, 3), 16000, subtype="FLOAT")
+    mono = (windowed_sinc(left.astype(np.float64), 48000, SAMPLE_RATE, 23680)
+            + windowed_sinc(right.astype(np.float64), 48000, SAMPLE_RATE, 23680)) / 2  # fmt: skip
+    assert len(load_reference(tmp_path / "a.wav")) == 23680
+    np.testing.assert_allclose(load_reference(tmp_path / "a.wav"), mono, rtol=0, atol=1e-4)
+    packed = pack_multi([str(tmp_path / "a.wav"), str(tmp_path / "b.wav")])
+    np.testing.assert_allclose(packed[:23680], mono / np.abs(mono).max(), rtol=0, atol=2e-4)
+    b = _wave(30000, 3)
+    np.testing.assert_array_equal(packed[23680:47360], (b / (np.abs(b).max() + np.float32(1e-8)))[:23680])
+    assert not packed[47360:].any()
+
+
+def test_a_reference_soundfile_cannot_read_is_decoded_at_its_own_rate(tmp_path):
+    video = make_test_video(tmp_path / "voice.mp4", seconds=1.0, size=(16, 16))  # AAC at 16 kHz inside an mp4
+    np.testing.assert_array_equal(load_reference(video), load_audio(video))
 
 
 # ----------------------------------------------------------------------------------------------------------------------
