@@ -9,21 +9,30 @@ the released size (1536 wide, 24 blocks, 10 s = 250 latent frames).
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, fields, replace
+from typing import Any
 
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 from diffusers.configuration_utils import ConfigMixin, register_to_config
+from diffusers.hooks import (
+    FasterCacheConfig,
+    FirstBlockCacheConfig,
+    MagCacheConfig,
+    PyramidAttentionBroadcastConfig,
+    SeaCacheConfig,
+    TaylorSeerCacheConfig,
+    TextKVCacheConfig,
+)
+from diffusers.hooks._helpers import TransformerBlockMetadata, TransformerBlockRegistry
 from diffusers.loaders import PeftAdapterMixin
 from diffusers.models.attention import AttentionMixin, AttentionModuleMixin, FeedForward
 from diffusers.models.attention_dispatch import dispatch_attention_fn
 from diffusers.models.cache_utils import CacheMixin
 from diffusers.models.modeling_utils import ModelMixin
-from diffusers.utils import BaseOutput, apply_lora_scale, logging
-
-logger = logging.get_logger(__name__)
+from diffusers.utils import BaseOutput, apply_lora_scale
 
 FrameFeatures = torch.Tensor | Sequence[torch.Tensor]
 
@@ -135,6 +144,9 @@ def pad_or_truncate(x: torch.Tensor, length: int) -> torch.Tensor:
 class CineDubConditions:
     """Conditioning tensors of one call, embedded once by `CineDubTransformer1DModel.embed_conditions`.
 
+    Registered as a pytree node, so `torch.export` and `torch.compile` take it as an input (a `None`
+    `reference_latents` is part of the exported program's input spec).
+
     Args:
         audio_context: `[B, Lc, cond_dim]` tokens of the audio cross-attention branch (CLIP frames, sound prompt,
             seconds_start, seconds_total, in that order).
@@ -167,7 +179,7 @@ class CineDubConditions:
             reference_latents=None if self.reference_latents is None else torch.zeros_like(self.reference_latents),
         )
 
-    def _map(self, fn) -> CineDubConditions:
+    def _map(self, fn: Callable[[torch.Tensor], torch.Tensor]) -> CineDubConditions:
         return replace(self, **{f.name: None if (v := getattr(self, f.name)) is None else fn(v) for f in fields(self)})
 
     def to(self, *args, **kwargs) -> CineDubConditions:
@@ -207,6 +219,9 @@ class CineDubConditions:
         )
 
 
+torch.export.register_dataclass(CineDubConditions, serialized_type_name="cinedub_diffusers.CineDubConditions")
+
+
 class CineDubNumberEmbedder(nn.Module):
     """Embeds a scalar number of seconds (the released `NumberConditioner`): clamp, normalise, Fourier, linear."""
 
@@ -221,21 +236,41 @@ class CineDubNumberEmbedder(nn.Module):
         normalized = (seconds.clamp(self.min_value, self.max_value) - self.min_value) / (
             self.max_value - self.min_value
         )
-        normalized = normalized.to(self.proj.weight.dtype)
+        normalized = normalized.to(self.fourier_weights.dtype)
         return self.proj(fourier_number_features(normalized, self.fourier_weights))[:, None]  # [B, 1, out_dim]
 
 
+def _seconds_per_row(
+    value: torch.Tensor | float | Sequence[float], batch_size: int, device: torch.device
+) -> torch.Tensor:
+    """A float32 `[B]` of seconds from a scalar (every row) or one value per row."""
+    value = torch.as_tensor(value, dtype=torch.float32, device=device).reshape(-1)
+    return value.expand(batch_size) if value.numel() == 1 else value
+
+
 class CineDubConditionEmbedder(nn.Module):
-    """The released conditioners' own parameters (everything between the frozen encoders and the DiT)."""
+    """The released conditioners (everything between the frozen encoders and the DiT), on raw encoder outputs.
+
+    Its `forward` is `CineDubTransformer1DModel.embed_conditions`: CLIP frames take the mask token where all-zero
+    and an absolute position embedding; Synchformer tokens take their mask token, are resampled 24 -> 25 per second
+    (nearest-exact, the released float32 length rule) and projected; the sound prompt and the transcript are
+    projected and masked, or replaced by their meta token ("no sound prompt" is the released
+    `text_prompt.clean_speech_embedding`, "no transcript" the released `non_speech_embedding`); seconds are embedded.
+    """
 
     def __init__(
         self,
         cond_dim: int,
         audio_prompt_embed_dim: int,
+        audio_prompt_max_length: int,
         transcript_embed_dim: int,
+        transcript_max_length: int,
         clip_embed_dim: int,
         clip_max_frames: int,
         sync_embed_dim: int,
+        sync_frame_rate: float,
+        latent_frame_rate: float,
+        sample_frames: int,
         seconds_max: float,
     ):
         super().__init__()
@@ -244,7 +279,13 @@ class CineDubConditionEmbedder(nn.Module):
                 f"clip_embed_dim ({clip_embed_dim}) must equal cond_dim ({cond_dim}): the released CLIP conditioner "
                 "has no projection"
             )
-        # "no sound prompt" (released `text_prompt.clean_speech_embedding`) and "no transcript" (`non_speech_embedding`)
+        self.audio_prompt_max_length = audio_prompt_max_length
+        self.transcript_max_length = transcript_max_length
+        self.clip_max_frames = clip_max_frames
+        self.sync_frame_rate = sync_frame_rate
+        self.latent_frame_rate = latent_frame_rate
+        self.sample_frames = sample_frames
+
         self.audio_meta_token = nn.Parameter(torch.randn(1, 1, cond_dim))
         self.transcript_meta_token = nn.Parameter(torch.randn(1, 1, cond_dim))
         self.audio_prompt_proj = nn.Linear(audio_prompt_embed_dim, cond_dim)
@@ -256,6 +297,111 @@ class CineDubConditionEmbedder(nn.Module):
         self.sync_mask_token = nn.Parameter(torch.zeros(1, sync_embed_dim))
         self.sync_proj = nn.Linear(sync_embed_dim, cond_dim)
 
+    def _embed_text(
+        self,
+        embeds: torch.Tensor | None,
+        attention_mask: torch.Tensor | None,
+        is_null: torch.Tensor | None,
+        proj: nn.Linear,
+        meta_token: torch.Tensor,
+        max_length: int,
+        batch_size: int,
+        name: str,
+    ) -> torch.Tensor:
+        """proj(encoder states) * mask, padded to `max_length`; null rows take the meta token at every position."""
+        device, dtype = meta_token.device, meta_token.dtype
+        if embeds is None:
+            tokens = torch.zeros(batch_size, max_length, meta_token.shape[-1], device=device, dtype=dtype)
+            is_null = torch.ones(batch_size, dtype=torch.bool, device=device)
+        else:
+            if embeds.shape[0] != batch_size or embeds.shape[1] > max_length:
+                raise ValueError(
+                    f"`{name}_embeds` must be [batch={batch_size}, <= {max_length}, D], got {tuple(embeds.shape)}; "
+                    "tokenize with truncation to the encoder's max_length"
+                )
+            tokens = proj(embeds.to(device=device, dtype=dtype))  # [B, L, cond_dim]
+            if attention_mask is not None:
+                tokens = tokens * attention_mask.to(device=device, dtype=tokens.dtype)[..., None]
+            tokens = pad_or_truncate(tokens, max_length)  # [B, max_length, cond_dim]
+        if is_null is not None:
+            is_null = torch.as_tensor(is_null, dtype=torch.bool, device=device).reshape(batch_size, 1, 1)
+            tokens = torch.where(is_null, meta_token.to(tokens.dtype), tokens)
+        return tokens
+
+    def forward(
+        self,
+        audio_prompt_embeds: torch.Tensor | None = None,
+        audio_prompt_attention_mask: torch.Tensor | None = None,
+        transcript_embeds: torch.Tensor | None = None,
+        transcript_attention_mask: torch.Tensor | None = None,
+        clip_embeds: FrameFeatures | None = None,
+        sync_embeds: FrameFeatures | None = None,
+        seconds_start: torch.Tensor | float | None = None,
+        seconds_total: torch.Tensor | float | None = None,
+        reference_latents: torch.Tensor | None = None,
+        audio_prompt_is_null: torch.Tensor | None = None,
+        transcript_is_null: torch.Tensor | None = None,
+    ) -> CineDubConditions:
+        """See `CineDubTransformer1DModel.embed_conditions`."""
+        if clip_embeds is None or sync_embeds is None:
+            raise ValueError("`clip_embeds` and `sync_embeds` are required (encode the video first)")
+        if seconds_total is None:
+            raise ValueError("`seconds_total` is required: the clip duration in seconds, one per row")
+        device, dtype = self.audio_meta_token.device, self.audio_meta_token.dtype
+
+        # CLIP frames: mask token for all-zero frames, pad/cut to the window, absolute position embedding.
+        clip, clip_lengths = pad_frames(clip_embeds, device, dtype)  # [B, Tc_max, Dc]
+        batch_size = clip.shape[0]
+        clip = replace_zero_frames(clip, clip_lengths, self.clip_mask_token)
+        clip = pad_or_truncate(clip, self.clip_max_frames)
+        positions = torch.arange(self.clip_max_frames, device=device)
+        clip = clip + self.clip_pos_embed(positions) * self.clip_pos_embed.embedding_dim**-0.5  # [B, 80, cond_dim]
+
+        # Synchformer tokens: mask token, nearest-exact 24 -> 25 per second over the padded batch, pad/cut, project.
+        sync, sync_lengths = pad_frames(sync_embeds, device, dtype)  # [B, Ts_max, Ds]
+        if sync.shape[0] != batch_size:
+            raise ValueError(f"`sync_embeds` has {sync.shape[0]} rows but `clip_embeds` has {batch_size}")
+        sync = replace_zero_frames(sync, sync_lengths, self.sync_mask_token)
+        resampled_length = released_resampled_length(sync.shape[1], self.sync_frame_rate, self.latent_frame_rate)
+        sync = F.interpolate(sync.transpose(1, 2), size=resampled_length, mode="nearest-exact").transpose(1, 2)
+        sync = self.sync_proj(pad_or_truncate(sync, self.sample_frames))  # [B, 250, cond_dim]
+
+        audio_prompt = self._embed_text(
+            audio_prompt_embeds,
+            audio_prompt_attention_mask,
+            audio_prompt_is_null,
+            self.audio_prompt_proj,
+            self.audio_meta_token,
+            self.audio_prompt_max_length,
+            batch_size,
+            "audio_prompt",
+        )  # [B, 128, cond_dim]
+        transcript = self._embed_text(
+            transcript_embeds,
+            transcript_attention_mask,
+            transcript_is_null,
+            self.transcript_proj,
+            self.transcript_meta_token,
+            self.transcript_max_length,
+            batch_size,
+            "transcript",
+        )  # [B, 196, cond_dim]
+
+        start = self.seconds_start_embedder(
+            _seconds_per_row(0.0 if seconds_start is None else seconds_start, batch_size, device)
+        )  # [B, 1, cond_dim]
+        total = self.seconds_total_embedder(_seconds_per_row(seconds_total, batch_size, device))
+
+        if reference_latents is not None:
+            reference_latents = reference_latents.to(device=device, dtype=dtype)
+        return CineDubConditions(
+            audio_context=torch.cat([clip, audio_prompt, start, total], dim=1),  # [B, 210, cond_dim]
+            transcript_context=transcript,
+            global_embeds=torch.cat([start, total], dim=-1)[:, 0],  # [B, 2 cond_dim]
+            sync_embeds=sync,
+            reference_latents=reference_latents,
+        )
+
 
 # ----------------------------------------------------------------------------------------------------------------------
 # Attention
@@ -265,7 +411,8 @@ class CineDubConditionEmbedder(nn.Module):
 class CineDubAttnProcessor:
     """Scaled dot-product attention through `dispatch_attention_fn`; partial rotary on self-attention only.
 
-    No mask: the released DiT attends to every token, zero and padded ones included.
+    No mask: the released DiT attends to every token, zero and padded ones included. After
+    `fuse_qkv_projections()` self-attention runs one `to_qkv` matmul and cross-attention one `to_kv`.
     """
 
     _attention_backend = None
@@ -279,9 +426,16 @@ class CineDubAttnProcessor:
         rotary_emb: torch.Tensor | None = None,
     ) -> torch.Tensor:
         context = hidden_states if encoder_hidden_states is None else encoder_hidden_states
-        query = attn.to_q(hidden_states).unflatten(-1, (attn.heads, -1))  # [B, S, heads, head_dim]
-        key = attn.to_k(context).unflatten(-1, (attn.heads, -1))
-        value = attn.to_v(context).unflatten(-1, (attn.heads, -1))
+        if attn.fused_projections and not attn.is_cross_attention:
+            query, key, value = attn.to_qkv(hidden_states).chunk(3, dim=-1)
+        elif attn.fused_projections:
+            query = attn.to_q(hidden_states)
+            key, value = attn.to_kv(context).chunk(2, dim=-1)
+        else:
+            query, key, value = attn.to_q(hidden_states), attn.to_k(context), attn.to_v(context)
+        query = query.unflatten(-1, (attn.heads, -1))  # [B, S, heads, head_dim]
+        key = key.unflatten(-1, (attn.heads, -1))
+        value = value.unflatten(-1, (attn.heads, -1))
         if rotary_emb is not None:
             query = apply_partial_rotary(query, rotary_emb)
             key = apply_partial_rotary(key, rotary_emb)
@@ -298,10 +452,15 @@ class CineDubAttnProcessor:
 
 
 class CineDubAttention(nn.Module, AttentionModuleMixin):
-    """Multi-head attention with separate bias-free `to_q`, `to_k`, `to_v`, `to_out` (LoRA and backend friendly)."""
+    """Multi-head attention with separate bias-free `to_q`, `to_k`, `to_v`, `to_out` (LoRA and backend friendly).
+
+    `fuse_projections()` (called by the model's `fuse_qkv_projections()`) adds a `to_qkv` (self-attention) or
+    `to_kv` (cross-attention) holding the concatenated weights; `unfuse_projections()` removes it.
+    """
 
     _default_processor_cls = CineDubAttnProcessor
     _available_processors = [CineDubAttnProcessor]
+    use_bias = False  # read by `AttentionModuleMixin.fuse_projections`
 
     def __init__(self, dim: int, heads: int, context_dim: int | None = None, processor=None):
         super().__init__()
@@ -313,6 +472,17 @@ class CineDubAttention(nn.Module, AttentionModuleMixin):
         self.to_v = nn.Linear(context_dim, dim, bias=False)
         self.to_out = nn.ModuleList([nn.Linear(dim, dim, bias=False), nn.Dropout(0.0)])
         self.set_processor(processor if processor is not None else self._default_processor_cls())
+
+    def fuse_projections(self) -> None:
+        """Fuse the projections; refused while an unmerged LoRA adapter sits on them (the fused copy would drop it)."""
+        for name in ("to_q", "to_k", "to_v"):
+            layer = getattr(self, name)
+            if not isinstance(layer, nn.Linear) and not getattr(layer, "merged", False):
+                raise ValueError(
+                    f"cannot fuse QKV projections while `{name}` carries an unmerged LoRA adapter; call "
+                    "`fuse_lora()` (or `unload_lora()`) first"
+                )
+        super().fuse_projections()
 
     def forward(
         self,
@@ -375,6 +545,33 @@ class CineDubTransformerBlock(nn.Module):
         return hidden_states + self.ff(norm_hidden) * torch.sigmoid(1 - gate_ff)
 
 
+# The block-level caches (FirstBlockCache, MagCache, SeaCache) find a block's input and output through this entry.
+TransformerBlockRegistry.register(
+    CineDubTransformerBlock,
+    TransformerBlockMetadata(return_hidden_states_index=0, return_encoder_hidden_states_index=None),
+)
+
+
+def _sea_cache_latents(module: nn.Module, args: tuple[Any, ...], kwargs: dict[str, Any]) -> list[torch.Tensor]:
+    """SeaCache's indicator input: each row's latents `[C, T]` as a `[C, T, 1, 1]` clip (its filter runs over time)."""
+    hidden_states = kwargs["hidden_states"] if "hidden_states" in kwargs else args[0]  # [B, C, T]
+    return [row[:, :, None, None] for row in hidden_states]
+
+
+_SUPPORTED_CACHES = (
+    FirstBlockCacheConfig,
+    MagCacheConfig,
+    PyramidAttentionBroadcastConfig,
+    TaylorSeerCacheConfig,
+    SeaCacheConfig,
+)
+_UNSUPPORTED_CACHES = {
+    FasterCacheConfig: "it splits inputs it finds by name as an [uncond; cond] batch (CineDub batches CFG as "
+    "[cond; null] inside `CineDubConditions`) and filters outputs in 2-D image frequencies",
+    TextKVCacheConfig: "it hooks only NucleusMoE-Image blocks, so on CineDub it would silently do nothing",
+}
+
+
 @dataclass
 class CineDubTransformerOutput(BaseOutput):
     """`sample`: the v-prediction `[B, C, T]`."""
@@ -385,7 +582,23 @@ class CineDubTransformerOutput(BaseOutput):
 class CineDubTransformer1DModel(ModelMixin, ConfigMixin, PeftAdapterMixin, AttentionMixin, CacheMixin):
     r"""The CineDub diffusion transformer (v-prediction on VAE latents), with its condition embedder.
 
-    Defaults are the released model's sizes (about 1.4 B parameters).
+    Defaults are the released model's sizes (about 1.4 B parameters). The compute dtype is the dtype of
+    `hidden_states`, so `enable_layerwise_casting(storage_dtype=torch.float8_e4m3fn, compute_dtype=torch.bfloat16)`
+    on a bfloat16 model runs with bfloat16 inputs. `fuse_qkv_projections()` fuses self-attention Q/K/V and
+    cross-attention K/V.
+
+    Caches (`enable_cache`) that work on this model, each inside `with model.cache_context(name, ...)` around every
+    denoiser call (one context per trajectory; the CFG pair is one batched call):
+        - `FirstBlockCacheConfig(threshold=...)`: skips blocks 2..N when block 1's residual barely changed.
+        - `MagCacheConfig(mag_ratios=..., num_inference_steps=...)`: skips all blocks by residual magnitude ratios
+          (calibrate them once with `MagCacheConfig(calibrate=True)`).
+        - `PyramidAttentionBroadcastConfig(..., current_timestep_callback=...)`: reuses self-attention
+          (`spatial_*`) and cross-attention (`cross_*`) outputs; the callback and ranges are in your timestep units.
+        - `TaylorSeerCacheConfig(...)`: Taylor-extrapolates attention outputs (or, `use_lite_mode`, the output
+          projection) between full steps.
+        - `SeaCacheConfig(...)`: needs `cache_context(name, step_index=i, num_inference_steps=n, sigma=s)` with `s`
+          in [0, 1] (`sigma / (1 + sigma)` has the same signal-to-noise ratio); the latents are its indicator.
+    `FasterCacheConfig` and `TextKVCacheConfig` raise a `ValueError` (see `enable_cache`).
 
     Args:
         in_channels: latent channels of the VAE (64).
@@ -401,6 +614,7 @@ class CineDubTransformer1DModel(ModelMixin, ConfigMixin, PeftAdapterMixin, Atten
         sync_embed_dim: Synchformer token width (768).
         sync_frame_rate / sample_frames: Synchformer tokens per second (24) and latent frames of the window (250,
             25 per second x 10 s); sync tokens are resampled to the latent rate.
+        latent_frame_rate: latent frames per second (25).
         seconds_max: upper clamp of the seconds embedders (512).
         shared_cross_attention: the paper's "shared branch" ablation (one cross-attention over the concatenated
             audio and transcript tokens); off in the released model.
@@ -440,15 +654,25 @@ class CineDubTransformer1DModel(ModelMixin, ConfigMixin, PeftAdapterMixin, Atten
                 f"embed_dim ({embed_dim}) must be divisible by num_attention_heads ({num_attention_heads})"
             )
         head_dim = embed_dim // num_attention_heads
-        self.rotary_dim = max(head_dim // 2, 32)
+        self.rotary_dim = max(head_dim // 2, 32)  # the released partial rotary width
+        if self.rotary_dim > head_dim:
+            raise ValueError(
+                f"head dim {head_dim} (embed_dim / num_attention_heads) must be at least 32: the released rotary "
+                f"embedding rotates max(head_dim // 2, 32) = {self.rotary_dim} channels of each head"
+            )
 
         self.condition_embedder = CineDubConditionEmbedder(
             cond_dim=cond_dim,
             audio_prompt_embed_dim=audio_prompt_embed_dim,
+            audio_prompt_max_length=audio_prompt_max_length,
             transcript_embed_dim=transcript_embed_dim,
+            transcript_max_length=transcript_max_length,
             clip_embed_dim=clip_embed_dim,
             clip_max_frames=clip_max_frames,
             sync_embed_dim=sync_embed_dim,
+            sync_frame_rate=sync_frame_rate,
+            latent_frame_rate=latent_frame_rate,
+            sample_frames=sample_frames,
             seconds_max=seconds_max,
         )
 
@@ -476,41 +700,6 @@ class CineDubTransformer1DModel(ModelMixin, ConfigMixin, PeftAdapterMixin, Atten
         self.post_conv = nn.Conv1d(in_channels, in_channels, 1, bias=False)
 
         self.gradient_checkpointing = False
-
-    # ------------------------------------------------------------------------------------------------------------------
-    # Conditioning
-    # ------------------------------------------------------------------------------------------------------------------
-
-    def _embed_text(
-        self,
-        embeds: torch.Tensor | None,
-        attention_mask: torch.Tensor | None,
-        is_null: torch.Tensor | None,
-        proj: nn.Linear,
-        meta_token: torch.Tensor,
-        max_length: int,
-        batch_size: int,
-        name: str,
-    ) -> torch.Tensor:
-        """proj(encoder states) * mask, padded to `max_length`; null rows take the meta token at every position."""
-        device, dtype = meta_token.device, meta_token.dtype
-        if embeds is None:
-            tokens = torch.zeros(batch_size, max_length, meta_token.shape[-1], device=device, dtype=dtype)
-            is_null = torch.ones(batch_size, dtype=torch.bool, device=device)
-        else:
-            if embeds.shape[0] != batch_size or embeds.shape[1] > max_length:
-                raise ValueError(
-                    f"`{name}_embeds` must be [batch={batch_size}, <= {max_length}, D], got {tuple(embeds.shape)}; "
-                    "tokenize with truncation to the encoder's max_length"
-                )
-            tokens = proj(embeds.to(device=device, dtype=proj.weight.dtype))
-            if attention_mask is not None:
-                tokens = tokens * attention_mask.to(device=device, dtype=tokens.dtype)[..., None]
-            tokens = pad_or_truncate(tokens, max_length)
-        if is_null is not None:
-            is_null = torch.as_tensor(is_null, dtype=torch.bool, device=device).reshape(batch_size, 1, 1)
-            tokens = torch.where(is_null, meta_token.to(tokens.dtype), tokens)
-        return tokens
 
     def embed_conditions(
         self,
@@ -544,74 +733,39 @@ class CineDubTransformer1DModel(ModelMixin, ConfigMixin, PeftAdapterMixin, Atten
         A padded `[B, T, D]` frame tensor counts every row as `T` frames long (all-zero frames become the mask token);
         pass a list to give each row its own length, as the released batch collation does.
         """
-        if clip_embeds is None or sync_embeds is None:
-            raise ValueError("`clip_embeds` and `sync_embeds` are required (encode the video first)")
-        embedder = self.condition_embedder
-        cfg = self.config
-        device, dtype = embedder.audio_meta_token.device, embedder.audio_meta_token.dtype
-
-        # CLIP frames: mask token for all-zero frames, pad/cut to the window, absolute position embedding.
-        clip, clip_lengths = pad_frames(clip_embeds, device, dtype)  # [B, Tc_max, Dc]
-        batch_size = clip.shape[0]
-        clip = replace_zero_frames(clip, clip_lengths, embedder.clip_mask_token)
-        clip = pad_or_truncate(clip, cfg.clip_max_frames)
-        positions = torch.arange(cfg.clip_max_frames, device=device)
-        clip = clip + embedder.clip_pos_embed(positions) * cfg.cond_dim**-0.5  # [B, 80, cond_dim]
-
-        # Synchformer tokens: mask token, nearest-exact 24 -> 25 per second over the padded batch, pad/cut, project.
-        sync, sync_lengths = pad_frames(sync_embeds, device, dtype)  # [B, Ts_max, Ds]
-        if sync.shape[0] != batch_size:
-            raise ValueError(f"`sync_embeds` has {sync.shape[0]} rows but `clip_embeds` has {batch_size}")
-        sync = replace_zero_frames(sync, sync_lengths, embedder.sync_mask_token)
-        resampled_length = released_resampled_length(sync.shape[1], cfg.sync_frame_rate, cfg.latent_frame_rate)
-        sync = F.interpolate(sync.transpose(1, 2), size=resampled_length, mode="nearest-exact").transpose(1, 2)
-        sync = embedder.sync_proj(pad_or_truncate(sync, cfg.sample_frames))  # [B, 250, cond_dim]
-
-        audio_prompt = self._embed_text(
-            audio_prompt_embeds,
-            audio_prompt_attention_mask,
-            audio_prompt_is_null,
-            embedder.audio_prompt_proj,
-            embedder.audio_meta_token,
-            cfg.audio_prompt_max_length,
-            batch_size,
-            "audio_prompt",
-        )  # [B, 128, cond_dim]
-        transcript = self._embed_text(
-            transcript_embeds,
-            transcript_attention_mask,
-            transcript_is_null,
-            embedder.transcript_proj,
-            embedder.transcript_meta_token,
-            cfg.transcript_max_length,
-            batch_size,
-            "transcript",
-        )  # [B, 196, cond_dim]
-
-        def seconds_tensor(value, default: float | None, name: str) -> torch.Tensor:
-            if value is None:
-                if default is None:
-                    raise ValueError(f"`{name}` is required: the clip duration in seconds, one per row")
-                value = default
-            value = torch.as_tensor(value, dtype=torch.float32, device=device).reshape(-1)
-            return value.expand(batch_size) if value.numel() == 1 else value
-
-        start = embedder.seconds_start_embedder(seconds_tensor(seconds_start, 0.0, "seconds_start"))  # [B, 1, cond]
-        total = embedder.seconds_total_embedder(seconds_tensor(seconds_total, None, "seconds_total"))
-
-        if reference_latents is not None:
-            reference_latents = reference_latents.to(device=device, dtype=dtype)
-        return CineDubConditions(
-            audio_context=torch.cat([clip, audio_prompt, start, total], dim=1),  # [B, 210, cond_dim]
-            transcript_context=transcript,
-            global_embeds=torch.cat([start, total], dim=-1)[:, 0],  # [B, 2 cond_dim]
-            sync_embeds=sync,
+        return self.condition_embedder(
+            audio_prompt_embeds=audio_prompt_embeds,
+            audio_prompt_attention_mask=audio_prompt_attention_mask,
+            transcript_embeds=transcript_embeds,
+            transcript_attention_mask=transcript_attention_mask,
+            clip_embeds=clip_embeds,
+            sync_embeds=sync_embeds,
+            seconds_start=seconds_start,
+            seconds_total=seconds_total,
             reference_latents=reference_latents,
+            audio_prompt_is_null=audio_prompt_is_null,
+            transcript_is_null=transcript_is_null,
         )
 
-    # ------------------------------------------------------------------------------------------------------------------
-    # Forward
-    # ------------------------------------------------------------------------------------------------------------------
+    def enable_cache(self, config: Any) -> None:
+        """`CacheMixin.enable_cache` for the caches listed in the class docstring; the others raise a `ValueError`.
+
+        `SeaCacheConfig` without a `raw_vision_callback` reads the latents `hidden_states` as its indicator.
+        """
+        for config_class, reason in _UNSUPPORTED_CACHES.items():
+            if isinstance(config, config_class):
+                raise ValueError(
+                    f"{config_class.__name__} does not work on {type(self).__name__}: {reason}. Supported caches: "
+                    + ", ".join(c.__name__ for c in _SUPPORTED_CACHES)
+                )
+        if not isinstance(config, _SUPPORTED_CACHES):
+            raise ValueError(
+                f"{type(config).__name__} is not a cache supported by {type(self).__name__}; supported: "
+                + ", ".join(c.__name__ for c in _SUPPORTED_CACHES)
+            )
+        if isinstance(config, SeaCacheConfig) and config.raw_vision_callback is None:
+            config = replace(config, raw_vision_callback=_sea_cache_latents)
+        super().enable_cache(config)
 
     @apply_lora_scale("attention_kwargs")
     def forward(
@@ -624,7 +778,8 @@ class CineDubTransformer1DModel(ModelMixin, ConfigMixin, PeftAdapterMixin, Atten
     ) -> CineDubTransformerOutput | tuple[torch.Tensor]:
         """Predict v for `hidden_states` `[B, C, T]` (already scaled by c_in) at model time `timestep` `[B]`.
 
-        `timestep` is `atan(sigma) * 2 / pi`. `attention_kwargs` may carry a LoRA `scale`.
+        `timestep` is `atan(sigma) * 2 / pi`. The model computes in `hidden_states.dtype` (conditions are cast to
+        it). `attention_kwargs` may carry a LoRA `scale`.
         """
         batch_size, _, num_frames = hidden_states.shape
         if conditions.batch_size != batch_size:
@@ -634,7 +789,7 @@ class CineDubTransformer1DModel(ModelMixin, ConfigMixin, PeftAdapterMixin, Atten
                 f"sync conditioning has {conditions.sync_embeds.shape[1]} frames but hidden_states has {num_frames}; "
                 "the model generates its whole window (`sample_frames`)"
             )
-        dtype = self.proj_in.weight.dtype
+        dtype = hidden_states.dtype
         timestep = torch.as_tensor(timestep, device=hidden_states.device, dtype=torch.float32).reshape(-1)
         timestep = timestep.expand(batch_size) if timestep.numel() == 1 else timestep
 
@@ -653,7 +808,6 @@ class CineDubTransformer1DModel(ModelMixin, ConfigMixin, PeftAdapterMixin, Atten
         prepend = torch.cat(prepend, dim=1)  # [B, L, D]
         num_prepend = prepend.shape[1]
 
-        hidden_states = hidden_states.to(dtype)
         hidden_states = self.pre_conv(hidden_states) + hidden_states
         hidden_states = torch.cat([prepend, self.proj_in(hidden_states.transpose(1, 2))], dim=1)  # [B, L + T, D]
 
