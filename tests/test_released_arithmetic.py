@@ -249,15 +249,18 @@ def _kept_samples(out) -> list[int]:
 # ----------------------------------------------------------------------------------------------------------------------
 
 
-def test_clip_frame_count_for_every_grid_duration_near_a_frame_matches_the_released_reader(tmp_path):
-    video = make_test_video(tmp_path / "ten_seconds.mp4", seconds=10.0, fps=8, size=(16, 16), audio=False)
-    # the count int(d * 8) can only flip where d * 8 is near a whole number: every such grid duration, and a sample.
-    # Below 1/8 s the released reader gets no frame at all and fails the batch ("Failed to read video").
-    near_a_frame = [k / 100 for k in range(13, 1001) if (8 * k) % 100 in (0, 4, 8, 92, 96) or k % 25 == 3]
-    assert len(near_a_frame) > 200
-    for duration in near_a_frame:
-        frames = read_frames(video, rates=(8,), duration=duration)[8]
-        assert len(frames) == released_frame_count(duration, 8.0), duration
+def test_clip_and_synchformer_frame_counts_on_the_grid_match_the_released_reader(tmp_path):
+    # Only the count is checked, so a 1 frame-per-second video does: few frames to decode. int(d * fps) can only come
+    # out differently where d * fps is a whole number: every such grid duration (d = k / 100 with k a multiple of 25
+    # at 8/s, of 4 at 25/s), and a sample of the rest. Below 1/8 s the released reader gets no CLIP frame at all and
+    # fails the batch ("Failed to read video").
+    video = make_test_video(tmp_path / "ten_seconds.mp4", seconds=10.0, fps=1, size=(16, 16), audio=False)
+    grid = [k / 100 for k in range(13, 1001) if k % 25 == 0 or k % 4 == 0 or k % 7 == 3]
+    assert len(grid) > 350 and 1.16 in grid  # 1.16 * 25 = 28.999999999999996: 28 frames, not 29
+    for duration in grid:
+        frames = read_frames(video, rates=(8, 25), duration=duration)
+        assert len(frames[8]) == released_frame_count(duration, 8.0), duration
+        assert len(frames[25]) == released_frame_count(duration, 25.0), duration
 
 
 def test_clip_tokens_for_every_length_1_to_250_match_the_released_conditioner(model):
@@ -525,14 +528,16 @@ def test_synchformer_segments_for_every_frame_count_match_the_released_rule():
             assert synchformer_pixel_values(video, size=4).shape[0] == released_segment_count(frames)
 
 
-def _feature_lengths(pipe, monkeypatch, **kwargs) -> dict[str, list[int]]:
-    """Frames of CLIP and Synchformer features that reach the conditioners in one run on a video."""
-    seen: dict[str, list[int]] = {}
+def _feature_lengths(pipe, monkeypatch, **kwargs) -> dict[str, list]:
+    """Frames of CLIP and Synchformer features that reach the conditioners in one run on a video (and the float32
+    seconds_total they get)."""
+    seen: dict[str, list] = {}
     embed = pipe.transformer.embed_conditions
 
     def spy(**inputs):
         seen["clip"] = [len(c) for c in inputs["clip_embeds"]]
         seen["sync"] = [len(s) for s in inputs["sync_embeds"]]
+        seen["seconds_total"] = torch.as_tensor(inputs["seconds_total"], dtype=torch.float32).reshape(-1).tolist()
         return embed(**inputs)
 
     monkeypatch.setattr(pipe.transformer, "embed_conditions", spy)
@@ -550,7 +555,7 @@ def test_a_clip_shorter_than_the_window_gets_the_released_feature_lengths(pipe, 
                                                                          monkeypatch):  # fmt: skip
     # 1.00 s: int(1.0 * 8) = 8 CLIP frames; int(1.0 * 25) = 25 frames at 25/s -> 2 segments -> 16 Synchformer tokens
     lengths = _feature_lengths(pipe, monkeypatch, video=one_second_video)
-    assert lengths == {"clip": [8], "sync": [8 * released_segment_count(25)]}
+    assert lengths == {"clip": [8], "sync": [8 * released_segment_count(25)], "seconds_total": [1.0]}
 
 
 @pytest.mark.xfail(
@@ -562,4 +567,21 @@ def test_a_clip_shorter_than_the_window_gets_the_released_feature_lengths(pipe, 
 def test_features_cover_the_whole_video_when_duration_is_shorter(pipe, window_stand_ins, one_second_video,
                                                                  monkeypatch):  # fmt: skip
     lengths = _feature_lengths(pipe, monkeypatch, video=one_second_video, duration=0.9)
-    assert lengths == {"clip": [8], "sync": [16]}
+    assert lengths["clip"] == [8] and lengths["sync"] == [16]
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="without a duration the pipeline takes seconds_total from video_duration (moviepy's 1/100 s); the released "
+    "CLI fills a row's missing dur from ffprobe's format duration (to the microsecond) and only its frame reader uses "
+    "moviepy's: 25 frames at 24/s give seconds_total 1.04, released 1.041667",
+)
+def test_seconds_total_of_a_video_without_duration_is_ffprobes_format_duration(pipe, window_stand_ins, tmp_path,
+                                                                                monkeypatch):  # fmt: skip
+    import av
+
+    video = make_test_video(tmp_path / "24fps.mp4", seconds=25 / 24, fps=24, size=(48, 32), audio=False)
+    with av.open(str(video)) as container:
+        probed = float(f"{container.duration / 1e6:.6f}")  # ffprobe -show_entries format=duration: 1.041667
+    seen = _feature_lengths(pipe, monkeypatch, video=str(video))
+    assert seen["seconds_total"] == torch.tensor([min(probed, 10.0)]).tolist()
