@@ -131,18 +131,27 @@ def test_checks_run_before_the_model_and_warnings_name_the_row(capsys, tmp_path)
 
 def test_precomputed_features_run_without_the_video_frames(capsys, tmp_path):
     """A row's .npy features (CLIP [T, D] at 8/s, Synchformer [T, D] at 24/s) replace the frames: a 0.4 s clip,
-    too short to encode, dubs with them; the wav is the row's `dur` long."""
+    too short to encode, dubs with them; the wav is the row's `dur` long. A `feature` naming the video itself (the
+    released default) encodes the frames, and `[video, ranges]` masks those ranges of what it encodes."""
     make_test_video(tmp_path / "short.mp4", seconds=0.4, size=(64, 48))
+    make_test_video(tmp_path / "scene.mp4", seconds=1.0, size=(64, 48))
     np.save(tmp_path / "clip.npy", np.random.default_rng(0).standard_normal((8, 32)).astype(np.float32))
     np.save(tmp_path / "sync.npy", np.random.default_rng(1).standard_normal((24, 24)).astype(np.float32))
+    masked = ["scene.mp4", [[0.0, 1.0]]]
     rows = [{"id": "npy", "video_path": "short.mp4", "trans_cap": SPEECH, "clip_feature": "clip.npy",
              "sync_feature": ["sync.npy", [[0.2, 0.4]]], "dur": 1.0},
-            {"id": "frames", "video_path": "short.mp4", "trans_cap": SPEECH}]  # fmt: skip
+            {"id": "frames", "video_path": "short.mp4", "trans_cap": SPEECH},
+            {"id": "video", "video_path": "scene.mp4", "trans_cap": SPEECH,
+             "feature": {"clip": "scene.mp4", "sync": "scene.mp4"}},
+            {"id": "masked", "video_path": "scene.mp4", "trans_cap": SPEECH,
+             "feature": {"clip": masked, "sync": masked}}]  # fmt: skip
     out = tmp_path / "out"
     assert _batch(_rows(tmp_path / "requests.jsonl", rows), out) == 2
-    with_features, with_frames = _results(out)
+    with_features, with_frames, video, masked = _results(out)
     assert with_features["status"] == "ok" and len(load_audio(out / with_features["wav"])) == 16000
     assert "shorter than one Synchformer segment" in with_frames["error"]
+    assert video["status"] == masked["status"] == "ok"
+    assert not np.array_equal(load_audio(out / video["wav"]), load_audio(out / masked["wav"]))  # same seed
 
 
 def test_ctrl_c_keeps_the_rows_done_and_resume_finishes(capsys, tmp_path):
