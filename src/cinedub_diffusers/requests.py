@@ -254,8 +254,8 @@ def check_reference_audio(entries: list, argument: str) -> tuple[list, list[str]
     and warnings: voices dropped, and a voice prompt that is partly silence because the voices are short."""
     import numpy as np
 
-    from .media import SAMPLE_RATE, load_audio
-    from .reference_audio import PROMPT_SAMPLES, pack_multi, pack_single
+    from .media import SAMPLE_RATE
+    from .reference_audio import PROMPT_SAMPLES, load_reference, pack_multi, pack_single
 
     warnings = []
     if len(entries) > MAX_REFERENCE_VOICES:
@@ -265,7 +265,10 @@ def check_reference_audio(entries: list, argument: str) -> tuple[list, list[str]
     spans, lengths = [], []
     for entry in entries:
         path, start, end = (entry, None, None) if isinstance(entry, str) else entry
-        samples = len(load_audio(path, argument=argument))
+        try:
+            samples = len(load_reference(path))  # read as the pipeline will read it
+        except (ValueError, FileNotFoundError) as error:
+            raise type(error)(f"{argument}: {str(error).removeprefix('reference_audio: ')}") from None
         if start is not None:
             cut = max(0, min(samples, int(end * SAMPLE_RATE)) - min(samples, int(start * SAMPLE_RATE)))
             if cut == 0:
