@@ -7,7 +7,8 @@
 Each row runs in its own process so that the peak memory is that row's alone. Baselines in the same run:
 - `two passes`: cond and null as two batch-1 forwards (what batching the CFG pair saves);
 - `math attention`: diffusers' `_native_math` backend, the explicit softmax(QK^T)V path the released code takes on
-  CPU, against the default `native` (torch SDPA).
+  CPU, against the default `native` (torch SDPA);
+- `fused qkv`: after `fuse_qkv_projections()` (one Q/K/V matmul per self-attention, one K/V per cross-attention).
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ SIZES = {
     "released": dict(embed_dim=1536, num_layers=24, num_attention_heads=24),
     "medium": dict(embed_dim=768, num_layers=12, num_attention_heads=12),
 }
-VARIANTS = ("cfg batch 2", "two passes", "math attention")
+VARIANTS = ("cfg batch 2", "two passes", "math attention", "fused qkv")
 
 
 def run_one(size: str, variant: str, device: str, dtype: str, repeats: int, reference: bool) -> dict:
@@ -42,6 +43,8 @@ def run_one(size: str, variant: str, device: str, dtype: str, repeats: int, refe
             parameter.copy_(torch.randn(parameter.shape, generator=generator) * 0.02)
     if variant == "math attention":
         model.set_attention_backend("_native_math")
+    if variant == "fused qkv":
+        model.fuse_qkv_projections()
 
     cfg = model.config
     with torch.no_grad():
