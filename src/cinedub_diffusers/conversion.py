@@ -358,20 +358,6 @@ def diffusers_configs(
     return transformer, vae_config
 
 
-def scheduler_config() -> dict:
-    """The released sampler: DPM-Solver++(2M) SDE, v-objective, sigma 1000 -> 0.03 log-linear, final sigma 0."""
-    return {
-        "sigma_min": 0.03,
-        "sigma_max": 1000.0,
-        "sigma_data": 1.0,
-        "sigma_schedule": "exponential",
-        "solver_order": 2,
-        "prediction_type": "v_prediction",
-        "solver_type": "midpoint",
-        "final_sigmas_type": "zero",
-    }
-
-
 # ----------------------------------------------------------------------------------------------------------------------
 # Building the models
 # ----------------------------------------------------------------------------------------------------------------------
@@ -556,6 +542,7 @@ def convert(
     from diffusers import CosineDPMSolverMultistepScheduler
 
     from .model_card import converted_model_card
+    from .pipelines.pipeline_cinedub import released_scheduler_config
 
     encoders = {}
     if text_encoder:
@@ -582,7 +569,7 @@ def convert(
             transformer = transformer.to(torch_dtype)
         transformer.save_pretrained(tmp / "transformer")
         vae.save_pretrained(tmp / "vae")  # the VAE stays float32 (weight norm and Snake are precision sensitive)
-        CosineDPMSolverMultistepScheduler(**scheduler_config()).save_pretrained(tmp / "scheduler")
+        CosineDPMSolverMultistepScheduler(**released_scheduler_config()).save_pretrained(tmp / "scheduler")
         components = {
             "transformer": ["cinedub_diffusers", "CineDubTransformer1DModel"],
             "vae": [type(vae).__module__.split(".")[0], type(vae).__name__],

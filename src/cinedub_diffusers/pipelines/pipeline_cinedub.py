@@ -14,6 +14,7 @@ import numpy as np
 import torch
 from diffusers import AutoencoderOobleck, DiffusionPipeline
 from diffusers.callbacks import MultiPipelineCallbacks, PipelineCallback
+from diffusers.models.autoencoders.autoencoder_oobleck import OobleckDiagonalGaussianDistribution
 from diffusers.utils import logging
 from diffusers.utils.torch_utils import randn_tensor
 from tqdm.auto import tqdm
@@ -57,7 +58,6 @@ VP_SCHEDULER_OVERRIDES = {
     "prediction_type": "v_prediction",
     "clip_sample": False,
     "thresholding": False,
-    "timestep_spacing": "trailing",
 }
 
 
@@ -67,14 +67,17 @@ def scheduler_for(scheduler_cls, config: dict | None = None, **overrides):
     `XScheduler.from_config(pipe.scheduler.config)` carries over `prediction_type="v_prediction"` but not the schedule:
     a discrete scheduler (DDPM, DDIM, PNDM, Euler, LMS, Heun, DPM-Solver, UniPC, DEIS, ...) then falls back to its
     default linear betas (sigma_max 157 instead of the model's 1000) and DDPM/DDIM clip the sample to [-1, 1]. This
-    sets the keys of `VP_SCHEDULER_OVERRIDES` that the class accepts (the cosine schedule, v-prediction, no clipping,
-    "trailing" spacing so the first step starts at full noise), then `overrides`.
+    sets the keys of `VP_SCHEDULER_OVERRIDES` that the class accepts (the cosine schedule, v-prediction, no clipping),
+    "trailing" spacing where the class defaults to "leading" (so the first step starts at full noise), then
+    `overrides`.
 
         pipe.scheduler = scheduler_for(DDIMScheduler, pipe.scheduler.config)
     """
-    accepted = set(inspect.signature(scheduler_cls.__init__).parameters)
-    settings = {**dict(config or {}), **{k: v for k, v in VP_SCHEDULER_OVERRIDES.items() if k in accepted}}
-    return scheduler_cls.from_config({k: v for k, v in settings.items() if k in accepted}, **overrides)
+    parameters = inspect.signature(scheduler_cls.__init__).parameters
+    settings = {**dict(config or {}), **{k: v for k, v in VP_SCHEDULER_OVERRIDES.items() if k in parameters}}
+    if "timestep_spacing" in parameters and parameters["timestep_spacing"].default == "leading":
+        settings["timestep_spacing"] = "trailing"
+    return scheduler_cls.from_config({k: v for k, v in settings.items() if k in parameters}, **overrides)
 
 
 def model_time(sigma: torch.Tensor) -> torch.Tensor:
@@ -115,7 +118,7 @@ class CineDubPipeline(DiffusionPipeline):
         image_encoder / video_encoder: CLIP and Synchformer towers (optional when features are passed).
     """
 
-    model_cpu_offload_seq = "image_encoder->video_encoder->text_encoder->audio_text_encoder->transformer->vae"
+    model_cpu_offload_seq = "video_encoder->image_encoder->text_encoder->audio_text_encoder->transformer->vae"
     _optional_components = [
         "text_encoder",
         "tokenizer",
@@ -391,7 +394,10 @@ class CineDubPipeline(DiffusionPipeline):
             ]
             waves = torch.from_numpy(np.stack(packed))[:, None]
         waves = waves.to(device=device, dtype=self.vae.dtype)
-        posterior = self.vae.encode(waves).latent_dist
+        # the released VAE encodes each sample alone, then its bottleneck samples the whole batch at once
+        posterior = OobleckDiagonalGaussianDistribution(
+            torch.cat([self.vae.encode(wave[None]).latent_dist.parameters for wave in waves])
+        )
         latents = posterior.sample(generator=_select(generator, present) if isinstance(generator, list) else generator)
         out: list[torch.Tensor | None] = [None] * batch_size
         for j, i in enumerate(present):
@@ -601,7 +607,8 @@ class CineDubPipeline(DiffusionPipeline):
         if output_type == "latent":
             audios = latents
         else:
-            audios = self.vae.decode(latents.to(self.vae.dtype)).sample.float()  # [B, 1, window samples]
+            # one sample at a time, as the released VAE decodes: a row is the same in a batch as alone
+            audios = torch.cat([self.vae.decode(row[None].to(self.vae.dtype)).sample.float() for row in latents])
             keep = torch.arange(audios.shape[-1], device=audios.device)[None, :] < torch.tensor(lengths)[:, None]
             audios = (audios * keep[:, None].to(audios.device))[..., : max(lengths)]
             audios = audios.cpu().numpy() if output_type == "np" else audios
