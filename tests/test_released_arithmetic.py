@@ -505,12 +505,6 @@ def test_trimmed_output_is_the_start_of_the_window_within_a_sample_of_the_releas
         assert torch.equal(row[:n], torch.arange(1, n + 1, dtype=torch.float32)) and not row[n:].any()
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="the pipeline keeps round(d / window * samples) samples; the released eval harness cuts the 10 s wav to "
-    "int(dur * 16000): 2.01 s keeps 32160 samples, released 32159 (9 of the 1000 grid durations: 2.01, 2.03, 4.02, "
-    "4.06, 8.03, 8.04, 8.11, 8.12, 8.19)",
-)
 def test_trimmed_length_is_the_released_eval_cut_for_every_grid_duration(pipe, window_stand_ins):
     for chunk in range(0, len(GRID), 250):
         durations = GRID[chunk : chunk + 250]
@@ -558,24 +552,12 @@ def test_a_clip_shorter_than_the_window_gets_the_released_feature_lengths(pipe, 
     assert lengths == {"clip": [8], "sync": [8 * released_segment_count(25)], "seconds_total": [1.0]}
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="with `duration` shorter than the video the pipeline reads frames up to `duration`; the released reader "
-    "reads the whole video (VideoFileClip duration) and `dur` only sets seconds_total: a 1.00 s video with "
-    "duration 0.9 gives 7 CLIP frames and 8 Synchformer tokens, released 8 and 16",
-)
 def test_features_cover_the_whole_video_when_duration_is_shorter(pipe, window_stand_ins, one_second_video,
                                                                  monkeypatch):  # fmt: skip
     lengths = _feature_lengths(pipe, monkeypatch, video=one_second_video, duration=0.9)
     assert lengths["clip"] == [8] and lengths["sync"] == [16]
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="without a duration the pipeline takes seconds_total from video_duration (moviepy's 1/100 s); the released "
-    "CLI fills a row's missing dur from ffprobe's format duration (to the microsecond) and only its frame reader uses "
-    "moviepy's: 25 frames at 24/s give seconds_total 1.04, released 1.041667",
-)
 def test_seconds_total_of_a_video_without_duration_is_ffprobes_format_duration(pipe, window_stand_ins, tmp_path,
                                                                                 monkeypatch):  # fmt: skip
     import av

@@ -596,13 +596,10 @@ def _run_row(pipe, plan: dict, args) -> dict:
     if plan["clip"] is not None:
         clip_embeds, sync_embeds = [plan["clip"].load()], [plan["sync"].load()]
     elif plan["masks"]:  # released `[video, ranges]`: encode the frames, then mask those ranges
-        from .media import video_duration
         from .models.transformer_cinedub import zero_time_ranges
         from .requests import snap_mask_ranges
 
-        duration = plan["duration"] or video_duration(plan["video"])
-        clip_embeds, sync_embeds = pipe.encode_video([str(plan["video"])], [duration], pipe._execution_device,
-                                                     crop=args.crop)  # fmt: skip
+        clip_embeds, sync_embeds = pipe.encode_video([str(plan["video"])], pipe._execution_device, crop=args.crop)
         for kind, embeds, rate in (("clip", clip_embeds, 8), ("sync", sync_embeds, 24)):
             if kind in plan["masks"]:
                 embeds[0] = zero_time_ranges(embeds[0], snap_mask_ranges(plan["masks"][kind]), rate)

@@ -211,6 +211,16 @@ def video_duration(path: str | os.PathLike, argument: str = "video") -> float:
     return timeline.duration
 
 
+def probed_duration(path: str | os.PathLike, argument: str = "video") -> float:
+    """The clip duration the released CLI gives a request without `dur`: ffprobe's format duration, to the microsecond
+    (`seconds_total` and the trim length; the frame ticks use `video_duration`)."""
+    path, container = _open_video(path, argument)
+    with container:
+        if container.duration is not None:
+            return float(f"{container.duration / 1_000_000:.6f}")
+    return video_duration(path, argument)
+
+
 def video_start_time(path: str | os.PathLike, argument: str = "video") -> float:
     """Seconds on the file's timeline where tick 0 of `read_frames` (and so sample 0 of a dub) lies, as ffmpeg counts:
     the file's start time (the earliest start of its streams: when the audio starts before the video, the first frame

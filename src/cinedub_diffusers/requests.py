@@ -212,13 +212,13 @@ class VideoInfo:
 
 
 def check_video(path: str | os.PathLike, argument: str) -> VideoInfo:
-    """Open the video and decode its first frame; its duration and frame rate (as `media` reads them for the
-    frames). ValueError names `argument`."""
+    """Open the video and decode its first frame; its duration (as the pipeline takes it when a request gives none)
+    and frame rate. ValueError names `argument`."""
     import av
 
-    from .media import video_duration, video_frame_rate
+    from .media import probed_duration, video_frame_rate
 
-    duration = video_duration(path, argument)  # exists, is media, has a video stream, states its length
+    duration = probed_duration(path, argument)  # exists, is media, has a video stream, states its length
     fps = video_frame_rate(path, argument)
     with av.open(str(path)) as container:
         stream = container.streams.video[0]

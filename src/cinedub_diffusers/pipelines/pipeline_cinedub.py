@@ -19,7 +19,7 @@ from diffusers.utils import logging
 from diffusers.utils.torch_utils import randn_tensor
 from tqdm.auto import tqdm
 
-from ..media import read_frames, video_duration, video_frame_rate
+from ..media import probed_duration, read_frames, video_frame_rate
 from ..models.synchformer import SynchformerVisionModel
 from ..models.transformer_cinedub import CineDubConditions, CineDubTransformer1DModel
 from ..reference_audio import pack_multi, pack_single
@@ -323,11 +323,12 @@ class CineDubPipeline(DiffusionPipeline):
 
     @torch.no_grad()
     def encode_video(
-        self, videos: list, durations: list[float], device, crop: str = "center_crop"
+        self, videos: list, device, crop: str = "center_crop"
     ) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
         """CLIP (8 per second, L2-normalised) and Synchformer (24 tokens per second) features of each video file.
 
-        Frames are resized as they are decoded (uint8, as released), so memory is bounded by the model inputs.
+        The whole video is read, as released (a request's duration only sets `seconds_total` and the trim). Frames
+        are resized as they are decoded (uint8, as released), so memory is bounded by the model inputs.
         """
         if self.image_encoder is None or self.video_encoder is None:
             raise ValueError(
@@ -340,8 +341,8 @@ class CineDubPipeline(DiffusionPipeline):
             8: lambda frame: resize_for_clip(frame, clip_size),
         }
         clip_embeds, sync_embeds = [], []
-        for video, duration in zip(videos, durations):
-            frames = read_frames(video, rates=(25, 8), duration=duration, transforms=transforms)
+        for video in videos:
+            frames = read_frames(video, rates=(25, 8), transforms=transforms)
             sync_pixels = synchformer_pixel_values(frames[25], size=sync_size, crop=crop)  # [S, 16, 3, H, W]
             clip_pixels = clip_pixel_values(frames[8], size=clip_size)  # [Tc, 3, H, W]
             sync_embeds.append(self._encode_synchformer(sync_pixels, device))  # [S * 8, D]
@@ -511,7 +512,7 @@ class CineDubPipeline(DiffusionPipeline):
         if audio_prompt_embeds is not None and audio_prompt is None:
             has_prompt = [True] * batch_size
         if duration is None and videos is not None:
-            duration = [video_duration(v) for v in videos]
+            duration = [probed_duration(v) for v in videos]  # what the released CLI fills in
         durations = [self.window_seconds if d is None else float(d) for d in _rows(duration, batch_size, "duration")]
         frame_seconds = [1 / video_frame_rate(v) for v in videos] if videos is not None else [0.0] * batch_size
         guidance = _rows(guidance_scale, batch_size, "guidance_scale")
@@ -528,7 +529,7 @@ class CineDubPipeline(DiffusionPipeline):
 
         # 2. Encode (once per call)
         if use_video:
-            clip_embeds, sync_embeds = self.encode_video(videos, durations, device, crop=crop)
+            clip_embeds, sync_embeds = self.encode_video(videos, device, crop=crop)
         if transcript_embeds is None:
             texts = [t if has else None for t, has in zip(transcripts, has_transcript)]
             transcript_embeds, transcript_attention_mask = self.encode_transcript(texts, device)
@@ -603,7 +604,9 @@ class CineDubPipeline(DiffusionPipeline):
                 progress_bar.update()
 
         # 5. Decode and trim
-        lengths = [round(min(d, self.window_seconds) / self.window_seconds * self._window_samples) for d in durations]
+        # the released evaluation cuts the 10 s output to int(dur * sample_rate) samples
+        samples_per_second = self._window_samples / self.window_seconds
+        lengths = [min(int(d * samples_per_second), self._window_samples) for d in durations]
         if output_type == "latent":
             audios = latents
         else:
