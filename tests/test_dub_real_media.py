@@ -232,11 +232,6 @@ def test_cinedub_dub_on_real_world_media(tmp_path, capsys, name):
     assert video.read_bytes() == before
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="reading side: a Matroska file cut short is read as long as its header says (3.02 s, the released "
-    "reader's duration), so the wav is 3.02 s while 1.72 s of video decode; the dubbed copy itself is whole",
-)
 def test_cinedub_dub_on_a_truncated_file_is_whole_or_nothing(tmp_path, capsys):
     """A file cut short (its header promises 3 s; 1.72 s of frames decode): either a dub of what is there, its wav and
     its audio as long as its video, or one error line naming the file, and no output at all."""

@@ -321,9 +321,10 @@ def _write_outputs(video, samples, sample_rate: int, wav_path, mp4_path) -> None
     wav_path.parent.mkdir(parents=True, exist_ok=True)
     partial = wav_path.with_name(f".{wav_path.name}.partial")
     try:
-        write_wav(partial, samples, sample_rate)
-        if video is not None:
-            mux_audio(video, samples, mp4_path, sample_rate=sample_rate)
+        if video is not None:  # the wav holds what the dub holds (as long as the video's decodable frames)
+            mux_audio(video, samples, mp4_path, sample_rate=sample_rate, wav_path=partial)
+        else:
+            write_wav(partial, samples, sample_rate)
         os.replace(partial, wav_path)
     except BaseException:
         partial.unlink(missing_ok=True)

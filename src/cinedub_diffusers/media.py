@@ -679,7 +679,7 @@ def verify_dub(
 
 def mux_audio(
     video_path: str | os.PathLike, audio: np.ndarray, output_path: str | os.PathLike, sample_rate: int = SAMPLE_RATE,
-    bit_rate: int = 128000, audio_start: float | None = None,
+    bit_rate: int = 128000, audio_start: float | None = None, wav_path: str | os.PathLike | None = None,
 ) -> Path:  # fmt: skip
     """Write a copy of the video with `audio` as its only audio track, in the container the output's suffix names
     (.mp4, .mkv, .webm or .mov; `choose_dub_container` picks one that holds the input's video).
@@ -690,6 +690,9 @@ def mux_audio(
     `read_frames` puts its tick 0): audio from before the first frame is dropped, so sound and picture stay in step.
     The file is written under a temporary name and checked (`verify_dub`) before it is renamed into place: on any
     failure nothing is left, and the error is one line naming the file, the stream and the problem.
+
+    With `wav_path`, the audio track as muxed (on the video's timeline, as long as its decodable frames: a file cut
+    short gets a wav as short as its picture) is also written there as a 16-bit wav, once the dub is verified.
     """
     video_path, output_path = Path(video_path), Path(output_path)
     if output_path.resolve() == video_path.resolve():
@@ -701,7 +704,9 @@ def mux_audio(
     audio_start = video_start_time(video_path) if audio_start is None else audio_start
 
     def write(tmp: Path) -> None:
-        _write_dub(video_path, audio, audio_start, tmp, output_path, container, sample_rate, bit_rate)
+        samples = _write_dub(video_path, audio, audio_start, tmp, output_path, container, sample_rate, bit_rate)
+        if wav_path is not None:
+            write_wav(wav_path, samples, sample_rate)
 
     write_atomic(output_path, write)
     return output_path
@@ -710,8 +715,8 @@ def mux_audio(
 def _write_dub(
     video_path: Path, audio: np.ndarray, audio_start: float, tmp: Path, output_path: Path, container: str,
     sample_rate: int, bit_rate: int,
-) -> None:  # fmt: skip
-    """`mux_audio`'s work, into `tmp` (errors name `output_path`)."""
+) -> np.ndarray:  # fmt: skip
+    """`mux_audio`'s work, into `tmp` (errors name `output_path`); returns the audio as muxed."""
     path, source = _open_video(video_path, "video")
     with source:
         video_in = source.streams.video[0]
@@ -756,3 +761,4 @@ def _write_dub(
         except av.error.FFmpegError as error:
             raise RuntimeError(f"{stage}: {_av_problem(error)}") from None
     verify_dub(tmp, reference, len(samples) / sample_rate, label=output_path)
+    return samples
