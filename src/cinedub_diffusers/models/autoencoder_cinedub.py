@@ -9,11 +9,17 @@ extra setting below; everything else is diffusers' own code.
 
 from __future__ import annotations
 
+import warnings
+
 import torch.nn as nn
 from diffusers import AutoencoderOobleck
 from diffusers.configuration_utils import register_to_config
 from diffusers.models.modeling_utils import ModelMixin  # noqa: F401  (diffusers looks this name up in the module)
 from torch.nn.utils import weight_norm
+
+# diffusers' AutoencoderOobleck builds its convs with the legacy `weight_norm` (its checkpoints store weight_g /
+# weight_v); torch's FutureWarning about it fires on every load and is nothing a user can act on.
+warnings.filterwarnings("ignore", message=r"`torch\.nn\.utils\.weight_norm` is deprecated", category=FutureWarning)
 
 
 class CineDubAutoencoderOobleck(AutoencoderOobleck):
