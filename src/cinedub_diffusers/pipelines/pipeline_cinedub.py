@@ -154,24 +154,6 @@ class CineDubPipeline(DiffusionPipeline):
             video_encoder=video_encoder,
         )
 
-    @classmethod
-    def from_pretrained(cls, pretrained_model_name_or_path, **kwargs):
-        """Load from a local folder, or from a hub repo id (fetched with `huggingface_hub.snapshot_download`)."""
-        from pathlib import Path
-
-        folder = Path(pretrained_model_name_or_path)
-        if not folder.is_dir():
-            from huggingface_hub import snapshot_download
-
-            folder = snapshot_download(
-                str(pretrained_model_name_or_path),
-                cache_dir=kwargs.get("cache_dir"),
-                revision=kwargs.pop("revision", None),
-                token=kwargs.get("token"),
-                local_files_only=kwargs.get("local_files_only", False),
-            )
-        return super().from_pretrained(folder, **kwargs)
-
     @property
     def sample_rate(self) -> int:
         return self.vae.config.sampling_rate
