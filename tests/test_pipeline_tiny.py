@@ -62,6 +62,13 @@ def test_clip_length_limits(pipe, tmp_path):
     long = str(make_test_video(tmp_path / "long.mp4", seconds=10.5))
     with pytest.raises(ValueError, match=r"lasts 10.5\d s but the model generates 10 s"):
         pipe(video=long, transcript=TRANSCRIPT, num_inference_steps=1)
+    # an ordinary "10 s" clip: 300 frames at 29.97 fps last 10.01 s (the window plus one source frame is accepted,
+    # seconds_total clamped to 10 as released, the output the window's 160000 samples)
+    ntsc = str(make_test_video(tmp_path / "ntsc.mp4", seconds=300 * 1001 / 30000, fps=30000 / 1001, size=(64, 36),
+                               audio=False))  # fmt: skip
+    assert video_duration(ntsc) == 10.01
+    out = pipe(video=ntsc, transcript=TRANSCRIPT, num_inference_steps=1)
+    assert out.audio_lengths == [160000]
     short = str(make_test_video(tmp_path / "short.mp4", seconds=0.5))
     with pytest.raises(ValueError, match="shorter than one Synchformer segment"):
         pipe(video=short, transcript=TRANSCRIPT, num_inference_steps=1)
