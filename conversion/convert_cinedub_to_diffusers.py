@@ -9,7 +9,7 @@ Same as `cinedub convert ...`. Run with --help for every option.
 
 import sys
 
-from cinedub_diffusers.conversion import main
+from cinedub_diffusers.conversion.cli import main
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -6,7 +6,7 @@ python conversion/convert_clip.py --checkpoint open_clip_pytorch_model.bin --out
 
 import sys
 
-from cinedub_diffusers.conversion import clip_main
+from cinedub_diffusers.conversion.cli import clip_main
 
 if __name__ == "__main__":
     sys.exit(clip_main())

@@ -6,7 +6,7 @@ python conversion/convert_synchformer.py --checkpoint synchformer_state_dict.pth
 
 import sys
 
-from cinedub_diffusers.conversion import synchformer_main
+from cinedub_diffusers.conversion.cli import synchformer_main
 
 if __name__ == "__main__":
     sys.exit(synchformer_main())

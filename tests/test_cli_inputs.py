@@ -3,6 +3,8 @@ are created with the user's umask. In process (`main([...])`): no subprocess, no
 
 import json
 import os
+import re
+import shutil
 import stat
 import subprocess
 import sys
@@ -10,11 +12,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from transformers import T5Config, T5EncoderModel
 
+from _helpers import FIXTURES, TINY_AUDIO_TEXT_ENCODER, TINY_CHECKPOINT, TINY_MODEL_CONFIG, TINY_T5_WIDTH
 from cinedub_diffusers._files import check_output_folder, check_writable_folder, staged_folder
 from cinedub_diffusers.cli import main
+from cinedub_diffusers.conversion import ConversionError, convert_state_dict
 from cinedub_diffusers.testing import make_test_video
-from conftest import FIXTURES, TINY_T5_WIDTH
 
 LOADED = "random weights"  # what load_pipeline prints as it builds tiny-random: absent = the model never loaded
 TRANSCRIPT = "A man says: <S>Hello there.<E>"
@@ -229,15 +233,31 @@ def test_synth_output_folder_follows_the_umask(capsys, tmp_path):
 # ----------------------------------------------------------------------------------------------------------------------
 
 
-def test_converting_without_the_text_encoders_names_the_missing_flag(raw_checkpoint, model_config):
-    from cinedub_diffusers.conversion import ConversionError, convert_state_dict
-
-    with pytest.raises(ConversionError, match="--audio-text-encoder is missing: .* takes 24-wide encoder states"):
+def test_converting_without_the_text_encoders_names_the_missing_flag(raw_checkpoint, model_config, capsys, tmp_path):
+    """The library names the encoder's argument, the command line its flag; nothing is written."""
+    with pytest.raises(ConversionError, match="^audio_text_encoder is missing: .* takes 24-wide encoder states"):
         convert_state_dict(raw_checkpoint, model_config)
-    with pytest.raises(ConversionError, match="--text-encoder is missing: the checkpoint's transcript projection"):
+    with pytest.raises(ConversionError, match="^text_encoder is missing: the checkpoint's transcript projection"):
         convert_state_dict(raw_checkpoint, model_config, audio_prompt_embed_dim=TINY_T5_WIDTH)
-    with pytest.raises(ConversionError, match="--audio-text-encoder: that encoder gives 16-wide states, but .* 24"):
+    with pytest.raises(ConversionError, match="^audio_text_encoder: that encoder gives 16-wide states, but .* 24"):
         convert_state_dict(raw_checkpoint, model_config, audio_prompt_embed_dim=16)
+
+    narrow = tmp_path / "flan-t5-16"  # a 16-wide flan-T5 where the checkpoint takes 24
+    config = T5Config.from_pretrained(TINY_AUDIO_TEXT_ENCODER)
+    config.d_model = 16
+    T5EncoderModel(config).save_pretrained(narrow)
+    for name in ("tokenizer.json", "tokenizer_config.json"):
+        shutil.copy(Path(TINY_AUDIO_TEXT_ENCODER) / name, narrow / name)
+    convert = ["convert", "--checkpoint", str(TINY_CHECKPOINT), "--model-config", str(TINY_MODEL_CONFIG),
+               "--output", str(tmp_path / "model")]  # fmt: skip
+    for extra, message in (
+        ([], "--audio-text-encoder is missing: .* takes 24-wide encoder states"),
+        (["--audio-text-encoder", TINY_AUDIO_TEXT_ENCODER], "--text-encoder is missing: the checkpoint's transcript"),
+        (["--audio-text-encoder", str(narrow)], "--audio-text-encoder: that encoder gives 16-wide states, but .* 24"),
+    ):
+        assert main([*convert, *extra]) == 1
+        assert re.search(f"^error: {message}", capsys.readouterr().out, re.MULTILINE)
+    assert not (tmp_path / "model").exists()
 
 
 def test_batch_refuses_an_unusable_run_before_any_row(capsys, media, tmp_path):

@@ -9,31 +9,36 @@ import yaml
 from diffusers import AutoencoderOobleck, CosineDPMSolverMultistepScheduler
 from safetensors.torch import save_file
 
-from cinedub_diffusers import CineDubAutoencoderOobleck, CineDubTransformer1DModel
-from cinedub_diffusers.conversion import ConversionError, convert, main
-from conftest import FIXTURES
-from test_parity_dit import golden_conditions
-
-TEXT_ENCODER = str(FIXTURES / "weights/google/t5gemma-ml-ml-ul2")
-AUDIO_TEXT_ENCODER = str(FIXTURES / "weights/google/flan-t5-base")
-CHECKPOINT = str(FIXTURES / "official_tiny.ckpt")
-MODEL_CONFIG = str(FIXTURES / "model_config.json")
-
-
-def _convert(output, checkpoint=CHECKPOINT, model_config=MODEL_CONFIG, **kwargs):
-    return convert(
-        checkpoint=checkpoint,
-        model_config=model_config,
-        output=output,
-        text_encoder=TEXT_ENCODER,
-        audio_text_encoder=AUDIO_TEXT_ENCODER,
-        **kwargs,
-    )
+from _helpers import (
+    FIXTURES,
+    HEADS,
+    IMAGE,
+    TINY_AUDIO_TEXT_ENCODER,
+    TINY_MODEL_CONFIG,
+    TINY_TEXT_ENCODER,
+    convert_tiny,
+    golden_conditions,
+    tiny_open_clip_state_dict,
+)
+from cinedub_diffusers import (
+    CineDubAutoencoderOobleck,
+    CineDubPipeline,
+    CineDubTransformer1DModel,
+    SynchformerVisionModel,
+)
+from cinedub_diffusers.conversion import (
+    ConversionError,
+    clip_main,
+    convert_state_dict,
+    load_checkpoint,
+    main,
+    synchformer_main,
+)
 
 
 @pytest.fixture(scope="module")
 def converted_folder(tmp_path_factory):
-    return _convert(tmp_path_factory.mktemp("convert") / "cinedub-tiny")
+    return convert_tiny(tmp_path_factory.mktemp("convert") / "cinedub-tiny")
 
 
 def _leftovers(parent):
@@ -62,8 +67,10 @@ def test_folder_holds_components_scheduler_and_encoders(converted_folder):
 
     index = json.loads((converted_folder / "model_index.json").read_text())
     assert index["_class_name"] == "CineDubPipeline"
-    assert index["transformer"] == ["cinedub_diffusers", "CineDubTransformer1DModel"]
-    assert index["vae"] == ["cinedub_diffusers", "CineDubAutoencoderOobleck"]
+    # written by CineDubPipeline.save_pretrained: our classes by their module, absent optional components as null
+    assert index["transformer"] == ["cinedub_diffusers.models.transformer_cinedub", "CineDubTransformer1DModel"]
+    assert index["vae"] == ["cinedub_diffusers.models.autoencoder_cinedub", "CineDubAutoencoderOobleck"]
+    assert index["image_encoder"] == index["video_encoder"] == [None, None]
     assert {"vae", "scheduler", "text_encoder", "tokenizer", "audio_text_encoder", "audio_tokenizer"} <= set(index)
     scheduler = CosineDPMSolverMultistepScheduler.from_pretrained(converted_folder / "scheduler")
     assert (scheduler.config.sigma_min, scheduler.config.sigma_max) == (0.03, 1000.0)
@@ -88,8 +95,6 @@ def test_model_card_has_hub_metadata(converted_folder):
 
 
 def test_use_ema_picks_the_ema_tower(tmp_path, raw_checkpoint, model_config, converted):
-    from cinedub_diffusers.conversion import convert_state_dict
-
     transformer, vae = converted
     ema_transformer, ema_vae = convert_state_dict(
         raw_checkpoint, model_config, use_ema=True, audio_prompt_embed_dim=24, transcript_embed_dim=40
@@ -105,8 +110,6 @@ def test_use_ema_picks_the_ema_tower(tmp_path, raw_checkpoint, model_config, con
 
 
 def test_safetensors_state_dict_converts_like_the_ckpt(tmp_path, converted, model_config):
-    from cinedub_diffusers.conversion import convert_state_dict, load_checkpoint
-
     transformer, _ = converted
     from_safetensors, _ = convert_state_dict(
         load_checkpoint(FIXTURES / "official_tiny.safetensors"),
@@ -119,8 +122,6 @@ def test_safetensors_state_dict_converts_like_the_ckpt(tmp_path, converted, mode
 
 
 def test_compiled_orig_mod_keys_are_stripped(raw_checkpoint, model_config, converted):
-    from cinedub_diffusers.conversion import convert_state_dict
-
     compiled = {
         k.replace("diffusion.model.model.", "diffusion.model._orig_mod.model."): v for k, v in raw_checkpoint.items()
     }
@@ -163,13 +164,13 @@ def test_tampered_checkpoint_fails_and_writes_nothing(tmp_path, raw_checkpoint, 
             "--checkpoint",
             checkpoint,
             "--model-config",
-            MODEL_CONFIG,
+            str(TINY_MODEL_CONFIG),
             "--output",
             str(out_parent / "model"),
             "--text-encoder",
-            TEXT_ENCODER,
+            TINY_TEXT_ENCODER,
             "--audio-text-encoder",
-            AUDIO_TEXT_ENCODER,
+            TINY_AUDIO_TEXT_ENCODER,
         ]
     )
     assert code == 1
@@ -185,7 +186,7 @@ def test_wrong_model_config_names_the_first_mismatching_key(tmp_path):
     with pytest.raises(
         ConversionError, match=r"model.model.to_timestep_embed.0.weight has shape \[128, 256\].*expects \[64, 256\]"
     ):
-        _convert(tmp_path / "model", model_config=config_path)
+        convert_tiny(tmp_path / "model", model_config=config_path)
     assert not (tmp_path / "model").exists()
 
 
@@ -198,7 +199,8 @@ def test_code_running_pickle_is_refused_without_running(tmp_path, raw_checkpoint
 
     checkpoint = tmp_path / "evil.ckpt"
     torch.save({"state_dict": dict(raw_checkpoint), "callbacks": Payload()}, checkpoint)
-    code = main(["--checkpoint", str(checkpoint), "--model-config", MODEL_CONFIG, "--output", str(tmp_path / "m")])
+    code = main(["--checkpoint", str(checkpoint), "--model-config", str(TINY_MODEL_CONFIG), "--output",
+                 str(tmp_path / "m")])  # fmt: skip
     assert code == 1
     assert "would run code" in capsys.readouterr().out
     assert not marker.exists() and not (tmp_path / "m").exists()
@@ -208,16 +210,16 @@ def test_non_empty_output_is_refused_unless_overwrite(tmp_path, converted_folder
     target = tmp_path / "existing"
     target.mkdir()
     (target / "keep.txt").write_text("mine")
-    with pytest.raises(ConversionError, match="not empty; pass --overwrite"):
-        _convert(target)
+    with pytest.raises(ConversionError, match="output: .* is not empty; pass overwrite to replace it"):
+        convert_tiny(target)
     assert (target / "keep.txt").read_text() == "mine"
-    _convert(target, overwrite=True)
+    convert_tiny(target, overwrite=True)
     assert not (target / "keep.txt").exists() and (target / "model_index.json").is_file()
     assert _leftovers(tmp_path) == ["existing"]  # no temporary or backup folder left behind
 
 
 def test_bfloat16_transformer_weights(tmp_path):
-    folder = _convert(tmp_path / "bf16", dtype="bfloat16")
+    folder = convert_tiny(tmp_path / "bf16", dtype="bfloat16")
     transformer = CineDubTransformer1DModel.from_pretrained(folder / "transformer", torch_dtype=torch.bfloat16)
     assert transformer.proj_in.weight.dtype == torch.bfloat16
     shutil.rmtree(folder)
@@ -225,19 +227,17 @@ def test_bfloat16_transformer_weights(tmp_path):
 
 def test_complete_folder_with_all_seven_components(tmp_path):
     """Transformer, VAE, scheduler, both text encoders (+ tokenizers), CLIP and Synchformer: one loadable folder."""
-    from cinedub_diffusers import CineDubPipeline, SynchformerVisionModel
-    from cinedub_diffusers.conversion import clip_main, synchformer_main
-    from test_clip_conversion import HEADS, IMAGE, tiny_open_clip_state_dict
-
     torch.save(tiny_open_clip_state_dict(), tmp_path / "open_clip_pytorch_model.bin")
     assert clip_main(["--checkpoint", str(tmp_path / "open_clip_pytorch_model.bin"), "--output", str(tmp_path / "clip"),
                       "--num-heads", str(HEADS), "--image-size", str(IMAGE)]) == 0  # fmt: skip
     assert synchformer_main(["--checkpoint", str(FIXTURES / "synchformer_tiny_state_dict.pth"), "--output",
                              str(tmp_path / "synch"), "--num-heads", "2"]) == 0  # fmt: skip
-    folder = _convert(tmp_path / "full", image_encoder=str(tmp_path / "clip"), video_encoder=str(tmp_path / "synch"))
+    folder = convert_tiny(
+        tmp_path / "full", image_encoder=str(tmp_path / "clip"), video_encoder=str(tmp_path / "synch")
+    )
     index = json.loads((folder / "model_index.json").read_text())
     assert index["image_encoder"] == ["transformers", "CLIPVisionModelWithProjection"]
-    assert index["video_encoder"] == ["cinedub_diffusers", "SynchformerVisionModel"]
+    assert index["video_encoder"] == ["cinedub_diffusers.models.synchformer", "SynchformerVisionModel"]
     pipe = CineDubPipeline.from_pretrained(folder)
     components = ("vae", "transformer", "scheduler", "text_encoder", "tokenizer", "audio_text_encoder",
                   "audio_tokenizer", "image_encoder", "video_encoder")  # fmt: skip

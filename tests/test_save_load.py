@@ -9,8 +9,9 @@ import sys
 
 import pytest
 
+from _helpers import convert_tiny
+from cinedub_diffusers import CineDubPipeline
 from cinedub_diffusers.testing import make_test_video, tiny_pipeline
-from conftest import FIXTURES
 
 LOAD_IN_FRESH_PROCESS = """
 import json, sys
@@ -18,7 +19,6 @@ from cinedub_diffusers import CineDubPipeline
 pipe = CineDubPipeline.from_pretrained(sys.argv[1])
 print(json.dumps({name: type(component).__name__ for name, component in pipe.components.items()}))
 """
-SHIPPED_CLASSES = {"CineDubTransformer1DModel", "SynchformerVisionModel", "CineDubAutoencoderOobleck"}
 
 
 def _fresh_python(*args: str) -> subprocess.CompletedProcess:
@@ -28,24 +28,16 @@ def _fresh_python(*args: str) -> subprocess.CompletedProcess:
 
 @pytest.fixture(scope="module")
 def saved_folders(tmp_path_factory) -> dict[str, object]:
-    """The tiny random pipeline, and a pipeline converted from the official fixture, loaded and saved again."""
-    from cinedub_diffusers import CineDubPipeline
-    from cinedub_diffusers.conversion import convert
-
+    """The tiny random pipeline; a pipeline freshly converted from the official fixture, and the same loaded and
+    saved again."""
     root = tmp_path_factory.mktemp("saved")
     tiny_pipeline().save_pretrained(root / "tiny")
-    converted = convert(
-        checkpoint=str(FIXTURES / "official_tiny.ckpt"),
-        model_config=str(FIXTURES / "model_config.json"),
-        output=root / "converted",
-        text_encoder=str(FIXTURES / "weights/google/t5gemma-ml-ml-ul2"),
-        audio_text_encoder=str(FIXTURES / "weights/google/flan-t5-base"),
-    )
+    converted = convert_tiny(root / "converted")
     CineDubPipeline.from_pretrained(converted).save_pretrained(root / "resaved")
-    return {"tiny": root / "tiny", "resaved": root / "resaved"}
+    return {"tiny": root / "tiny", "converted": converted, "resaved": root / "resaved"}
 
 
-@pytest.mark.parametrize("name", ["tiny", "resaved"])
+@pytest.mark.parametrize("name", ["tiny", "converted", "resaved"])
 def test_saved_pipeline_loads_in_a_fresh_interpreter(saved_folders, name):
     folder = saved_folders[name]
     recorded = json.loads((folder / "model_index.json").read_text())
@@ -54,7 +46,7 @@ def test_saved_pipeline_loads_in_a_fresh_interpreter(saved_folders, name):
     loaded = json.loads(done.stdout.strip().splitlines()[-1])
     for component, (_, class_name) in ((k, v) for k, v in recorded.items() if isinstance(v, list) and v[1]):
         assert loaded[component] == class_name, component
-    # between them the two folders hold every component class the package ships
+    # between them the folders hold every component class the package ships
     if name == "tiny":
         assert {"CineDubTransformer1DModel", "SynchformerVisionModel"} <= set(loaded.values())
     else:

@@ -11,13 +11,15 @@ from contextlib import contextmanager
 from pathlib import Path
 
 
-def check_output_folder(output: Path, overwrite: bool, flag: str = "--output") -> None:
+def check_output_folder(
+    output: Path, overwrite: bool, flag: str = "--output", overwrite_flag: str = "--overwrite"
+) -> None:
     """Refuse a non-empty (or non-folder) output unless `overwrite`, and one that cannot be created or written."""
     output = Path(output)
     if output.exists() and not output.is_dir():
         raise ValueError(f"{flag}: {output} exists and is not a folder")
     if output.is_dir() and any(output.iterdir()) and not overwrite:
-        raise ValueError(f"{flag}: {output} is not empty; pass --overwrite to replace it")
+        raise ValueError(f"{flag}: {output} is not empty; pass {overwrite_flag} to replace it")
     check_writable_folder(output, flag)
 
 

@@ -5,8 +5,7 @@ from __future__ import annotations
 
 from huggingface_hub import ModelCard, ModelCardData
 
-from .conversion import SOURCE_REPO
-
+SOURCE_REPO = "Dalision/cinedub"  # where the authors publish the checkpoint the converted folders come from
 # Licence of each component as published by its authors (the converted folder inherits them).
 COMPONENT_LICENSES = {
     "transformer": f"CineDub checkpoint: the licence stated by {SOURCE_REPO}",

@@ -1,0 +1,115 @@
+# Copyright 2026 The cinedub-diffusers authors. Licensed under the Apache License, Version 2.0.
+"""The converters' command lines (`cinedub convert`, `conversion/*.py`): argparse over the library, which names
+each argument at fault; here it is named by its flag. A bad input is one `error:` line and exit status 1."""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Callable
+from pathlib import Path
+
+from .._files import check_output_folder, staged_folder
+from ._source import ConversionError, load_checkpoint
+from .cinedub import DTYPES, convert
+from .clip import convert_clip_state_dict
+from .synchformer import convert_synchformer_state_dict
+
+
+def _flag(argument: str) -> str:
+    return "--" + argument.replace("_", "-")
+
+
+def _fail(error: ValueError) -> int:
+    message = error.naming(_flag) if isinstance(error, ConversionError) else str(error)
+    print(f"error: {message}", flush=True)
+    return 1
+
+
+def _parser(prog: str, description: str, checkpoint: str) -> argparse.ArgumentParser:
+    """A parser with the arguments every converter takes first: --checkpoint and --output."""
+    parser = argparse.ArgumentParser(prog=prog, description=description)
+    parser.add_argument("--checkpoint", required=True, help=checkpoint)
+    parser.add_argument("--output", required=True, help="folder to write (must be empty unless --overwrite)")
+    return parser
+
+
+def _parse(parser: argparse.ArgumentParser, argv: list[str] | None) -> argparse.Namespace:
+    """Parse, after adding the argument every converter takes last: --overwrite."""
+    parser.add_argument("--overwrite", action="store_true", help="replace a non-empty output folder")
+    return parser.parse_args(argv)
+
+
+def main(argv: list[str] | None = None, prog: str = "convert_cinedub_to_diffusers") -> int:
+    """`convert_cinedub_to_diffusers.py` / `cinedub convert`; returns the exit status."""
+    parser = _parser(
+        prog,
+        "Convert the released CineDub stable-audio-tools checkpoint into a diffusers folder "
+        "(transformer, VAE, scheduler, optional text encoders, model card).",
+        "Lightning .ckpt (loaded without running code) or .safetensors",
+    )
+    parser.add_argument("--model-config", required=True, help="the released model_config.json")
+    parser.add_argument("--use-ema", action="store_true", help="take the EMA DiT tower (the released scripts do not)")
+    parser.add_argument("--text-encoder", help="T5Gemma folder or hub id for the transcript, saved alongside")
+    parser.add_argument("--audio-text-encoder", help="flan-t5 folder or hub id for the sound prompt, saved alongside")
+    parser.add_argument("--image-encoder", help="open_clip DFN5B ViT-H/14-384 checkpoint, or a converted CLIP folder")
+    parser.add_argument(
+        "--video-encoder", help="synchformer_state_dict.pth, or a converted SynchformerVisionModel folder"
+    )
+    parser.add_argument("--dtype", default="float32", choices=DTYPES, help="transformer weights dtype")
+    try:
+        out = convert(**vars(_parse(parser, argv)))
+    except ConversionError as error:
+        return _fail(error)
+    print(f"wrote {out}")
+    return 0
+
+
+def _convert_tower(output: str, overwrite: bool, checkpoint: str, convert_tower: Callable) -> int:
+    """Check the output folder, convert the checkpoint's state dict with `convert_tower`, save it atomically."""
+    try:
+        check_output_folder(Path(output), overwrite)
+        try:
+            model = convert_tower(load_checkpoint(checkpoint))
+        except ConversionError as error:
+            raise error.about("checkpoint") from None
+        with staged_folder(Path(output)) as tmp:
+            model.save_pretrained(tmp)
+    except ValueError as error:
+        return _fail(error)
+    print(f"wrote {output}")
+    return 0
+
+
+def synchformer_main(argv: list[str] | None = None) -> int:
+    """`convert_synchformer.py --checkpoint synchformer_state_dict.pth --output DIR [--num-heads 12]`."""
+    parser = _parser(
+        "convert_synchformer",
+        "Convert MMAudio's synchformer_state_dict.pth (the Synchformer visual tower) into a "
+        "SynchformerVisionModel folder for CineDubPipeline's `video_encoder`.",
+        "synchformer_state_dict.pth (loaded without running code)",
+    )
+    parser.add_argument("--num-heads", type=int, default=12, help="attention heads (12 for the released ViT-B/16)")
+    args = _parse(parser, argv)
+    return _convert_tower(
+        args.output, args.overwrite, args.checkpoint, lambda raw: convert_synchformer_state_dict(raw, args.num_heads)
+    )
+
+
+def clip_main(argv: list[str] | None = None) -> int:
+    """`convert_clip.py --checkpoint open_clip_pytorch_model.bin --output DIR`."""
+    parser = _parser(
+        "convert_clip",
+        "Convert an open_clip image tower (e.g. apple/DFN5B-CLIP-ViT-H-14-384 open_clip_pytorch_model.bin) "
+        "into a transformers CLIPVisionModelWithProjection folder for CineDubPipeline's `image_encoder`.",
+        "open_clip state dict (.bin/.pt, or .safetensors)",
+    )
+    parser.add_argument("--num-heads", type=int, default=16, help="attention heads (16 for ViT-H/14)")
+    parser.add_argument("--image-size", type=int, default=384, help="input resolution (384 for DFN5B-H-14-384)")
+    parser.add_argument("--hidden-act", default="quick_gelu", choices=["quick_gelu", "gelu"], help="MLP activation")
+    args = _parse(parser, argv)
+    return _convert_tower(
+        args.output,
+        args.overwrite,
+        args.checkpoint,
+        lambda raw: convert_clip_state_dict(raw, args.num_heads, args.image_size, args.hidden_act),
+    )
