@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 import soundfile as sf
 
+from _helpers import RELEASED_ROWS
 from cinedub_diffusers.cli import main
 from cinedub_diffusers.media import load_audio
 from cinedub_diffusers.testing import make_test_video
-from test_requests import RELEASED_ROWS
 
 LOADED = "random weights"  # printed by load_pipeline as it builds tiny-random
 SPEECH = "A man says: <S>Hello there.<E>"

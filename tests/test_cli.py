@@ -4,7 +4,7 @@ import shutil
 import subprocess
 import sys
 
-from conftest import FIXTURES
+from _helpers import FIXTURES
 
 
 def test_top_level_help_imports_no_torch():

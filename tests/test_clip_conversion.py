@@ -3,35 +3,8 @@
 import torch
 import torch.nn.functional as F
 
+from _helpers import EMBED, HEADS, IMAGE, LAYERS, PATCH, WIDTH, tiny_open_clip_state_dict
 from cinedub_diffusers.conversion import clip_main, convert_clip_state_dict
-
-WIDTH, LAYERS, HEADS, PATCH, IMAGE, EMBED = 32, 2, 4, 8, 32, 16
-
-
-def tiny_open_clip_state_dict(seed: int = 0) -> dict[str, torch.Tensor]:
-    """Random tensors in open_clip's VisionTransformer layout (plus text-tower keys the converter must ignore)."""
-    g = torch.Generator().manual_seed(seed)
-
-    def r(*shape):
-        return torch.randn(*shape, generator=g) * 0.2
-
-    sd = {
-        "visual.class_embedding": r(WIDTH), "visual.positional_embedding": r((IMAGE // PATCH) ** 2 + 1, WIDTH),
-        "visual.conv1.weight": r(WIDTH, 3, PATCH, PATCH), "visual.ln_pre.weight": 1 + r(WIDTH),
-        "visual.ln_pre.bias": r(WIDTH), "visual.ln_post.weight": 1 + r(WIDTH), "visual.ln_post.bias": r(WIDTH),
-        "visual.proj": r(WIDTH, EMBED), "logit_scale": torch.tensor(4.6), "token_embedding.weight": r(10, WIDTH),
-    }  # fmt: skip
-    for i in range(LAYERS):
-        p = f"visual.transformer.resblocks.{i}."
-        sd.update({
-            p + "ln_1.weight": 1 + r(WIDTH), p + "ln_1.bias": r(WIDTH), p + "ln_2.weight": 1 + r(WIDTH),
-            p + "ln_2.bias": r(WIDTH), p + "attn.in_proj_weight": r(3 * WIDTH, WIDTH),
-            p + "attn.in_proj_bias": r(3 * WIDTH),
-            p + "attn.out_proj.weight": r(WIDTH, WIDTH), p + "attn.out_proj.bias": r(WIDTH),
-            p + "mlp.c_fc.weight": r(4 * WIDTH, WIDTH), p + "mlp.c_fc.bias": r(4 * WIDTH),
-            p + "mlp.c_proj.weight": r(WIDTH, 4 * WIDTH), p + "mlp.c_proj.bias": r(WIDTH),
-        })  # fmt: skip
-    return sd
 
 
 def open_clip_encode_image(sd: dict[str, torch.Tensor], pixels: torch.Tensor) -> torch.Tensor:

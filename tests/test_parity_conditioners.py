@@ -3,48 +3,7 @@
 import pytest
 import torch
 
-from cinedub_diffusers.models.transformer_cinedub import zero_time_ranges
-from conftest import assert_parity
-
-CLIP_RATE, SYNC_RATE = 8, 24
-AUDIO_PROMPT_NULL = [False, True, False]  # row 1 text_prompt is "clean speech"
-TRANSCRIPT_NULL = [True, False, False]  # row 0 trans_cap is "none_speech"
-
-
-def _full_batch(sub_batch: torch.Tensor, is_null: list[bool]) -> torch.Tensor:
-    """Scatter the encoder sub-batch (only the rows that were encoded) into a full batch; null rows are zero."""
-    full = torch.zeros(len(is_null), *sub_batch.shape[1:], dtype=sub_batch.dtype)
-    full[[i for i, null in enumerate(is_null) if not null]] = sub_batch
-    return full
-
-
-def golden_inputs(golden, golden_meta, case: str) -> dict:
-    """The fixture's raw encoder outputs and features of one case (row 1's requested mask range applied)."""
-    ranges = golden_meta["mask_ranges_snapped"]
-    clip = [golden[f"inputs.clip_raw.{i}"] for i in range(3)]
-    sync = [golden[f"inputs.sync_raw.{i}"] for i in range(3)]
-    clip[1], sync[1] = zero_time_ranges(clip[1], ranges, CLIP_RATE), zero_time_ranges(sync[1], ranges, SYNC_RATE)
-    return dict(
-        audio_prompt_embeds=_full_batch(golden[f"cond{case}.t5.last_hidden_state_fp16_as_fp32"], AUDIO_PROMPT_NULL),
-        audio_prompt_attention_mask=_full_batch(golden[f"cond{case}.t5.attention_mask"], AUDIO_PROMPT_NULL),
-        transcript_embeds=_full_batch(golden[f"cond{case}.gemma.last_hidden_state_bf16_as_fp32"], TRANSCRIPT_NULL),
-        transcript_attention_mask=_full_batch(golden[f"cond{case}.gemma.attention_mask"], TRANSCRIPT_NULL),
-        clip_embeds=clip,
-        sync_embeds=sync,
-    )
-
-
-def embed_golden_case(transformer, golden, golden_meta, case: str, reference_latents=None):
-    """Feed the fixture's raw inputs of one case through `embed_conditions`."""
-    seconds_total = torch.tensor([row["seconds_total"] for row in golden_meta["metadata"][case]])
-    return transformer.embed_conditions(
-        **golden_inputs(golden, golden_meta, case),
-        seconds_start=torch.zeros(3),
-        seconds_total=seconds_total,
-        reference_latents=reference_latents,
-        audio_prompt_is_null=torch.tensor(AUDIO_PROMPT_NULL),
-        transcript_is_null=torch.tensor(TRANSCRIPT_NULL),
-    )
+from _helpers import assert_parity, embed_golden_case
 
 
 @pytest.mark.parametrize("case", ["A", "B"])

@@ -3,22 +3,10 @@
 import pytest
 import torch
 
+from _helpers import assert_parity, embed_golden_case, golden_conditions
 from cinedub_diffusers import CineDubConditions
-from conftest import assert_parity
-from test_parity_conditioners import embed_golden_case
 
 CFG_SCALE = 7.0
-
-
-def golden_conditions(golden, case: str) -> CineDubConditions:
-    """The conditioning inputs exactly as the released conditioners handed them to the DiT."""
-    return CineDubConditions(
-        audio_context=golden[f"cond{case}.inputs.cross_attn_cond"],
-        transcript_context=golden[f"cond{case}.inputs.add_cross_attn_cond"],
-        global_embeds=golden[f"cond{case}.inputs.global_cond"],
-        sync_embeds=golden[f"cond{case}.inputs.additional_cond"],
-        reference_latents=golden.get(f"cond{case}.inputs.prepend_cond"),
-    )
 
 
 @pytest.mark.parametrize("case", ["A", "B"])

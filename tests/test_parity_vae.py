@@ -2,7 +2,7 @@
 
 import torch
 
-from conftest import assert_parity
+from _helpers import assert_parity
 
 
 def test_vae_encoder_statistics_match(converted, golden):

@@ -12,10 +12,9 @@ from diffusers import (
     EDMDPMSolverMultistepScheduler,
 )
 
+from _helpers import FIXTURES, TRANSCRIPT_NULL, assert_parity, golden_inputs
 from cinedub_diffusers import CineDubPipeline
 from cinedub_diffusers.pipelines.pipeline_cinedub import released_scheduler_config as scheduler_config
-from conftest import FIXTURES, assert_parity
-from test_parity_conditioners import TRANSCRIPT_NULL, golden_inputs
 
 # k-diffusion's sample_dpmpp_2m on the same sigmas, as diffusers writes it
 DPMPP_2M = dict(
@@ -163,7 +162,8 @@ def test_converted_folder_loads_as_a_pipeline(tmp_path, golden, golden_meta):
         request.pop(key)  # encode the texts with the folder's own encoders
     out = pipe(**{**request, "num_inference_steps": 2}, generator=torch.Generator().manual_seed(0))
     assert out.audios.shape == (3, 1, 400) and out.audio_lengths == [400, 300, 240]
-    json.loads((folder / "model_index.json").read_text())
+    index = json.loads((folder / "model_index.json").read_text())
+    assert all(index[name][1] == type(c).__name__ for name, c in pipe.components.items() if c is not None)
 
 
 def test_text_encoders_reproduce_the_recorded_t5_states(converted, golden, golden_meta):

@@ -21,6 +21,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from _helpers import FIXTURES, FIXTURES_10S
 from cinedub_diffusers.conversion import diffusers_configs
 from cinedub_diffusers.media import load_audio, read_frames
 from cinedub_diffusers.models.transformer_cinedub import CineDubTransformer1DModel, zero_time_ranges
@@ -34,7 +35,6 @@ from cinedub_diffusers.reference_audio import (
 from cinedub_diffusers.requests import snap_mask_ranges
 from cinedub_diffusers.testing import make_test_video, tiny_pipeline
 from cinedub_diffusers.video_processor import synchformer_pixel_values
-from conftest import FIXTURES, FIXTURES_10S
 
 SAMPLE_RATE = 16000  # model_config.json sample_rate
 GRID = [k / 100 for k in range(1, 1001)]  # clip durations 0.01 .. 10.00 s

@@ -5,6 +5,7 @@ import json
 import numpy as np
 import pytest
 
+from _helpers import RELEASED_ROWS
 from cinedub_diffusers.requests import (
     TINY_RANDOM,
     check_duration,
@@ -18,56 +19,6 @@ from cinedub_diffusers.requests import (
     validate_request,
 )
 from cinedub_diffusers.testing import make_test_video
-
-# Rows of the authors' examples/*.jsonl (dalision/cinedub_infer), verbatim: they must validate unchanged.
-RELEASED_ROWS = {
-    "v2sa": [
-        {
-            "video_path": "examples/assets/vtsa_guitar.mp4",
-            "trans_cap": "A young woman with an American accent speaks in a clear, medium-pitched, contemplative "
-            "tone: <S>uh E minor... hair... and there.<E> A man with a medium-low pitched voice responds in a "
-            "preparatory tone: <S>All right, here we go.<E> He clears his throat. As a guitar chord plays, the woman "
-            "exclaims with a bright, enthusiastic voice: <S>That sounds so good!<E> Over audience applause.",
-            "text_prompt": "Conversational voices lead to an acoustic guitar chord. A woman's excited exclamation is "
-            "met with loud audience laughter, followed by another spoken word.",
-        },
-        {
-            "video_path": "examples/assets/vtsa_xylophone.mp4",
-            "trans_cap": "A middle-aged man with an English accent speaks in a clear, medium-pitched voice. His pace "
-            "is slow and deliberate, with a calm, instructional tone as he counts: <S>one, two, three, four, go.<E> "
-            "After a brief musical interlude, he continues in the same manner: <S>And now you. one, two<E>",
-            "text_prompt": "A man's voice counts in, followed by the bright, clear tones of a xylophone playing a "
-            "simple melody. He then speaks again, giving another instruction.",
-        },
-    ],
-    "v2s": [
-        {
-            "video_path": "examples/assets/dialogue_madman.mp4",
-            "trans_cap": "A woman says in a loud, high-pitched, and agitated voice: <S>You're sounding like a "
-            "madman!<E> A man responds in a tense and forceful tone: <S>I won't pretend like everything's okay, "
-            "Alice. It's how I got into this mess.<E>",
-            "text_prompt": "clean speech",
-        },
-    ],
-    "v2s_ap": [
-        {
-            "video_path": "examples/assets/apc/group1_target1.mp4",
-            "trans_cap": "A mature man with a standard American accent speaks in a clear, mid-range baritone. His "
-            "delivery is measured and instructional, with a stable pitch and a neutral tone, recorded in a quiet, "
-            "close-mic environment, saying: <S>It very much favors the reactant side.<E>",
-            "text_prompt": "clean speech",
-            "ref_wav": "examples/assets/apc/group1_ref.wav",
-        },
-    ],
-    "v2a": [
-        {
-            "video_path": "examples/assets/drummers.mp4",
-            "trans_cap": "none_speech",
-            "text_prompt": "A group of drummers energetically perform on stage, creating a rhythmic symphony with "
-            "their synchronized beats.",
-        },
-    ],
-}
 
 
 @pytest.mark.parametrize("name", sorted(RELEASED_ROWS))

@@ -5,8 +5,8 @@ import json
 import torch
 from safetensors.torch import load_file
 
+from _helpers import FIXTURES, assert_parity
 from cinedub_diffusers.conversion import convert_synchformer_state_dict
-from conftest import FIXTURES, assert_parity
 
 
 def test_tiny_synchformer_matches_the_official_features():

@@ -4,13 +4,13 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
+from _helpers import FIXTURES
 from cinedub_diffusers.transcript import (
     BundledTranscript,
     TranscriptSegment,
     is_no_sound_prompt,
     is_no_transcript,
 )
-from conftest import FIXTURES
 
 EXAMPLE = "A woman says angrily: <S>You're late!<E> A man replies: <S>Traffic.<E>"
 

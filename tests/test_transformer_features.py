@@ -6,9 +6,9 @@ import pytest
 import torch
 from peft import LoraConfig
 
+from _helpers import golden_conditions
 from cinedub_diffusers import CineDubConditions, CineDubTransformer1DModel
 from cinedub_diffusers.models.transformer_cinedub import CineDubAttention, CineDubTransformerBlock
-from test_parity_dit import golden_conditions
 
 TINY = dict(
     in_channels=8,

@@ -9,6 +9,7 @@ import torch
 from PIL import Image
 from safetensors.torch import load_file
 
+from _helpers import RELEASED_PREPROCESSING
 from cinedub_diffusers.video_processor import (
     CLIP_MEAN,
     clip_pixel_values,
@@ -17,7 +18,6 @@ from cinedub_diffusers.video_processor import (
     short_side_size,
     synchformer_pixel_values,
 )
-from conftest import RELEASED_PREPROCESSING
 
 
 def _frames(n, h=72, w=128):
