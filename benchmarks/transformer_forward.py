@@ -8,13 +8,19 @@ Each row runs in its own process so that the peak memory is that row's alone. Ba
 - `two passes`: cond and null as two batch-1 forwards (what batching the CFG pair saves);
 - `math attention`: diffusers' `_native_math` backend, the explicit softmax(QK^T)V path the released code takes on
   CPU, against the default `native` (torch SDPA);
-- `fused qkv`: after `fuse_qkv_projections()` (one Q/K/V matmul per self-attention, one K/V per cross-attention).
+- `fused qkv`: after `fuse_qkv_projections()` (one Q/K/V matmul per self-attention, one K/V per cross-attention);
+- cache variants (`first block cache`, `mag cache`, `pyramid attention`, `taylorseer`, `sea cache`): the time per
+  forward over an 8-step guided loop (t 0.9 -> 0.2) with that `enable_cache` config, and the share of blocks whose
+  feed-forward ran, against `uncached loop` (the same loop without a cache). Random weights change little from step
+  to step, so they skip more than a trained model would; the settings are those of
+  `tests/test_transformer_conformance.py`.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import resource
 import statistics
 import subprocess
@@ -25,7 +31,42 @@ SIZES = {
     "released": dict(embed_dim=1536, num_layers=24, num_attention_heads=24),
     "medium": dict(embed_dim=768, num_layers=12, num_attention_heads=12),
 }
-VARIANTS = ("cfg batch 2", "two passes", "math attention", "fused qkv")
+CACHE_VARIANTS = ("uncached loop", "first block cache", "mag cache", "pyramid attention", "taylorseer", "sea cache")
+FORWARD_VARIANTS = ("cfg batch 2", "two passes", "math attention", "fused qkv")
+VARIANTS = (*FORWARD_VARIANTS, *CACHE_VARIANTS)
+BASELINES = ("cfg batch 2", "uncached loop")
+CACHE_STEPS = 8
+
+
+def cache_config(variant: str, state: dict):
+    """The `enable_cache` config of a cache variant; `state["t"]` is the current model time."""
+    import torch
+    from diffusers.hooks import (
+        FirstBlockCacheConfig,
+        MagCacheConfig,
+        PyramidAttentionBroadcastConfig,
+        SeaCacheConfig,
+        TaylorSeerCacheConfig,
+    )
+
+    if variant == "first block cache":
+        return FirstBlockCacheConfig(threshold=0.2)
+    if variant == "mag cache":  # neutral ratios: calibrate real ones with MagCacheConfig(calibrate=True)
+        ratios = [1.0] * CACHE_STEPS
+        return MagCacheConfig(
+            mag_ratios=ratios, num_inference_steps=CACHE_STEPS, retention_ratio=0.25, max_skip_steps=2
+        )
+    if variant == "pyramid attention":
+        return PyramidAttentionBroadcastConfig(
+            spatial_attention_block_skip_range=2,
+            cross_attention_block_skip_range=2,
+            spatial_attention_timestep_skip_range=(100, 800),
+            cross_attention_timestep_skip_range=(100, 800),
+            current_timestep_callback=lambda: state["t"] * 1000,
+        )
+    if variant == "taylorseer":
+        return TaylorSeerCacheConfig(cache_interval=2, disable_cache_before_step=2, taylor_factors_dtype=torch.float32)
+    return SeaCacheConfig(threshold=0.3)
 
 
 def run_one(size: str, variant: str, device: str, dtype: str, repeats: int, reference: bool) -> dict:
@@ -45,6 +86,12 @@ def run_one(size: str, variant: str, device: str, dtype: str, repeats: int, refe
         model.set_attention_backend("_native_math")
     if variant == "fused qkv":
         model.fuse_qkv_projections()
+    state = {"t": 0.5}
+    if variant in CACHE_VARIANTS[1:]:
+        model.enable_cache(cache_config(variant, state))
+    blocks_run = [0]
+    for block in model.transformer_blocks:
+        block.ff.register_forward_pre_hook(lambda *_: blocks_run.__setitem__(0, blocks_run[0] + 1))
 
     cfg = model.config
     with torch.no_grad():
@@ -60,10 +107,25 @@ def run_one(size: str, variant: str, device: str, dtype: str, repeats: int, refe
         t = torch.full((1,), 0.5, device=device)
         batched = CineDubConditions.cat([conditions, conditions.null()])
 
+        def guided_loop():
+            """CACHE_STEPS guided calls as a sampler makes them, in one cache context; then the cache is reset."""
+            latents = x
+            for i, model_time in enumerate(torch.linspace(0.9, 0.2, CACHE_STEPS).tolist()):
+                state["t"] = model_time
+                sigma = math.tan(model_time * math.pi / 2)
+                context = dict(step_index=i, num_inference_steps=CACHE_STEPS, timestep=model_time)
+                with model.cache_context("cfg", sigma=sigma / (1 + sigma), **context):
+                    time_batch = torch.full((2,), model_time, device=device)
+                    v_cond, v_null = model(torch.cat([latents, latents]), time_batch, batched).sample.chunk(2)
+                latents = latents - 0.1 * (v_null + 3.0 * (v_cond - v_null))
+            model._reset_stateful_cache()
+
         def step():
             if variant == "two passes":
                 model(x, t, conditions)
                 model(x, t, conditions.null())
+            elif variant in CACHE_VARIANTS:
+                guided_loop()
             else:
                 model(torch.cat([x, x]), torch.cat([t, t]), batched)
             if device == "cuda":
@@ -72,11 +134,14 @@ def run_one(size: str, variant: str, device: str, dtype: str, repeats: int, refe
         if device == "cuda":
             torch.cuda.reset_peak_memory_stats()
         step()  # warm-up
-        times = []
+        forwards_per_step = CACHE_STEPS if variant in CACHE_VARIANTS else 1
+        times, blocks_run[0] = [], 0
         for _ in range(repeats):
             start = time.perf_counter()
             step()
-            times.append(time.perf_counter() - start)
+            times.append((time.perf_counter() - start) / forwards_per_step)
+        calls_per_step = 2 if variant == "two passes" else 1
+        blocks_share = blocks_run[0] / (repeats * forwards_per_step * calls_per_step * len(model.transformer_blocks))
     if device == "cuda":
         peak_gib = torch.cuda.max_memory_allocated() / 2**30
     else:
@@ -86,6 +151,7 @@ def run_one(size: str, variant: str, device: str, dtype: str, repeats: int, refe
         "variant": variant,
         "params_m": sum(p.numel() for p in model.parameters()) / 1e6,
         "median_s": statistics.median(times),
+        "blocks_run": blocks_share,
         "peak_gib": peak_gib,
     }
 
@@ -93,7 +159,7 @@ def run_one(size: str, variant: str, device: str, dtype: str, repeats: int, refe
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--sizes", nargs="+", default=["released", "medium"], choices=sorted(SIZES))
-    parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS)
+    parser.add_argument("--variants", nargs="+", default=list(FORWARD_VARIANTS), choices=VARIANTS)
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--dtype", default="float32", choices=["float32", "bfloat16", "float16"])
     parser.add_argument("--repeats", type=int, default=3, help="timed runs per row (median reported)")
@@ -131,12 +197,15 @@ def main() -> None:
         f"\nCineDubTransformer1DModel forward, 10 s (250 latent frames, {tokens} tokens), {args.device}, {args.dtype}, "
         f"median of {args.repeats}"
     )
-    print(f"| size | params (M) | variant | median s | vs cfg batch 2 | {memory} |")
-    print("|---|---|---|---|---|---|")
-    base = {r["size"]: r["median_s"] for r in rows if r["variant"] == "cfg batch 2"}
+    print(f"| size | params (M) | variant | median s per forward | vs baseline | blocks run | {memory} |")
+    print("|---|---|---|---|---|---|---|")
+    # baseline: `cfg batch 2` for one forward, `uncached loop` for the cache variants
+    base = {(r["size"], r["variant"] in CACHE_VARIANTS): r["median_s"] for r in rows if r["variant"] in BASELINES}
     for r in rows:
-        ratio = f"{r['median_s'] / base[r['size']]:.2f}x" if r["size"] in base else "-"
-        cells = [r["size"], f"{r['params_m']:.0f}", r["variant"], f"{r['median_s']:.3f}", ratio, f"{r['peak_gib']:.2f}"]
+        key = (r["size"], r["variant"] in CACHE_VARIANTS)
+        ratio = f"{r['median_s'] / base[key]:.2f}x" if key in base else "-"
+        cells = [r["size"], f"{r['params_m']:.0f}", r["variant"], f"{r['median_s']:.3f}", ratio]
+        cells += [f"{r['blocks_run']:.0%}", f"{r['peak_gib']:.2f}"]
         print("| " + " | ".join(cells) + " |")
 
 
