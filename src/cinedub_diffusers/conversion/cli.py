@@ -64,15 +64,16 @@ def main(argv: list[str] | None = None, prog: str = "convert_cinedub_to_diffuser
     return 0
 
 
-def _convert_tower(output: str, overwrite: bool, checkpoint: str, convert_tower: Callable) -> int:
-    """Check the output folder, convert the checkpoint's state dict with `convert_tower`, save it atomically."""
+def _convert_tower(args: argparse.Namespace, convert_tower: Callable) -> int:
+    """Check --output, convert the --checkpoint's state dict with `convert_tower`, save the model atomically."""
+    output = Path(args.output)
     try:
-        check_output_folder(Path(output), overwrite)
+        check_output_folder(output, args.overwrite)
         try:
-            model = convert_tower(load_checkpoint(checkpoint))
+            model = convert_tower(load_checkpoint(args.checkpoint))
         except ConversionError as error:
             raise error.about("checkpoint") from None
-        with staged_folder(Path(output)) as tmp:
+        with staged_folder(output) as tmp:
             model.save_pretrained(tmp)
     except ValueError as error:
         return _fail(error)
@@ -90,9 +91,7 @@ def synchformer_main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--num-heads", type=int, default=12, help="attention heads (12 for the released ViT-B/16)")
     args = _parse(parser, argv)
-    return _convert_tower(
-        args.output, args.overwrite, args.checkpoint, lambda raw: convert_synchformer_state_dict(raw, args.num_heads)
-    )
+    return _convert_tower(args, lambda raw: convert_synchformer_state_dict(raw, args.num_heads))
 
 
 def clip_main(argv: list[str] | None = None) -> int:
@@ -108,8 +107,5 @@ def clip_main(argv: list[str] | None = None) -> int:
     parser.add_argument("--hidden-act", default="quick_gelu", choices=["quick_gelu", "gelu"], help="MLP activation")
     args = _parse(parser, argv)
     return _convert_tower(
-        args.output,
-        args.overwrite,
-        args.checkpoint,
-        lambda raw: convert_clip_state_dict(raw, args.num_heads, args.image_size, args.hidden_act),
+        args, lambda raw: convert_clip_state_dict(raw, args.num_heads, args.image_size, args.hidden_act)
     )
