@@ -5,10 +5,12 @@ Nothing here downloads."""
 from pathlib import Path
 
 import torch
+from diffusers import EDMDPMSolverMultistepScheduler
 
 from cinedub_diffusers import CineDubConditions
 from cinedub_diffusers.conversion import convert
 from cinedub_diffusers.models.transformer_cinedub import zero_time_ranges
+from cinedub_diffusers.pipelines.pipeline_cinedub import released_ode_scheduler_config
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 # The golden fixtures live in the repository (tests/fixtures/, each with its README), so a fresh clone runs alone.
@@ -54,6 +56,13 @@ def convert_tiny(output: Path, **kwargs) -> Path:
 # ----------------------------------------------------------------------------------------------------------------------
 
 CLIP_RATE, SYNC_RATE = 8, 24
+
+
+def ode_sampler() -> EDMDPMSolverMultistepScheduler:
+    """The released sampler's deterministic equivalent (k-diffusion's sample_dpmpp_2m on the same sigmas)."""
+    return EDMDPMSolverMultistepScheduler(**released_ode_scheduler_config())
+
+
 AUDIO_PROMPT_NULL = [False, True, False]  # row 1 text_prompt is "clean speech"
 TRANSCRIPT_NULL = [True, False, False]  # row 0 trans_cap is "none_speech"
 

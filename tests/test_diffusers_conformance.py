@@ -36,14 +36,13 @@ from diffusers import (
 )
 from diffusers.callbacks import MultiPipelineCallbacks, PipelineCallback
 
+from _helpers import ode_sampler
 from cinedub_diffusers import CineDubPipeline
-from cinedub_diffusers.pipelines.pipeline_cinedub import released_scheduler_config, scheduler_for
+from cinedub_diffusers.pipelines.pipeline_cinedub import (
+    released_scheduler_config,
+    scheduler_for,
+)
 from cinedub_diffusers.testing import make_test_video, tiny_pipeline
-
-EDM_DPMPP_2M = dict(
-    sigma_min=0.03, sigma_max=1000.0, sigma_data=1.0, sigma_schedule="exponential", prediction_type="v_prediction",
-    algorithm_type="dpmsolver++", solver_order=2, final_sigmas_type="zero",
-)  # fmt: skip
 
 
 @pytest.fixture(scope="module")
@@ -221,7 +220,7 @@ def test_attention_kwargs_scale_a_lora_adapter(converted):
     from peft import LoraConfig
 
     transformer, vae = copy.deepcopy(converted)  # peft leaves its wrappers behind: keep the shared model clean
-    pipe = CineDubPipeline(vae=vae, transformer=transformer, scheduler=EDMDPMSolverMultistepScheduler(**EDM_DPMPP_2M))
+    pipe = CineDubPipeline(vae=vae, transformer=transformer, scheduler=ode_sampler())
     pipe.set_progress_bar_config(disable=True)
     seed = dict(generator=torch.Generator().manual_seed(0))
     plain = pipe(**_inputs(pipe), **seed).audios
@@ -344,7 +343,7 @@ STOCHASTIC = [DDPMScheduler, EulerAncestralDiscreteScheduler, KDPM2AncestralDisc
 @pytest.fixture(scope="module")
 def scheduler_reference(pipe):
     noise = torch.randn(1, 8, 50, generator=torch.Generator().manual_seed(11))
-    pipe.scheduler = EDMDPMSolverMultistepScheduler(**EDM_DPMPP_2M)
+    pipe.scheduler = ode_sampler()
     inputs = {**_inputs(pipe), "guidance_scale": 1.0, "output_type": "latent", "num_inference_steps": REFERENCE_STEPS}
     solution = pipe(**inputs, latents=noise).audios
     pipe.scheduler = CosineDPMSolverMultistepScheduler(**released_scheduler_config())

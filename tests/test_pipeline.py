@@ -12,21 +12,15 @@ from diffusers import (
     EDMDPMSolverMultistepScheduler,
 )
 
-from _helpers import FIXTURES, TRANSCRIPT_NULL, assert_parity, golden_inputs
+from _helpers import FIXTURES, TRANSCRIPT_NULL, assert_parity, golden_inputs, ode_sampler
 from cinedub_diffusers import CineDubPipeline
-from cinedub_diffusers.pipelines.pipeline_cinedub import released_scheduler_config as scheduler_config
-
-# k-diffusion's sample_dpmpp_2m on the same sigmas, as diffusers writes it
-DPMPP_2M = dict(
-    sigma_min=0.03, sigma_max=1000.0, sigma_data=1.0, sigma_schedule="exponential", prediction_type="v_prediction",
-    algorithm_type="dpmsolver++", solver_order=2, final_sigmas_type="zero",
-)  # fmt: skip
+from cinedub_diffusers.pipelines.pipeline_cinedub import released_scheduler_config
 
 
 @pytest.fixture(scope="module")
 def pipe(converted):
     transformer, vae = converted
-    return CineDubPipeline(vae=vae, transformer=transformer, scheduler=EDMDPMSolverMultistepScheduler(**DPMPP_2M))
+    return CineDubPipeline(vae=vae, transformer=transformer, scheduler=ode_sampler())
 
 
 def golden_request(golden, golden_meta, case: str) -> dict:
@@ -79,7 +73,7 @@ def test_seeded_generator_follows_the_released_rng_order(pipe, golden, golden_me
                                            EDMDPMSolverMultistepScheduler])  # fmt: skip
 def test_schedulers_swap_in_with_from_config(converted, golden, golden_meta, scheduler_cls):
     transformer, vae = converted
-    released = CosineDPMSolverMultistepScheduler(**scheduler_config())
+    released = CosineDPMSolverMultistepScheduler(**released_scheduler_config())
     pipe = CineDubPipeline(vae=vae, transformer=transformer, scheduler=scheduler_cls.from_config(released.config))
     assert pipe.scheduler.config.prediction_type == "v_prediction"
     request = {**golden_request(golden, golden_meta, "A"), "num_inference_steps": 4}
@@ -173,7 +167,7 @@ def test_text_encoders_reproduce_the_recorded_t5_states(converted, golden, golde
     path = FIXTURES / "weights/google/flan-t5-base"
     encoder = T5EncoderModel.from_pretrained(path, dtype=torch.float16)
     transformer, vae = converted
-    pipe = CineDubPipeline(vae=vae, transformer=transformer, scheduler=EDMDPMSolverMultistepScheduler(**DPMPP_2M),
+    pipe = CineDubPipeline(vae=vae, transformer=transformer, scheduler=ode_sampler(),
                            audio_text_encoder=encoder, audio_tokenizer=AutoTokenizer.from_pretrained(path))  # fmt: skip
     prompts = [None if r["text_prompt"] == "clean speech" else r["text_prompt"] for r in golden_meta["metadata"]["A"]]
     embeds, mask = pipe.encode_audio_prompt(prompts, torch.device("cpu"))

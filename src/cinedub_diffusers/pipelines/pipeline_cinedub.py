@@ -51,6 +51,21 @@ def released_scheduler_config() -> dict:
     }
 
 
+def released_ode_scheduler_config() -> dict:
+    """The released sampler's deterministic equivalent, k-diffusion's `sample_dpmpp_2m` on the same sigmas
+    (`EDMDPMSolverMultistepScheduler(**released_ode_scheduler_config())`; the golden sampling run is made with it)."""
+    return {
+        "sigma_min": 0.03,
+        "sigma_max": 1000.0,
+        "sigma_data": 1.0,
+        "sigma_schedule": "exponential",
+        "prediction_type": "v_prediction",
+        "algorithm_type": "dpmsolver++",
+        "solver_order": 2,
+        "final_sigmas_type": "zero",
+    }
+
+
 # The model's noise schedule in the terms of diffusers' discrete (alphas_cumprod) schedulers: the continuous cosine
 # schedule (alpha = cos(pi t / 2)), v-prediction, and no clipping of the predicted sample (audio latents are unbounded).
 VP_SCHEDULER_OVERRIDES = {
