@@ -604,7 +604,7 @@ def test_compile_repeated_blocks():
 @torch.no_grad()
 @pytest.mark.parametrize("regional", [True, False], ids=["repeated-blocks", "whole-model"])
 def test_inductor_compile(regional):
-    """Inductor (C++ codegen on CPU): about 25 s regional, 120 s whole-model on 2 cores."""
+    """Inductor (C++ codegen on CPU), first call on 2 shared cores: 24-27 s regional, 29-120 s whole-model."""
     torch.compiler.reset()
     model = tiny_model()
     inputs = dummy_inputs(model)
