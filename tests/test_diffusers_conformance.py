@@ -219,7 +219,7 @@ def test_guidance_properties_follow_the_call(pipe):
 def test_attention_kwargs_scale_a_lora_adapter(converted):
     from peft import LoraConfig
 
-    transformer, vae = copy.deepcopy(converted)  # peft leaves its wrappers behind: keep the shared model clean
+    transformer, vae = copy.deepcopy(converted[0]), converted[1]  # peft leaves wrappers: keep the shared one clean
     pipe = CineDubPipeline(vae=vae, transformer=transformer, scheduler=ode_sampler())
     pipe.set_progress_bar_config(disable=True)
     seed = dict(generator=torch.Generator().manual_seed(0))
@@ -392,3 +392,29 @@ def test_ddim_and_ddpm_from_the_pipeline_config_are_configured_for_the_model(pip
         scheduler = scheduler_for(cls, pipe.scheduler.config)
         assert scheduler.config.prediction_type == "v_prediction" and scheduler.config.clip_sample is False
         assert scheduler.config.beta_schedule == "squaredcos_cap_v2"
+
+
+def test_a_transformer_cache_runs_in_the_pipeline_and_skips_blocks(converted):
+    """`transformer.enable_cache(...)` works in a real call: the pipeline gives the hooks a cache context per group of
+    rows; FirstBlockCache skips the later blocks on steps whose first block changes the residual by less than its
+    threshold (its accuracy is tested on the model itself, in test_transformer_conformance.py)."""
+    from diffusers import FirstBlockCacheConfig
+
+    transformer, vae = copy.deepcopy(converted[0]), converted[1]  # the cache hooks stay on the copy
+    pipe = CineDubPipeline(vae=vae, transformer=transformer, scheduler=ode_sampler())
+    pipe.set_progress_bar_config(disable=True)
+    inputs = {**_inputs(pipe, 2), "num_inference_steps": 8, "output_type": "latent"}
+    references = [None, torch.randn(192).numpy()]  # two groups, each with its own cache state
+    last_block_calls: list[int] = []
+    # the block's feed-forward runs only when the block does (a skipped block is still called, then returns early)
+    transformer.transformer_blocks[-1].ff.register_forward_pre_hook(lambda *args: last_block_calls.append(1))
+    plain = pipe(**inputs, reference_audio=references, generator=torch.Generator().manual_seed(0)).audios
+    uncached_calls = len(last_block_calls)
+    last_block_calls.clear()
+    transformer.enable_cache(FirstBlockCacheConfig(threshold=0.5))
+    cached = pipe(**inputs, reference_audio=references, generator=torch.Generator().manual_seed(0)).audios
+    assert uncached_calls == 16 and 2 <= len(last_block_calls) < uncached_calls  # 8 steps x 2 groups, then fewer
+    assert torch.isfinite(cached).all() and not torch.equal(cached, plain)
+    transformer.disable_cache()
+    again = pipe(**inputs, reference_audio=references, generator=torch.Generator().manual_seed(0)).audios
+    assert torch.equal(again, plain)

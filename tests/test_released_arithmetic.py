@@ -321,11 +321,6 @@ def test_snapped_ranges_zero_the_released_frames(fps: int, num_frames: int):
         assert ours == released_zeroed_frames(num_frames, [snapped], fps), (snapped, fps, num_frames)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="zero_time_ranges slices from floor(start * rate) without the released max(0, ...): a range starting "
-    "before 0 s (-0.01 s at 8/s) slices [-1:8], zeroing nothing instead of frames 0..7",
-)
 def test_an_unsnapped_range_before_zero_zeroes_from_the_first_frame():
     zeroed = zero_time_ranges(torch.ones(80, 1), [(-0.01, 1.0)], 8)
     assert set(torch.nonzero(zeroed[:, 0] == 0).flatten().tolist()) == released_zeroed_frames(80, [(-0.01, 1.0)], 8)

@@ -310,9 +310,12 @@ def _check_encoders(info, has_transcript: bool, has_prompt: bool, encode_video: 
                              f"{flag}{hint}")  # fmt: skip
 
 
-def _write_outputs(video, samples, sample_rate: int, wav_path, mp4_path) -> None:
+def _write_outputs(video, samples, sample_rate: int, wav_path, mp4_path, duration: float | None = None) -> None:
     """The wav and (when there is a video) the dubbed copy, both or neither: the wav is renamed into place only after
-    the mux succeeded, and a failed write leaves what was there before."""
+    the mux succeeded, and a failed write leaves what was there before.
+
+    Without a requested `duration` the clip is the video, so the wav holds what the dub holds (as long as the video's
+    decodable frames: a file cut short gets a wav as short as its picture); with one, the wav is that long."""
     import os
 
     from .media import mux_audio, write_wav
@@ -321,10 +324,10 @@ def _write_outputs(video, samples, sample_rate: int, wav_path, mp4_path) -> None
     wav_path.parent.mkdir(parents=True, exist_ok=True)
     partial = wav_path.with_name(f".{wav_path.name}.partial")
     try:
-        if video is not None:  # the wav holds what the dub holds (as long as the video's decodable frames)
-            mux_audio(video, samples, mp4_path, sample_rate=sample_rate, wav_path=partial)
-        else:
+        if video is None or duration is not None:
             write_wav(partial, samples, sample_rate)
+        if video is not None:
+            mux_audio(video, samples, mp4_path, sample_rate=sample_rate, wav_path=partial if duration is None else None)
         os.replace(partial, wav_path)
     except BaseException:
         partial.unlink(missing_ok=True)
@@ -442,7 +445,8 @@ def _dub(args: argparse.Namespace) -> int:
                 num_inference_steps=args.steps, guidance_scale=args.guidance, crop=args.crop,
                 generator=torch.Generator().manual_seed(args.seed),
             )  # fmt: skip
-        _write_outputs(video, out.audios[0][0], out.sample_rate, wav_path, mp4_path)
+        _write_outputs(video, out.audios[0][0], out.sample_rate, wav_path, mp4_path,
+                       None if clip is None else clip_info.duration)  # fmt: skip
     except (ValueError, FileNotFoundError, RuntimeError, OSError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 1
@@ -612,7 +616,7 @@ def _run_row(pipe, plan: dict, args) -> dict:
             num_inference_steps=args.steps, guidance_scale=args.guidance, crop=args.crop,
             generator=torch.Generator().manual_seed(args.seed),
         )  # fmt: skip
-    _write_outputs(plan["video"], out.audios[0][0], out.sample_rate, plan["wav"], plan["mp4"])
+    _write_outputs(plan["video"], out.audios[0][0], out.sample_rate, plan["wav"], plan["mp4"], plan["duration"])
     result = {"status": "ok", "wav": plan["wav"].name}
     if plan["video"] is not None:
         result["mp4"] = plan["mp4"].name

@@ -110,12 +110,12 @@ def replace_zero_frames(frames: torch.Tensor, lengths: list[int], mask_token: to
 def zero_time_ranges(frames: torch.Tensor, ranges: Sequence[tuple[float, float]], frame_rate: float) -> torch.Tensor:
     """Zero the frames of `[T, D]` features inside each `(start_s, end_s)` range, as the released request masks do.
 
-    Frames `[floor(start * rate), min(ceil(end * rate), T))` are zeroed; `embed_conditions` then turns them into the
-    learned mask token.
+    Frames `[max(0, floor(start * rate)), min(ceil(end * rate), T))` are zeroed; `embed_conditions` then turns them
+    into the learned mask token.
     """
     frames = frames.clone()
     for start, end in ranges:
-        frames[math.floor(start * frame_rate) : min(math.ceil(end * frame_rate), frames.shape[0])] = 0
+        frames[max(0, math.floor(start * frame_rate)) : min(math.ceil(end * frame_rate), frames.shape[0])] = 0
     return frames
 
 

@@ -584,20 +584,26 @@ class CineDubPipeline(DiffusionPipeline):
             else None
             for rows in groups
         ]
+        # each group's conditions and its [cond; null] CFG batch, built once (again only if a callback edits them)
+        prepared = [self._group_conditions(conditions, rows, ref) for rows, ref in zip(groups, group_references)]
         with self.progress_bar(total=len(timesteps)) as progress_bar, warnings.catch_warnings():
             # torchsde's Brownian tree warns about float32 rounding at the interval ends (ts within 1e-7 of them)
             warnings.filterwarnings("ignore", message="Should have t[ab][<>]=t[01]", module="torchsde")
             for step, t in enumerate(timesteps):
                 if self.interrupt:
                     break
-                for rows, scheduler, kwargs, reference in zip(groups, schedulers, step_kwargs, group_references):
-                    index = torch.tensor(rows, device=device)
-                    group = replace(conditions.select(index), reference_latents=reference)
-                    latents[index] = self._denoise_step(scheduler, latents[index], t, group, rows, kwargs)
+                for g, (rows, scheduler, kwargs) in enumerate(zip(groups, schedulers, step_kwargs)):
+                    index, group, batched = prepared[g]
+                    latents[index] = self._denoise_step(scheduler, latents[index], t, group, batched, rows, kwargs,
+                                                        cache=(f"rows{g}", step, len(timesteps)))  # fmt: skip
                 if callback_on_step_end is not None:
-                    latents, conditions = self._run_callback(
+                    latents, edited = self._run_callback(
                         callback_on_step_end, callback_on_step_end_tensor_inputs, step, t, latents, conditions
                     )
+                    if edited is not conditions:
+                        conditions = edited
+                        prepared = [self._group_conditions(conditions, rows, ref)
+                                    for rows, ref in zip(groups, group_references)]  # fmt: skip
                 progress_bar.update()
 
         # 5. Decode and trim
@@ -627,16 +633,36 @@ class CineDubPipeline(DiffusionPipeline):
         """One generator per prompt row (its first take's) from a per-waveform list; a single one as it is."""
         return generator[::takes] if isinstance(generator, list) else generator
 
-    def _denoise_step(self, scheduler, latents, t, conditions: CineDubConditions, rows: list[int], step_kwargs):
-        """One scheduler step for one group of rows, CFG as one batched [cond; null] pass."""
+    @staticmethod
+    def _group_conditions(conditions: CineDubConditions, rows: list[int], reference_latents):
+        """One group's row index, its conditions (with its reference latents) and their [cond; null] CFG batch."""
+        index = torch.tensor(rows, device=conditions.audio_context.device)
+        group = replace(conditions.select(index), reference_latents=reference_latents)
+        return index, group, CineDubConditions.cat([group, group.null()])
+
+    def _denoise_step(self, scheduler, latents, t, conditions, batched, rows: list[int], step_kwargs, cache):
+        """One scheduler step for one group of rows, CFG as one batched [cond; null] pass.
+
+        `cache` = (name, step, steps) tells diffusers' cache hooks (`transformer.enable_cache(...)`) where the loop is;
+        each group keeps its own cache state. Their `sigma` is the noise level in [0, 1): s / (1 + s) of VE sigma s.
+        """
         model_input = scheduler.scale_model_input(latents, t)
-        time = self._model_time(scheduler, t).to(latents.device).expand(latents.shape[0])
+        time = self._model_time(scheduler, t).to(latents.device)
+        sigma = math.tan(float(time) * math.pi / 2)
+        name, step, steps = cache
+        with self.transformer.cache_context(
+            name, step_index=step, num_inference_steps=steps, timestep=t, sigma=sigma / (1 + sigma)
+        ):
+            v = self._guided_v(model_input, time.expand(latents.shape[0]), conditions, batched, rows)
+        return scheduler.step(v, t, latents, **step_kwargs, return_dict=False)[0]
+
+    def _guided_v(self, model_input, time, conditions, batched, rows: list[int]) -> torch.Tensor:
+        """The (classifier-free guided) v-prediction of one group of rows."""
         dtype = self.transformer.dtype
         guidance = self._guidance_scale
         scale = [guidance[w] for w in rows] if isinstance(guidance, list) else [guidance] * len(rows)
-        scale = torch.tensor(scale, device=latents.device, dtype=torch.float32).view(-1, 1, 1)
+        scale = torch.tensor(scale, device=model_input.device, dtype=torch.float32).view(-1, 1, 1)
         if bool((scale > 1).any()):
-            batched = CineDubConditions.cat([conditions, conditions.null()])
             v_cond, v_null = (
                 self.transformer(
                     torch.cat([model_input, model_input]).to(dtype),
@@ -652,7 +678,7 @@ class CineDubPipeline(DiffusionPipeline):
             v = self.transformer(
                 model_input.to(dtype), time, conditions, attention_kwargs=self.attention_kwargs
             ).sample.float()
-        return scheduler.step(v, t, latents, **step_kwargs, return_dict=False)[0]
+        return v
 
     def _run_callback(self, callback, tensor_inputs, step, t, latents, conditions):
         tensors = {"latents": latents, **{name: getattr(conditions, name) for name in CONDITION_TENSORS}}
