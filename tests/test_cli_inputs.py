@@ -270,3 +270,14 @@ def test_batch_refuses_an_unusable_run_before_any_row(capsys, media, tmp_path):
     line = _error(capsys, [*batch, "--out", str(tmp_path / "out"), "--resume", "--overwrite"], code=2)
     assert "--resume keeps the rows done, --overwrite redoes them" in line
     assert not (tmp_path / "out").exists()
+
+
+def test_one_rule_tells_a_hub_repo_id_from_a_path(tmp_path):
+    from cinedub_diffusers._files import is_hub_repo_id
+
+    assert is_hub_repo_id("google/flan-t5-base") and is_hub_repo_id("cinedub/tiny-random")
+    (tmp_path / "org").mkdir()
+    local = tmp_path / "org" / "name"
+    local.mkdir()
+    for path in ("./models/x", "/abs/x", "~/x", "a/b/c", "plain", str(local)):
+        assert not is_hub_repo_id(path), path

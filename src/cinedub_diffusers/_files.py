@@ -91,3 +91,8 @@ def write_atomic(path: Path, write: Callable[[Path], None]) -> None:
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+
+
+def is_hub_repo_id(value: str) -> bool:
+    """Whether `value` names a hub repository (`org/name`) rather than a local path: the one rule of the package."""
+    return value.count("/") == 1 and not value.startswith((".", "/", "~")) and not Path(value).exists()

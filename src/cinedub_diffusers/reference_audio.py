@@ -1,4 +1,4 @@
-"""Packing one or two reference voices into the released 3 s prompt (OFFICIAL_REFERENCE section 7).
+"""Packing one or two reference voices into the released 3 s prompt (the released inference loader's rules).
 
 Each file is peak-normalised as a whole (`x / (max|x| + 1e-8)`), then cut to samples
 `[max(0, int(start * 16000)), int(end * 16000))` if `(start, end)` seconds are given.

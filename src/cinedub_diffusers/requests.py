@@ -17,6 +17,7 @@ import re
 from dataclasses import dataclass
 from pathlib import Path
 
+from ._files import is_hub_repo_id
 from .transcript import BundledTranscript, is_no_sound_prompt, is_no_transcript
 
 TASKS = ("v2a", "v2s", "v2sa")
@@ -170,7 +171,7 @@ def model_info(model: str) -> ModelInfo:
         return TINY_RANDOM
     folder = Path(model)
     if not folder.is_dir():
-        if folder.exists() or model.count("/") != 1 or model.startswith((".", "/", "~")):
+        if not is_hub_repo_id(model):
             raise FileNotFoundError(f"--model: no such folder: {model} (nor a hub repo id like org/name)")
         try:
             from huggingface_hub import try_to_load_from_cache

@@ -1,8 +1,9 @@
 # Copyright 2026 The cinedub-diffusers authors. Licensed under the Apache License, Version 2.0.
 """The released CineDub stable-audio-tools checkpoint -> `CineDubTransformer1DModel` + VAE -> a pipeline folder.
 
-Key names follow OFFICIAL_REFERENCE.md section 3. diffusers, transformers and the models are imported in the
-functions that use them: importing them takes seconds, and `convert` checks every argument first.
+Key names are the released checkpoint's (`tests/fixtures/official_tiny` holds one, made by the authors' code).
+diffusers, transformers and the models are imported in the functions that use them: importing them takes seconds,
+and `convert` checks every argument first.
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ from pathlib import Path
 
 import torch
 
-from .._files import check_output_folder, staged_folder
+from .._files import check_output_folder, is_hub_repo_id, staged_folder
 from ._source import ConversionError, _Source, _Target, load_checkpoint
 from .clip import convert_clip_state_dict
 from .synchformer import convert_synchformer_state_dict
@@ -391,8 +392,9 @@ def _check_arguments(
     if not Path(checkpoint).is_file():
         raise ConversionError(f"no such file: {checkpoint}", "checkpoint")
     for argument in ("text_encoder", "audio_text_encoder"):  # a folder, or else a hub id
-        if encoders[argument] and os.sep in encoders[argument] and not Path(encoders[argument]).is_dir():
-            raise ConversionError(f"no such folder: {encoders[argument]}", argument)
+        value = encoders[argument]
+        if value and not Path(value).is_dir() and not is_hub_repo_id(value):
+            raise ConversionError(f"no such folder (nor a hub repo id like org/name): {value}", argument)
     for argument in ("image_encoder", "video_encoder"):
         if encoders[argument] and not Path(encoders[argument]).exists():
             raise ConversionError(f"no such file or folder: {encoders[argument]}", argument)

@@ -16,11 +16,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..media import resample
+from ..media import SAMPLE_RATE, resample
 from . import _espeak_server
 from ._espeak_server import receive, send
-
-SAMPLE_RATE = 16000
 
 _EVENT_WORD, _EVENT_PHONEME = 1, 7
 INSTALL_HINT = "install it with `apt-get install espeak-ng` (Debian/Ubuntu) or `brew install espeak-ng` (macOS)"
