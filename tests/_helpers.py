@@ -19,6 +19,23 @@ FIXTURES = FIXTURES_ROOT / "official_tiny"
 FIXTURES_10S = FIXTURES_ROOT / "official_10s"
 RELEASED_PREPROCESSING = FIXTURES_ROOT / "released_preprocessing"
 
+# A tiny transformer with the official_tiny fixture's condition widths, built from config in the tests.
+TINY_TRANSFORMER = dict(
+    in_channels=8,
+    embed_dim=64,  # 2 heads of 32: the released rotary needs a head dim of at least 32
+    num_layers=2,
+    num_attention_heads=2,
+    cond_dim=32,
+    audio_prompt_embed_dim=24,
+    audio_prompt_max_length=16,
+    transcript_embed_dim=40,
+    transcript_max_length=20,
+    clip_embed_dim=32,
+    clip_max_frames=16,
+    sync_embed_dim=12,
+    sample_frames=50,
+)
+
 # Widths of the tiny encoders the fixture's checkpoint was built with (their configs say so too).
 TINY_T5_WIDTH, TINY_T5GEMMA_WIDTH = 24, 40
 

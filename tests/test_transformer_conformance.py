@@ -39,24 +39,10 @@ from diffusers.models.attention_processor import AttnProcessor
 from peft import LoraConfig
 from peft.tuners.tuners_utils import BaseTunerLayer
 
+from _helpers import TINY_TRANSFORMER as TINY
 from cinedub_diffusers import CineDubConditions, CineDubTransformer1DModel
 from cinedub_diffusers.models.transformer_cinedub import CineDubAttention, CineDubAttnProcessor
 
-TINY = dict(
-    in_channels=8,
-    embed_dim=64,  # 2 heads of 32: the released rotary needs a head dim of at least 32
-    num_layers=2,
-    num_attention_heads=2,
-    cond_dim=32,
-    audio_prompt_embed_dim=24,
-    audio_prompt_max_length=16,
-    transcript_embed_dim=40,
-    transcript_max_length=20,
-    clip_embed_dim=32,
-    clip_max_frames=16,
-    sync_embed_dim=12,
-    sample_frames=50,
-)
 LORA_TARGETS = ["to_q", "to_k", "to_v", "to_out.0"]
 
 

@@ -6,25 +6,11 @@ import pytest
 import torch
 from peft import LoraConfig
 
-from _helpers import golden_conditions
+from _helpers import TINY_TRANSFORMER, golden_conditions
 from cinedub_diffusers import CineDubConditions, CineDubTransformer1DModel
 from cinedub_diffusers.models.transformer_cinedub import CineDubAttention, CineDubTransformerBlock
 
-TINY = dict(
-    in_channels=8,
-    embed_dim=128,
-    num_layers=2,
-    num_attention_heads=2,
-    cond_dim=32,
-    audio_prompt_embed_dim=24,
-    audio_prompt_max_length=16,
-    transcript_embed_dim=40,
-    transcript_max_length=20,
-    clip_embed_dim=32,
-    clip_max_frames=16,
-    sync_embed_dim=12,
-    sample_frames=50,
-)
+TINY = {**TINY_TRANSFORMER, "embed_dim": 128}  # heads of 64, as released
 
 
 def _random_conditions(model: CineDubTransformer1DModel, batch: int = 2, reference: bool = True) -> CineDubConditions:
