@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import heapq
 import io
+import itertools
 import os
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator, Mapping
@@ -589,7 +590,7 @@ def _decode_video(stream, packets: Iterable) -> DecodedVideo:
     to the last frame's end (a frame without a duration lasts one nominal frame period)."""
     period = 1 / float(stream.average_rate or stream.guessed_rate or 25)
     count, start, end = 0, float("inf"), float("-inf")
-    for packet in [*(p for p in packets if p.buffer_size), None]:  # empty packets (a demuxer's flush) skipped
+    for packet in itertools.chain((p for p in packets if p.buffer_size), [None]):  # empty packets skipped
         for frame in stream.decode(packet):
             count += 1
             if frame.pts is None:
@@ -651,15 +652,19 @@ def verify_dub(
             raise RuntimeError(f"{label}: holds {len(dub.streams.video)} video, {len(dub.streams.audio)} audio streams")
         video, sound = dub.streams.video[0], dub.streams.audio[0]
         what = f"{label}: {_describe(video)}"
-        samples, rate, video_packets = 0, sound.codec_context.sample_rate, []
-        try:
-            for packet in [*dub.demux(video, sound), None]:
+        samples, rate = 0, sound.codec_context.sample_rate
+
+        def video_packets():
+            nonlocal samples, rate
+            for packet in itertools.chain(dub.demux(video, sound), [None]):
                 if packet is not None and packet.stream.type == "video":
-                    video_packets.append(packet)
+                    yield packet
                 elif packet is None or packet.buffer_size:
                     for frame in sound.decode(packet):
                         samples, rate = samples + frame.samples, frame.sample_rate
-            got = _decode_video(video, video_packets)
+
+        try:
+            got = _decode_video(video, video_packets())
         except av.error.FFmpegError as error:
             raise RuntimeError(f"{what}: does not decode: {_av_problem(error)}") from None
         tolerance = max(got.tick, source.tick) + 1e-6
@@ -725,15 +730,22 @@ def _write_dub(
             raise _cannot_hold(container, video_in, path, f"--out: {output_path}")
         try:
             with _libav_messages():
-                packets = [p for p in source.demux(video_in) if p.buffer_size]  # only the flush packet is skipped
-                reference = _decode_video(video_in, packets)
+                first_pts = []  # the smallest packet pts, found while decoding
+
+                def scanned():
+                    for p in source.demux(video_in):
+                        if p.buffer_size and p.pts is not None:
+                            first_pts[:] = [min(first_pts[0], p.pts) if first_pts else p.pts]
+                        yield p
+
+                reference = _decode_video(video_in, scanned())
         except av.error.FFmpegError as error:
             raise ValueError(f"video: {where}: {_av_problem(error)}") from None
         if not reference.frames:
             raise ValueError(f"video: {where}: no decodable video frames")
         if reference.start == float("inf"):
             raise ValueError(f"video: {where}: {_NO_TIMESTAMPS}")
-        offset = min((p.pts for p in packets if p.pts is not None), default=0)
+        offset = first_pts[0] if first_pts else 0
         samples = np.zeros(int(round(reference.seconds * sample_rate)), np.float32)
         skip = int(round((reference.start - audio_start) * sample_rate))  # audio from before the first frame: dropped
         audio = audio[skip:] if skip >= 0 else np.concatenate([np.zeros(-skip, np.float32), audio])
@@ -748,15 +760,18 @@ def _write_dub(
                 copying = f"{output_path}: video stream #{video_out.index} ({video_in.codec_context.name}, copied)"
                 stage = encoding
                 audio_packets = _encoded_audio(sound, samples, sample_rate)
-                for packet in _interleaved(packets, audio_packets, offset):
-                    if packet.stream.type == "video":
-                        stage = copying
-                        packet.pts = None if packet.pts is None else packet.pts - offset
-                        packet.dts = None if packet.dts is None else packet.dts - offset
-                        packet.stream = video_out
-                    else:
-                        stage = encoding
-                    target.mux_one(packet)  # interleaved above: an error is the packet's own, not a buffered one's
+                # a second pass over the input for the copy: no list of its packets is held (memory ~ a few frames)
+                with av.open(str(path)) as again:
+                    packets = (p for p in again.demux(again.streams.video[0]) if p.buffer_size)
+                    for packet in _interleaved(packets, audio_packets, offset):
+                        if packet.stream.type == "video":
+                            stage = copying
+                            packet.pts = None if packet.pts is None else packet.pts - offset
+                            packet.dts = None if packet.dts is None else packet.dts - offset
+                            packet.stream = video_out
+                        else:
+                            stage = encoding
+                        target.mux_one(packet)  # interleaved above: an error is the packet's own, not a buffered one's
                 stage = f"{output_path}: finishing the file"
         except av.error.FFmpegError as error:
             raise RuntimeError(f"{stage}: {_av_problem(error)}") from None
