@@ -1,80 +1,355 @@
 # Copyright 2026 The cinedub-diffusers authors. Licensed under the Apache License, Version 2.0.
-"""Hub model cards (README.md with YAML metadata) for the folders this package writes."""
+"""Hub model cards (README.md with YAML metadata) for the folders this package writes.
+
+One code path (`_render`) builds every card, offline, with `huggingface_hub.ModelCard`: a converted model
+(`converted_model_card`), a model trained with `training/train_cinedub.py` (`trained_model_card`), a LoRA adapter
+(`lora_model_card`) and a pipeline with LoRAs fused in (`fused_model_card`). Each card carries the licence of every
+component in its YAML (`component_licenses`) and in its body, a usage snippet that runs, training details and the
+model's limitations.
+"""
 
 from __future__ import annotations
+
+import json
+from collections.abc import Iterable
+from typing import Any
 
 from huggingface_hub import ModelCard, ModelCardData
 
 SOURCE_REPO = "Dalision/cinedub"  # where the authors publish the checkpoint the converted folders come from
-# Licence of each component as published by its authors (the converted folder inherits them).
-COMPONENT_LICENSES = {
-    "transformer": f"CineDub checkpoint: the licence stated by {SOURCE_REPO}",
-    "vae": f"CineDub checkpoint: the licence stated by {SOURCE_REPO}",
-    "scheduler": "configuration only (Apache-2.0, diffusers)",
-    "text_encoder": "google/t5gemma-ml-ml-ul2: Gemma Terms of Use",
-    "tokenizer": "google/t5gemma-ml-ml-ul2: Gemma Terms of Use",
-    "audio_text_encoder": "google/flan-t5-base: Apache-2.0",
-    "audio_tokenizer": "google/flan-t5-base: Apache-2.0",
-    "image_encoder": "apple/DFN5B-CLIP-ViT-H-14-384: Apple sample code licence (apple-amlr)",
-    "video_encoder": "Synchformer (MMAudio ext_weights): MIT",
+RELEASE_LICENSE = f"the CineDub release's licence (as stated by {SOURCE_REPO})"
+
+# Licence of each component as published by its authors: (the id in the YAML, the sentence in the body).
+LICENSES: dict[str, tuple[str, str]] = {
+    "transformer": (f"see {SOURCE_REPO}", f"CineDub checkpoint: {RELEASE_LICENSE}"),
+    "vae": (f"see {SOURCE_REPO}", f"CineDub checkpoint: {RELEASE_LICENSE}"),
+    "scheduler": ("apache-2.0", "configuration only (Apache-2.0, diffusers)"),
+    "text_encoder": ("gemma", "google/t5gemma-ml-ml-ul2: Gemma Terms of Use"),
+    "tokenizer": ("gemma", "google/t5gemma-ml-ml-ul2: Gemma Terms of Use"),
+    "audio_text_encoder": ("apache-2.0", "google/flan-t5-base: Apache-2.0"),
+    "audio_tokenizer": ("apache-2.0", "google/flan-t5-base: Apache-2.0"),
+    "image_encoder": (
+        "apple-sample-code-license",
+        "apple/DFN5B-CLIP-ViT-H-14-384: Apple Sample Code License (apple-sample-code-license)",
+    ),
+    "video_encoder": (
+        "cc-by-nc-4.0",
+        "Synchformer weights (hkchengrex/MMAudio ext_weights/synchformer_state_dict.pth): CC BY-NC 4.0, "
+        "non-commercial use only",
+    ),
 }
+COMPONENT_LICENSES = {name: text for name, (_, text) in LICENSES.items()}  # component -> the body's sentence
+ALL_COMPONENTS = list(LICENSES)
+BASE_TAGS = ["cinedub", "diffusers", "audio", "video-to-audio", "video-dubbing", "text-to-speech"]
+
+# The usage snippets name these; a test substitutes them to run a snippet on the tiny pipeline.
+MODEL_PATH = "path/to/this/folder"
+VIDEO_PATH = "scene.mp4"
+SNIPPET_STEPS = "num_inference_steps=100"
 
 _TEMPLATE = """---
 {{ card_data }}
 ---
 
-# CineDub (diffusers format)
+# {{ title }}
 
 CineDub dubs uncropped video: multi-speaker dialogue from a speaker-annotated ("semantic-bundled") transcript,
 sound effects, or both in one pass, with zero-shot voice cloning from a 3 s reference
 (*CineDub: Scaling End-to-End Video Dubbing to Multi-Speaker Dialogues with Coherent Sound Effects*, ACM MM 2026).
 
-This folder was converted from the authors' stable-audio-tools checkpoint with `cinedub-diffusers`
-(`conversion/convert_cinedub_to_diffusers.py`):
+{{ summary }}
 
 | | |
 |---|---|
-| source | `{{ source_repo }}` / `{{ checkpoint }}` |
-| DiT tower | {{ tower }} |
-| transformer dtype | {{ dtype }} |
-| transformer parameters | {{ num_parameters }} |
+{% for key, value in facts %}| {{ key }} | {{ value }} |
+{% endfor %}
+## Intended use
+
+Research on and production of video dubbing, voice-over and Foley: speech for a clip from its transcript (with the
+voice of a consenting reference speaker), sound effects from a caption, or both, for clips of at most 10 s.
+Not intended for impersonation, for speech that is passed off as a real person's, or for any use the component
+licences below exclude{% if non_commercial %} (the Synchformer video encoder's weights are for non-commercial use
+only){% endif %}.
 
 ## Use
 
 ```python
-from cinedub_diffusers import CineDubPipeline
-
-pipe = CineDubPipeline.from_pretrained("path/to/this/folder")
-audio = pipe(video="scene.mp4", transcript="A woman says angrily: <S>You're late!<E>").audios
+{{ snippet }}
 ```
+{% if training %}
+## Training details
 
+{% for key, value in training %}- {{ key }}: {{ value }}
+{% endfor %}{% if hyperparameters %}
+<details><summary>all hyperparameters</summary>
+
+| name | value |
+|---|---|
+{% for key, value in hyperparameters %}| `{{ key }}` | `{{ value }}` |
+{% endfor %}
+</details>
+{% endif %}{% endif %}{% if results %}
+## Results
+
+| metric | value |
+|---|---|
+{% for key, value in results %}| {{ key }} | {{ value }} |
+{% endfor %}{% endif %}
 ## Components and licences
 
 | component | licence |
 |---|---|
 {% for name, licence in licenses %}| `{{ name }}` | {{ licence }} |
 {% endfor %}
+## Limitations
+
+- Languages: the released model was trained and evaluated on English dialogue; other languages are untested.
+- Window: one call generates at most the model's 10 s window (`seconds_total = min(duration, 10)`); longer videos
+  must be cut into clips. Output is 16 kHz mono.
+- Voice cloning: at most two reference speakers per clip (3 s packed). Clone only voices whose owners have consented,
+  and disclose that the speech is synthetic.
+- Generated audio can be wrong in words, timing or speaker; check it before publishing.
 """
 
 
-def converted_model_card(checkpoint: str, use_ema: bool, dtype: str, components: list[str], num_parameters: int) -> str:
-    """The README.md of a converted folder: YAML metadata for the hub, then what was converted and from where."""
+def _unique(items: Iterable[str] | None) -> list[str]:
+    """`items` without repeats, in first-seen order (re-saving a card must not grow its tags)."""
+    return list(dict.fromkeys(item for item in items or () if item))
+
+
+def _value(value: Any) -> str:
+    """A hyperparameter as one table cell."""
+    text = value if isinstance(value, str) else json.dumps(value, default=str)
+    return str(text).replace("|", "\\|").replace("\n", " ")
+
+
+def _hyperparameters(hyperparameters: dict | None) -> list[tuple[str, str]]:
+    """argparse's vars as rows, secrets (any key naming a token, password or secret) left out."""
+    secret = ("token", "password", "secret")
+    return [(key, _value(value)) for key, value in sorted((hyperparameters or {}).items())
+            if not any(word in key.lower() for word in secret)]  # fmt: skip
+
+
+def _pipeline_snippet(model: str = MODEL_PATH, lora: bool = False) -> str:
+    lines = [
+        "import torch",
+        "from cinedub_diffusers import CineDubPipeline",
+        "",
+        f'pipe = CineDubPipeline.from_pretrained("{model}")',
+    ]
+    if lora:
+        lines.append(f'pipe.load_lora_weights("{MODEL_PATH}", adapter_name="speaker")')
+    lines += [
+        "out = pipe(",
+        f'    video="{VIDEO_PATH}",',
+        '    transcript="A woman says angrily: <S>You\'re late!<E>",',
+        f"    {SNIPPET_STEPS},",
+    ]
+    if lora:
+        lines.append('    attention_kwargs={"scale": 1.0},  # the adapter\'s strength')
+    lines += [
+        "    generator=torch.Generator().manual_seed(0),",
+        ")",
+        "audio = out.audios[0, :, : out.audio_lengths[0]]  # [1, samples] at out.sample_rate (16 kHz)",
+    ]
+    return "\n".join(lines)
+
+
+def _render(
+    *,
+    title: str,
+    summary: str,
+    facts: list[tuple[str, str]],
+    snippet: str,
+    licenses: dict[str, tuple[str, str]],
+    base_model: str | None = None,
+    base_model_relation: str | None = None,
+    tags: Iterable[str] = (),
+    datasets: Iterable[str] | None = None,
+    training: list[tuple[str, str]] | None = None,
+    hyperparameters: dict | None = None,
+    results: dict | None = None,
+) -> str:
+    """The one card builder: YAML metadata (deduplicated tags, per-component licences) and the body."""
+    extra = {"component_licenses": {name: spdx for name, (spdx, _) in licenses.items()}}
+    if base_model and base_model_relation:
+        extra["base_model_relation"] = base_model_relation
     data = ModelCardData(
         library_name="diffusers",
+        pipeline_tag="text-to-audio",
         license="other",
         license_name="cinedub-components",
-        base_model=SOURCE_REPO,
-        pipeline_tag="text-to-audio",
-        tags=["cinedub", "video-to-audio", "video-dubbing", "text-to-speech", "diffusers", "audio"],
+        language=["en"],
+        base_model=base_model or None,
+        datasets=_unique(datasets) or None,
+        tags=_unique([*BASE_TAGS, *tags]),
+        **extra,
     )
     card = ModelCard.from_template(
         data,
         template_str=_TEMPLATE,
-        source_repo=SOURCE_REPO,
-        checkpoint=checkpoint,
-        tower="EMA" if use_ema else "training (non-EMA, as the released inference scripts use)",
-        dtype=dtype,
-        num_parameters=f"{num_parameters:,}",
-        licenses=[(name, COMPONENT_LICENSES.get(name, "see the component's source")) for name in components],
+        title=title,
+        summary=summary,
+        facts=facts,
+        snippet=snippet,
+        training=training,
+        hyperparameters=_hyperparameters(hyperparameters),
+        results=[(key, _value(value)) for key, value in (results or {}).items()],
+        licenses=[(name, text) for name, (_, text) in licenses.items()],
+        non_commercial=any(spdx.endswith("-nc-4.0") for spdx, _ in licenses.values()),
     )
     return str(card)
+
+
+def _licenses(components: Iterable[str], trained_by_you: Iterable[str] = ()) -> dict[str, tuple[str, str]]:
+    """The licence of each component; `trained_by_you` are weights the card's author trained (their licence is the
+    author's to state)."""
+    mine = set(trained_by_you)
+    return {
+        name: ("other", "trained from scratch with cinedub-diffusers: the licence its author states")
+        if name in mine
+        else LICENSES.get(name, ("other", "see the component's source"))
+        for name in components
+    }
+
+
+def converted_model_card(checkpoint: str, use_ema: bool, dtype: str, components: list[str], num_parameters: int) -> str:
+    """The README.md of a converted folder: YAML metadata for the hub, then what was converted and from where."""
+    return _render(
+        title="CineDub (diffusers format)",
+        summary="This folder was converted from the authors' stable-audio-tools checkpoint with `cinedub-diffusers` "
+        "(`conversion/convert_cinedub_to_diffusers.py`).",
+        facts=[
+            ("source", f"`{SOURCE_REPO}` / `{checkpoint}`"),
+            ("DiT tower", "EMA" if use_ema else "training (non-EMA, as the released inference scripts use)"),
+            ("transformer dtype", dtype),
+            ("transformer parameters", f"{num_parameters:,}"),
+        ],
+        snippet=_pipeline_snippet(),
+        licenses=_licenses(components),
+        base_model=SOURCE_REPO,
+    )
+
+
+def _training_facts(num_train_rows: int, num_steps: int, datasets: list[str] | None) -> list[tuple[str, str]]:
+    return [
+        ("training rows", f"{num_train_rows:,}"),
+        ("optimisation steps", f"{num_steps:,}"),
+        ("datasets", ", ".join(f"`{d}`" for d in datasets) if datasets else "not stated"),
+    ]
+
+
+def trained_model_card(
+    *,
+    base_model: str | None,
+    stage: str,
+    hyperparameters: dict,
+    num_train_rows: int,
+    num_steps: int,
+    components: list[str],
+    datasets: list[str] | None = None,
+    results: dict | None = None,
+) -> str:
+    """The README.md of a pipeline folder written by `training/train_cinedub.py`.
+
+    `base_model=None`: the transformer was trained from scratch; `stage`: "ambient" or "linguistic" (the paper's
+    curriculum); `hyperparameters`: argparse's vars (keys naming a token, password or secret are left out);
+    `components`: the folder's components; `results`: metric -> value, shown as a table.
+    """
+    origin = f"fine-tuned from `{base_model}`" if base_model else "trained from scratch"
+    return _render(
+        title=f"CineDub, trained ({stage} stage)",
+        summary=f"This pipeline's transformer was {origin} with `cinedub-diffusers` (`training/train_cinedub.py`, "
+        f"`--stage {stage}`).",
+        facts=[("base model", f"`{base_model}`" if base_model else "none (from scratch)"), ("stage", stage)],
+        snippet=_pipeline_snippet(),
+        licenses=_licenses(components, () if base_model else ("transformer",)),
+        base_model=base_model,
+        base_model_relation="finetune",
+        tags=["diffusers-training", f"stage-{stage}"],
+        datasets=datasets,
+        training=[("stage", stage), *_training_facts(num_train_rows, num_steps, datasets)],
+        hyperparameters=hyperparameters,
+        results=results,
+    )
+
+
+def lora_model_card(
+    *,
+    base_model: str | None,
+    hyperparameters: dict,
+    num_train_rows: int,
+    num_steps: int,
+    rank: int,
+    lora_alpha: float,
+    target_modules: list[str],
+    datasets: list[str] | None = None,
+    results: dict | None = None,
+) -> str:
+    """The README.md of a LoRA folder written by `training/train_lora.py` (load it with `pipe.load_lora_weights`).
+
+    Using the adapter needs its base pipeline, so the card lists the licences of all the base's components.
+    """
+    base = base_model or "path/to/the/base/pipeline"
+    targets = ", ".join(f"`{t}`" for t in target_modules)
+    return _render(
+        title="CineDub LoRA adapter",
+        summary=f"A LoRA adapter of the CineDub transformer, trained with `cinedub-diffusers` "
+        f"(`training/train_lora.py`) on top of `{base}`. It holds only the low-rank weights (and, when trained, "
+        "the meta tokens in `cinedub_meta_tokens.safetensors`); load it into the base pipeline.",
+        facts=[
+            ("base model", f"`{base}`"),
+            ("rank", str(rank)),
+            ("alpha", f"{lora_alpha:g}"),
+            ("target modules", targets),
+        ],
+        snippet=_pipeline_snippet(base, lora=True),
+        licenses=_licenses(ALL_COMPONENTS),
+        base_model=base_model,
+        base_model_relation="adapter",
+        tags=["lora", "diffusers-training", "speaker-adaptation"],
+        datasets=datasets,
+        training=[
+            ("rank", str(rank)),
+            ("lora_alpha", f"{lora_alpha:g}"),
+            ("target modules", targets),
+            *_training_facts(num_train_rows, num_steps, datasets),
+        ],
+        hyperparameters=hyperparameters,
+        results=results,
+    )
+
+
+def fused_model_card(
+    *,
+    base_model: str | None,
+    base_card: str | None,
+    lora_cards: list[str | None],
+    loras: list[tuple[str, float]],
+    components: list[str],
+) -> str:
+    """The README.md of a pipeline with LoRAs fused in (`cinedub lora fuse`): the base's and the adapters' tags and
+    datasets, each once. `base_model`: the base's hub id (None: the base card's own `base_model`); `loras`: (path,
+    weight) as fused."""
+    cards = [ModelCard(text) for text in (base_card, *lora_cards) if text]
+    if base_model is None and base_card:
+        base_model = ModelCard(base_card).data.base_model
+    return _render(
+        title="CineDub with LoRA adapters fused in",
+        summary="This pipeline is a base CineDub pipeline with LoRA adapters fused into its transformer "
+        "(`cinedub lora fuse`); it loads and runs like the base, with no adapter attached.",
+        facts=[
+            ("base model", f"`{base_model}`" if base_model else "not stated"),
+            *((f"LoRA `{path}`", f"weight {weight:g}") for path, weight in loras),
+        ],
+        snippet=_pipeline_snippet(),
+        licenses=_licenses(components),
+        base_model=base_model,
+        base_model_relation="merge",
+        tags=["lora", "lora-fused", *(tag for card in cards for tag in card.data.tags or ())],
+        datasets=[d for card in cards for d in _as_list(card.data.datasets)],
+    )
+
+
+def _as_list(value: str | list[str] | None) -> list[str]:
+    return [value] if isinstance(value, str) else list(value or ())
