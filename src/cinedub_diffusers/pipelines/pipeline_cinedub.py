@@ -19,6 +19,7 @@ from diffusers.utils import logging
 from diffusers.utils.torch_utils import randn_tensor
 from tqdm.auto import tqdm
 
+from ..loaders import CineDubLoraLoaderMixin
 from ..media import probed_duration, read_frames, video_frame_rate
 from ..models.synchformer import SynchformerVisionModel
 from ..models.transformer_cinedub import CineDubConditions, CineDubTransformer1DModel
@@ -120,7 +121,7 @@ def _select(value, rows: list[int]):
     return value[rows] if isinstance(value, torch.Tensor) else [value[i] for i in rows]
 
 
-class CineDubPipeline(DiffusionPipeline):
+class CineDubPipeline(DiffusionPipeline, CineDubLoraLoaderMixin):
     r"""Dub a video: sound effects (v2a), speech from a semantic-bundled transcript (v2s), or both (v2sa).
 
     Components:
