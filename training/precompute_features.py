@@ -1,0 +1,220 @@
+# Copyright 2026 The cinedub-diffusers authors. Licensed under the Apache License, Version 2.0.
+"""Encode a training manifest once with the pipeline's own encoders, into safetensors shards and a JSONL index.
+
+    python training/precompute_features.py --manifest M.jsonl --pretrained_model_name_or_path PIPE --output_dir FEATS
+    accelerate launch training/precompute_features.py ...      # data parallel: each process encodes its shards
+
+Rows: the released inference schema (`video_path`, `trans_cap`, `text_prompt`, `ref_wav`, `dur`) plus the target
+`wav` (CineDub-Synth's `mix_wav` counts as one) and optional stems `speech_wav` / `sfx_wav`; relative paths are
+read from the manifest's folder. Per row it stores the Synchformer and CLIP features, the T5Gemma and flan-T5
+states of its real tokens, the VAE posteriors (mean, std) of the wav, each stem and synthetic speech + effects
+mixtures at `--mix_snr_db_grid` (the VAE is not linear, so mixtures are mixed as waveforms and encoded: one more
+VAE encode per ratio per row), the packed reference voice and its posterior, and the row's metadata.
+
+Rows are cut into chunks of `--rows_per_shard`; chunk k is `shard-<k>.safetensors`, written atomically, and its
+rows' metadata (failed rows with their reason) is in the shard's header. A re-run skips finished shards; the main
+process then writes `index.jsonl` from all shard headers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import torch
+from accelerate import Accelerator
+from safetensors import safe_open
+from safetensors.torch import save_file
+from tqdm.auto import tqdm
+
+from cinedub_diffusers.cli import load_pipeline
+from cinedub_diffusers.media import SAMPLE_RATE, load_audio, probed_duration
+from cinedub_diffusers.reference_audio import pack_multi, pack_single
+from cinedub_diffusers.requests import resolve_path
+from cinedub_diffusers.training_utils import INDEX_NAME, SILENCE_PEAK, mix_at_snr
+from cinedub_diffusers.transcript import is_no_sound_prompt, is_no_transcript
+
+STEMS = {"wav": ("wav", "mix_wav"), "speech": ("speech_wav",), "sfx": ("sfx_wav",)}
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--manifest", required=True, help="JSONL of training rows (see above)")
+    parser.add_argument(
+        "--pretrained_model_name_or_path", required=True, help="pipeline folder whose encoders to use, or tiny-random"
+    )
+    parser.add_argument("--output_dir", required=True, help="folder for the shards and index.jsonl")
+    parser.add_argument("--rows_per_shard", type=int, default=64, help="rows per shard (the unit of resuming)")
+    parser.add_argument(
+        "--mix_snr_db_grid",
+        default="-5,0,5,10",
+        help="speech-to-effects ratios (dB) of the synthetic mixtures stored per row with both stems; '' for none",
+    )
+    parser.add_argument("--seed", type=int, default=0, help="seed of the VAE noise (only the posteriors are stored)")
+    args = parser.parse_args(argv)
+    if args.rows_per_shard < 1:
+        parser.error("--rows_per_shard must be at least 1")
+    try:
+        args.mix_snr_db_grid = [float(v) for v in args.mix_snr_db_grid.split(",") if v.strip()]
+    except ValueError:
+        parser.error(f"--mix_snr_db_grid: expected numbers separated by commas, got {args.mix_snr_db_grid!r}")
+    return args
+
+
+def read_manifest(path: Path) -> list[dict]:
+    """The manifest's rows, each with its line number (`row`) and a unique `id`."""
+    if not path.is_file():
+        raise FileNotFoundError(f"--manifest: no such file: {path}")
+    rows, seen = [], set()
+    for line_number, line in enumerate(path.read_text().splitlines()):
+        if not line.strip():
+            continue
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError as error:
+            row = {"_error": f"line {line_number + 1} is not JSON: {error}"}
+        if not isinstance(row, dict):
+            row = {"_error": f"line {line_number + 1} is not a JSON object"}
+        name = str(row.get("id") or f"row{line_number:06d}").replace("/", "_")
+        if name in seen:
+            name = f"{name}-{line_number}"
+        seen.add(name)
+        rows.append({**row, "id": name, "row": len(rows)})
+    return rows
+
+
+def _posterior(pipe, audio: np.ndarray, device) -> tuple[torch.Tensor, torch.Tensor]:
+    """The VAE posterior (mean, std) `[C, T]` of a mono waveform, padded to a whole number of latent frames."""
+    hop = int(np.prod(pipe.vae.config.downsampling_ratios))
+    audio = np.pad(audio, (0, -len(audio) % hop))
+    wave = torch.from_numpy(audio)[None, None].to(device, pipe.vae.dtype)
+    posterior = pipe.vae.encode(wave).latent_dist
+    return posterior.mean[0].float().cpu(), posterior.std[0].float().cpu()
+
+
+@torch.no_grad()
+def encode_row(pipe, row: dict, base: Path, snr_grid: list[float], device) -> tuple[dict[str, torch.Tensor], dict]:
+    """The tensors (keys without the row prefix) and metadata of one row. Raises on a bad row."""
+    if "_error" in row:
+        raise ValueError(row["_error"])
+    video = resolve_path(str(row.get("video_path") or ""), base, "video_path") if row.get("video_path") else None
+    if video is None:
+        raise ValueError("`video_path` is required")
+    trans_cap, text_prompt = row.get("trans_cap"), row.get("text_prompt")
+    has_transcript, has_prompt = not is_no_transcript(trans_cap), not is_no_sound_prompt(text_prompt)
+    window = int(pipe.window_seconds * SAMPLE_RATE)
+
+    waves: dict[str, np.ndarray] = {}
+    for name, keys in STEMS.items():
+        key = next((k for k in keys if row.get(k)), None)
+        if key is not None:
+            audio = load_audio(resolve_path(row[key], base, key), argument=key)[:window]
+            if np.abs(audio).max(initial=0.0) >= SILENCE_PEAK:  # a silent stem is no target
+                waves[name] = audio
+    if not waves:
+        raise ValueError("the row has no audible target: give `wav` (or `mix_wav`), `speech_wav` or `sfx_wav`")
+    if "speech" in waves and "sfx" in waves:
+        for snr in snr_grid:
+            waves[f"mix_snr{snr:g}"] = mix_at_snr(waves["speech"], waves["sfx"], snr)
+
+    tensors: dict[str, torch.Tensor] = {}
+    clip_embeds, sync_embeds = pipe.encode_video([str(video)], device)
+    tensors["clip_embeds"], tensors["sync_embeds"] = clip_embeds[0].cpu(), sync_embeds[0].cpu()
+    if has_transcript:
+        states, mask = pipe.encode_transcript([trans_cap], device)
+        tensors["transcript_embeds"] = states[0, : int(mask[0].sum())].cpu()  # real tokens only
+    if has_prompt:
+        states, mask = pipe.encode_audio_prompt([text_prompt], device)
+        tensors["audio_prompt_embeds"] = states[0, : int(mask[0].sum())].cpu()
+    for name, audio in waves.items():
+        tensors[f"{name}_mean"], tensors[f"{name}_std"] = _posterior(pipe, audio, device)
+    reference = row.get("ref_wav")
+    if reference:
+        if isinstance(reference, list):
+            packed = pack_multi([str(resolve_path(r, base, "ref_wav")) for r in reference])
+        else:
+            packed = pack_single(str(resolve_path(reference, base, "ref_wav")))
+        tensors["reference_wave"] = torch.from_numpy(packed)
+        tensors["reference_mean"], tensors["reference_std"] = _posterior(pipe, packed, device)
+
+    duration = float(row.get("dur") or row.get("duration") or probed_duration(video, "video_path"))
+    meta = {
+        "id": row["id"],
+        "row": row["row"],
+        "status": "ok",
+        "dur": duration,
+        "has_transcript": has_transcript,
+        "has_prompt": has_prompt,
+        "latents": sorted(waves),
+        "reference": bool(reference),
+        "frames": int(tensors[f"{next(iter(waves))}_mean"].shape[-1]),
+        **{k: row[k] for k in ("video_path", "trans_cap", "text_prompt", "task", "split") if k in row},
+    }
+    return tensors, meta
+
+
+def write_shard(path: Path, tensors: dict[str, torch.Tensor], entries: list[dict]) -> None:
+    """One shard, atomically: the tensors of its rows and, in the header, every row's metadata."""
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    save_file({k: v.contiguous() for k, v in tensors.items()}, str(tmp), metadata={"rows": json.dumps(entries)})
+    os.replace(tmp, path)
+
+
+def shard_rows(path: Path) -> list[dict]:
+    with safe_open(str(path), framework="pt") as shard:
+        return json.loads(shard.metadata()["rows"])
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    manifest = Path(args.manifest)
+    rows = read_manifest(manifest)
+    output = Path(args.output_dir)
+    output.mkdir(parents=True, exist_ok=True)
+    accelerator = Accelerator()
+    pipe = load_pipeline(args.pretrained_model_name_or_path, device=str(accelerator.device))
+    pipe.set_progress_bar_config(disable=True)
+    torch.manual_seed(args.seed)
+
+    chunks = [rows[i : i + args.rows_per_shard] for i in range(0, len(rows), args.rows_per_shard)]
+    names = [f"shard-{k:05d}.safetensors" for k in range(len(chunks))]
+    mine = [k for k in range(len(chunks)) if k % accelerator.num_processes == accelerator.process_index]
+    todo = [k for k in mine if not (output / names[k]).is_file()]
+    bar = tqdm(
+        total=sum(len(chunks[k]) for k in todo), desc="rows", disable=not accelerator.is_local_main_process
+    )
+    for k in todo:
+        tensors, entries = {}, []
+        for row in chunks[k]:
+            try:
+                row_tensors, meta = encode_row(pipe, row, manifest.parent, args.mix_snr_db_grid, accelerator.device)
+            except Exception as error:  # a bad row is reported in the index and skipped, never fatal
+                entries.append({"id": row["id"], "row": row["row"], "status": "failed", "reason": f"{error}"})
+            else:
+                tensors.update({f"{row['id']}/{key}": value for key, value in row_tensors.items()})
+                entries.append({**meta, "keys": [f"{row['id']}/{key}" for key in row_tensors]})
+            bar.update()
+        for entry in entries:
+            entry["shard"] = names[k]
+        write_shard(output / names[k], tensors, entries)
+    bar.close()
+
+    accelerator.wait_for_everyone()
+    if accelerator.is_main_process:
+        index = [entry for name in names for entry in shard_rows(output / name)]
+        tmp = output / f".{INDEX_NAME}.tmp"
+        tmp.write_text("".join(json.dumps(entry) + "\n" for entry in index))
+        os.replace(tmp, output / INDEX_NAME)
+        failed = [entry for entry in index if entry["status"] != "ok"]
+        print(f"{len(index) - len(failed)} rows encoded, {len(failed)} failed -> {output / INDEX_NAME}")
+        for entry in failed:
+            print(f"  failed {entry['id']}: {entry['reason']}")
+    accelerator.end_training()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
