@@ -52,6 +52,22 @@ def _seed(text: str) -> int:
     return value
 
 
+def _add_lora_argument(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--lora", action="append", metavar="PATH[:WEIGHT]", help="a LoRA adapter (folder, .safetensors file or hub "
+        "repo id) and its weight (default 1; 0 leaves it out); repeat for several adapters at once",
+    )  # fmt: skip
+
+
+def _loras(args: argparse.Namespace) -> list[tuple[str, float]]:
+    """The checked (path, weight) of each --lora, before the model loads."""
+    if not getattr(args, "lora", None):
+        return []
+    from .loaders import parse_lora_spec
+
+    return [parse_lora_spec(text) for text in args.lora]
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     try:
@@ -130,6 +146,7 @@ def _main(argv: list[str]) -> int:
         help="container of the dubbed copy (default auto: mp4 when it holds the input's video stream, else webm for "
         "VP8/VP9, mkv or mov; chosen before the model loads)",
     )
+    _add_lora_argument(dub)
     batch = commands.add_parser(
         "batch",
         help="dub every row of a released-format REQUESTS.jsonl, with a results.jsonl of statuses",
@@ -151,9 +168,22 @@ def _main(argv: list[str]) -> int:
         action = next(a for a in dub._actions if flag in a.option_strings)
         batch.add_argument(flag, default=action.default, type=action.type, choices=action.choices, help=action.help)
     batch.add_argument("--overwrite", action="store_true", help="replace existing outputs and results.jsonl")
+    _add_lora_argument(batch)
     batch.add_argument(
         "--resume", action="store_true", help="continue an earlier run: skip the rows results.jsonl has as done"
     )
+    lora = commands.add_parser("lora", help="LoRA adapters: `lora fuse` merges them into a plain pipeline folder")
+    fuse = lora.add_subparsers(dest="lora_command", metavar="COMMAND", required=True).add_parser(
+        "fuse", help="fuse LoRA adapters into a pipeline and save it (no adapter attached)",
+        description="Load BASE, load each LORA with its weight, fuse them into the transformer, unload the adapters "
+        "and save the plain pipeline (with a model card) to OUT, renamed into place whole.",
+    )  # fmt: skip
+    fuse.add_argument("base", metavar="BASE", help="the pipeline: converted folder, hub repo id or 'tiny-random'")
+    fuse.add_argument("loras", nargs="+", metavar="LORA", help="PATH[:WEIGHT] of an adapter (default weight 1)")
+    fuse.add_argument("out", metavar="OUT", help="output folder (must be empty unless --overwrite)")
+    fuse.add_argument("--dtype", default="float32", choices=["float32", "bfloat16", "float16"],
+                      help="transformer dtype of the fused folder")  # fmt: skip
+    fuse.add_argument("--overwrite", action="store_true", help="replace a non-empty OUT")
     synth = commands.add_parser(
         "synth",
         help="generate CineDub-Synth, a procedural dialogue + sound-effect corpus with exact ground truth",
@@ -204,6 +234,8 @@ def _main(argv: list[str]) -> int:
         return _synth(parser.parse_args(argv))
     if argv[0] == "batch":
         return _batch(parser.parse_args(argv))
+    if argv[0] == "lora":
+        return _lora_fuse(parser.parse_args(argv))
     return 2  # pragma: no cover
 
 
@@ -219,8 +251,9 @@ def _text_argument(value: str | None, name: str) -> str | None:
     return path.read_text().strip()
 
 
-def load_pipeline(model: str, device: str = "cpu", dtype: str = "float32"):
-    """A converted folder, a hub repo id (downloaded with huggingface_hub), or "tiny-random".
+def load_pipeline(model: str, device: str = "cpu", dtype: str = "float32", loras: list[tuple[str, float]] = ()):
+    """A converted folder, a hub repo id (downloaded with huggingface_hub), or "tiny-random", with `loras` ((path,
+    weight) each) loaded and active.
 
     On a GPU the text encoders load as released (T5Gemma in bfloat16, flan-T5 in float16); on the CPU everything but
     the transformer (`dtype`) stays float32.
@@ -247,6 +280,10 @@ def load_pipeline(model: str, device: str = "cpu", dtype: str = "float32"):
         if device.startswith("cuda"):
             dtypes.update(text_encoder=torch.bfloat16, audio_text_encoder=torch.float16)
         pipe = CineDubPipeline.from_pretrained(model, dtype=dtypes)
+    if loras:
+        from .loaders import apply_loras
+
+        apply_loras(pipe, list(loras))
     pipe.to(device)
     return pipe
 
@@ -423,6 +460,7 @@ def _dub(args: argparse.Namespace) -> int:
             references, warnings = check_reference_audio(references, "--reference-audio")
             notes += warnings
         reference_audio = None if not references else references[0] if len(references) == 1 else references
+        loras = _loras(args)
         check_device(args.device)  # last: it imports torch (seconds), the checks above need not
     except (ValueError, FileNotFoundError) as error:
         print(f"error: {error}", file=sys.stderr)
@@ -434,7 +472,7 @@ def _dub(args: argparse.Namespace) -> int:
     try:
         import torch
 
-        pipe = load_pipeline(args.model, args.device, args.dtype)
+        pipe = load_pipeline(args.model, args.device, args.dtype, loras)
         with _quiet_warnings(args.model):
             out = pipe(
                 video=str(video) if clip is None else None,
@@ -652,6 +690,7 @@ def _batch(args: argparse.Namespace) -> int:
             raise ValueError(f"{results_path} exists from an earlier run; pass --resume to continue it or "
                              "--overwrite to start again")  # fmt: skip
         info = model_info(args.model)
+        loras = _loras(args)
         check_device(args.device)
     except (ValueError, FileNotFoundError, OSError) as error:
         print(f"error: {error}", file=sys.stderr)
@@ -688,7 +727,7 @@ def _batch(args: argparse.Namespace) -> int:
     pipe = None
     if runnable:
         try:
-            pipe = load_pipeline(args.model, args.device, args.dtype)
+            pipe = load_pipeline(args.model, args.device, args.dtype, loras)
         except (ValueError, FileNotFoundError, RuntimeError, OSError) as error:
             print(f"error: {error}", file=sys.stderr)
             return 1
@@ -722,6 +761,30 @@ def _batch(args: argparse.Namespace) -> int:
     before = f" ({skipped} done before)" if skipped else ""
     print(f"{dubbed + skipped} of {total} rows dubbed{before}; results in {results_path}")
     return 0 if not failed else 2
+
+
+def _lora_fuse(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from ._files import check_output_folder
+    from .requests import model_info
+
+    try:
+        check_output_folder(Path(args.out), args.overwrite, flag="OUT")
+        try:
+            model_info(args.base)
+        except (ValueError, FileNotFoundError) as error:
+            raise type(error)(str(error).replace("--model", "BASE", 1)) from None
+        from .loaders import parse_lora_spec, save_fused_pipeline
+
+        loras = [parse_lora_spec(text, "LORA") for text in args.loras]
+        pipe = load_pipeline(args.base, "cpu", args.dtype)
+        save_fused_pipeline(pipe, loras, Path(args.out), args.base)
+    except (ValueError, FileNotFoundError, RuntimeError, OSError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 1
+    print(f"wrote {args.out} ({len(loras)} LoRA fused)")
+    return 0
 
 
 def _row_label(result: dict) -> str:

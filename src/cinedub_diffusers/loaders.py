@@ -146,6 +146,7 @@ class CineDubLoraLoaderMixin(LoraBaseMixin):
 
         Several adapters may be loaded; `set_adapters(names, weights)` mixes them. Keys that match no module, or that
         are not LoRA keys, fail with a ValueError naming them, before the transformer is touched.
+        `load_meta_tokens=False` leaves the transformer's meta tokens as they are.
         """
         if isinstance(pretrained_model_name_or_path_or_dict, dict):
             pretrained_model_name_or_path_or_dict = dict(pretrained_model_name_or_path_or_dict)
@@ -155,6 +156,7 @@ class CineDubLoraLoaderMixin(LoraBaseMixin):
         ):
             raise FileNotFoundError(f"LoRA: no such file or folder: {pretrained_model_name_or_path_or_dict}")
         low_cpu_mem_usage = kwargs.pop("low_cpu_mem_usage", False)
+        load_meta_tokens = kwargs.pop("load_meta_tokens", True)
         hub = {name: kwargs.get(name) for name in _HUB_KWARGS}
         state_dict, metadata = self.lora_state_dict(
             pretrained_model_name_or_path_or_dict, return_lora_metadata=True, **kwargs
@@ -180,7 +182,7 @@ class CineDubLoraLoaderMixin(LoraBaseMixin):
         transformer = getattr(self, self.transformer_name)
         _check_lora_keys(transformer, {k.removeprefix(prefix): v for k, v in state_dict.items()}, source)
         meta_tokens = None
-        if not isinstance(pretrained_model_name_or_path_or_dict, dict):
+        if load_meta_tokens and not isinstance(pretrained_model_name_or_path_or_dict, dict):
             meta_tokens = _load_meta_tokens(str(pretrained_model_name_or_path_or_dict), hub)
             if meta_tokens is not None:
                 _check_meta_tokens(transformer, meta_tokens, source)
@@ -402,3 +404,73 @@ def _check_meta_tokens(transformer: torch.nn.Module, tensors: dict[str, torch.Te
                 f"LoRA {source}: {META_TOKENS_WEIGHT_NAME}: {key} has shape {tuple(value.shape)}, the "
                 f"transformer's is {tuple(parameters[key].shape)}"
             )
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# The command line's LoRA helpers (`cinedub dub --lora PATH[:WEIGHT]`, `cinedub lora fuse BASE LORA... OUT`)
+# ----------------------------------------------------------------------------------------------------------------------
+
+
+def parse_lora_spec(text: str, flag: str = "--lora") -> tuple[str, float]:
+    """`PATH[:WEIGHT]` -> (PATH, WEIGHT) (default weight 1); the path must be a local file or folder, or a hub id."""
+    import math
+
+    path, weight = text, 1.0
+    head, sep, tail = text.rpartition(":")
+    if sep and head:
+        try:
+            path, weight = head, float(tail)
+        except ValueError:
+            pass  # a ':' inside the path itself
+    if not math.isfinite(weight):
+        raise ValueError(f"{flag} {text}: the weight must be a finite number")
+    if not Path(path).exists() and not is_hub_repo_id(path):
+        raise FileNotFoundError(f"{flag}: no such LoRA file or folder: {path} (nor a hub repo id like org/name)")
+    if Path(path).is_dir():
+        _local_weight_name(Path(path), None, None)  # a folder without an adapter file fails here, before any loading
+    return path, weight
+
+
+def apply_loras(pipe: CineDubLoraLoaderMixin, loras: list[tuple[str, float]]) -> list[str]:
+    """Load each (path, weight) as adapter `lora_<i>` and activate them all with their weights; returns the names.
+
+    A weight-0 adapter is loaded inert: its LoRA adds nothing and its meta tokens (if any) are not loaded."""
+    names = []
+    for i, (path, weight) in enumerate(loras):
+        names.append(f"lora_{i}")
+        pipe.load_lora_weights(path, adapter_name=names[-1], load_meta_tokens=weight != 0)
+    if names:
+        pipe.set_adapters(names, [weight for _, weight in loras])
+    return names
+
+
+def save_fused_pipeline(pipe, loras: list[tuple[str, float]], output: Path, base: str) -> Path:
+    """Fuse `loras` into `pipe`'s transformer, unload the adapters, and save the plain pipeline (with a model card)
+    to `output`, renamed into place whole. Refuses to save if any adapter layer is left."""
+    from peft.tuners.tuners_utils import BaseTunerLayer
+
+    from ._files import staged_folder
+    from .model_card import fused_model_card
+
+    names = apply_loras(pipe, loras)
+    pipe.fuse_lora(adapter_names=names)
+    pipe.unload_lora_weights()
+    transformer = getattr(pipe, TRANSFORMER_NAME)
+    if any(isinstance(m, BaseTunerLayer) for m in transformer.modules()) or getattr(transformer, "peft_config", None):
+        raise RuntimeError("lora fuse: adapter layers are still attached after unloading; nothing was saved")
+
+    def card_of(path: str) -> str | None:
+        readme = Path(path) / "README.md"
+        return readme.read_text() if readme.is_file() else None
+
+    card = fused_model_card(
+        base_model=base if is_hub_repo_id(base) else None,
+        base_card=card_of(base),
+        lora_cards=[card_of(path) for path, _ in loras],
+        loras=loras,
+        components=sorted(name for name, component in pipe.components.items() if component is not None),
+    )
+    with staged_folder(Path(output)) as tmp:
+        pipe.save_pretrained(tmp)
+        (tmp / "README.md").write_text(card)
+    return Path(output)
