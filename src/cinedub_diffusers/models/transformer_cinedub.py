@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, fields, replace
-from typing import Any
+from typing import Any, NamedTuple
 
 import torch
 import torch.nn as nn
@@ -27,6 +27,7 @@ from diffusers.hooks import (
     TextKVCacheConfig,
 )
 from diffusers.hooks._helpers import TransformerBlockMetadata, TransformerBlockRegistry
+from diffusers.hooks.group_offloading import _is_group_offload_enabled
 from diffusers.loaders import PeftAdapterMixin
 from diffusers.models.attention import AttentionMixin, AttentionModuleMixin, FeedForward
 from diffusers.models.attention_dispatch import dispatch_attention_fn
@@ -408,6 +409,72 @@ class CineDubConditionEmbedder(nn.Module):
 # ----------------------------------------------------------------------------------------------------------------------
 
 
+class CrossAttentionKV(NamedTuple):
+    """Cached keys / values `[B', L, heads, head_dim]` of one cross-attention's context.
+
+    `rows` is the `LongTensor` of batch rows they belong to, or `None` for every row; the other rows have an all-zero
+    value (the CFG null context), so their attention output is exactly zero.
+    """
+
+    key: torch.Tensor
+    value: torch.Tensor
+    rows: torch.Tensor | None
+
+
+def context_kv(attn: CineDubAttention, context: torch.Tensor) -> CrossAttentionKV:
+    """Project `context` `[B, L, D]` to the cached keys / values of `attn`, keeping only rows with a non-zero value."""
+    key, value = (t.unflatten(-1, (attn.heads, -1)) for t in attn.project_context(context))
+    active = value.flatten(1).ne(0).any(dim=1)
+    if bool(active.all()):
+        return CrossAttentionKV(key, value, None)
+    rows = active.nonzero().flatten()
+    return CrossAttentionKV(key.index_select(0, rows), value.index_select(0, rows), rows)
+
+
+class _StepInvariant(NamedTuple):
+    """The forward's terms that depend on the conditions only (not on the latents or the time)."""
+
+    audio_context: torch.Tensor | None  # [B, Lc, D] projected (None once its keys / values are cached)
+    transcript_context: torch.Tensor | None  # [B, Lt, D], None in the shared-branch layout
+    global_tokens: torch.Tensor  # [B, D] global_proj(global_embeds), before the time embedding is added
+    reference_tokens: torch.Tensor | None  # [B, Lr, D]
+    adaln: torch.Tensor  # [B, Lr + 1 + T, 6 D]
+    context_kv: list[tuple[CrossAttentionKV, CrossAttentionKV | None]] | None  # per block: audio, transcript
+
+
+class CineDubConditionCache:
+    """A per-call cache of everything the forward computes from `conditions` alone; pass it in their place.
+
+        cache = transformer.cache_conditions(CineDubConditions.cat([cond, cond.null()]))
+        for t in timesteps:
+            v = transformer(x, t, cache).sample     # the first call fills it, the others reuse it
+
+    It holds the context projections, the cross-attention keys / values of every block (only for rows whose context
+    is not all zero: the CFG null rows then skip their cross-attention), the global and reference tokens' projections
+    and the sync-driven adaLN. It is filled inside the first forward (so offloading hooks have placed the weights)
+    and refilled whenever something it depends on changed since: the dtype or device of the call, the weights, a LoRA
+    scale (`attention_kwargs={"scale": s}`), the active, merged or disabled adapters, fused projections, or the
+    condition tensors themselves (edited in place). With gradients enabled the forward ignores it and computes
+    everything from `conditions`, so training is unchanged. Outputs equal the uncached forward's (to float rounding
+    of the row subsets' matmuls, < 1e-6 relative). One cache belongs to one batch of conditions: build one per CFG
+    batch, reference group and number of takes.
+    """
+
+    def __init__(self, conditions: CineDubConditions):
+        self.conditions = conditions
+        self._key: tuple | None = None
+        self._terms: _StepInvariant | None = None
+        self.fills = 0  # how many times the terms were computed (1 for a call that never invalidated them)
+
+    @property
+    def batch_size(self) -> int:
+        return self.conditions.batch_size
+
+    def clear(self) -> None:
+        """Drop the cached tensors (the next forward fills it again)."""
+        self._key = self._terms = None
+
+
 class CineDubAttnProcessor:
     """Scaled dot-product attention through `dispatch_attention_fn`; partial rotary on self-attention only.
 
@@ -424,15 +491,15 @@ class CineDubAttnProcessor:
         hidden_states: torch.Tensor,
         encoder_hidden_states: torch.Tensor | None = None,
         rotary_emb: torch.Tensor | None = None,
+        context_kv: CrossAttentionKV | None = None,
     ) -> torch.Tensor:
-        context = hidden_states if encoder_hidden_states is None else encoder_hidden_states
+        if context_kv is not None:  # cross-attention on cached context keys / values
+            return self._cached_cross_attention(attn, hidden_states, context_kv)
         if attn.fused_projections and not attn.is_cross_attention:
             query, key, value = attn.to_qkv(hidden_states).chunk(3, dim=-1)
-        elif attn.fused_projections:
-            query = attn.to_q(hidden_states)
-            key, value = attn.to_kv(context).chunk(2, dim=-1)
         else:
-            query, key, value = attn.to_q(hidden_states), attn.to_k(context), attn.to_v(context)
+            query = attn.to_q(hidden_states)
+            key, value = attn.project_context(hidden_states if encoder_hidden_states is None else encoder_hidden_states)
         query = query.unflatten(-1, (attn.heads, -1))  # [B, S, heads, head_dim]
         key = key.unflatten(-1, (attn.heads, -1))
         value = value.unflatten(-1, (attn.heads, -1))
@@ -449,6 +516,33 @@ class CineDubAttnProcessor:
         hidden_states = hidden_states.flatten(2, 3).type_as(query)
         hidden_states = attn.to_out[0](hidden_states)
         return attn.to_out[1](hidden_states)
+
+    def _cached_cross_attention(
+        self, attn: CineDubAttention, hidden_states: torch.Tensor, context_kv: CrossAttentionKV
+    ) -> torch.Tensor:
+        """Cross-attention of the rows in `context_kv.rows` on their cached keys / values.
+
+        The other rows have an all-zero value (the CFG null context): their attention output is exactly zero whatever
+        the query, so only their output projection of zero is computed (nothing at all for a bias-free `nn.Linear`).
+        """
+        rows = context_kv.rows
+        query = attn.to_q(hidden_states if rows is None else hidden_states.index_select(0, rows))
+        attended = dispatch_attention_fn(
+            query.unflatten(-1, (attn.heads, -1)),
+            context_kv.key,
+            context_kv.value,
+            backend=self._attention_backend,
+        )
+        attended = attended.flatten(2, 3).type_as(query)
+        if rows is None:
+            return attn.to_out[1](attn.to_out[0](attended))
+        to_out = attn.to_out[0]
+        if type(to_out) is nn.Linear and to_out.bias is None and not hasattr(to_out, "_diffusers_hook"):
+            out = torch.zeros_like(hidden_states, dtype=attended.dtype)
+            return attn.to_out[1](out.index_copy_(0, rows, to_out(attended)))
+        # an adapter, a hook or a bias on `to_out`: project the whole batch, zero attention rows included
+        full = torch.zeros_like(hidden_states, dtype=attended.dtype).index_copy_(0, rows, attended)
+        return attn.to_out[1](to_out(full))
 
 
 class CineDubAttention(nn.Module, AttentionModuleMixin):
@@ -484,13 +578,23 @@ class CineDubAttention(nn.Module, AttentionModuleMixin):
                 )
         super().fuse_projections()
 
+    def project_context(self, context: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Keys and values `[B, L, dim]` of `context` (one `to_kv` matmul after `fuse_projections()`)."""
+        if self.fused_projections and self.is_cross_attention:
+            key, value = self.to_kv(context).chunk(2, dim=-1)
+            return key, value
+        return self.to_k(context), self.to_v(context)
+
     def forward(
         self,
         hidden_states: torch.Tensor,
         encoder_hidden_states: torch.Tensor | None = None,
         rotary_emb: torch.Tensor | None = None,
+        context_kv: CrossAttentionKV | None = None,
     ) -> torch.Tensor:
-        return self.processor(self, hidden_states, encoder_hidden_states, rotary_emb)
+        if context_kv is None:
+            return self.processor(self, hidden_states, encoder_hidden_states, rotary_emb)
+        return self.processor(self, hidden_states, encoder_hidden_states, rotary_emb, context_kv=context_kv)
 
 
 # ----------------------------------------------------------------------------------------------------------------------
@@ -526,8 +630,10 @@ class CineDubTransformerBlock(nn.Module):
         hidden_states: torch.Tensor,  # [B, L + T, D]
         adaln: torch.Tensor,  # [B, L + T, 6 D]
         rotary_emb: torch.Tensor,  # [L + T, rotary_dim]
-        audio_context: torch.Tensor,  # [B, Lc, D]
-        transcript_context: torch.Tensor | None,  # [B, Lt, D], None in the shared-branch layout
+        audio_context: torch.Tensor | None,  # [B, Lc, D]; None when `audio_kv` is given
+        transcript_context: torch.Tensor | None,  # [B, Lt, D], None in the shared-branch layout or with `transcript_kv`
+        audio_kv: CrossAttentionKV | None = None,  # cached keys / values of `audio_context` (CineDubConditionCache)
+        transcript_kv: CrossAttentionKV | None = None,
     ) -> torch.Tensor:
         modulation = self.scale_shift_table + adaln
         scale_sa, shift_sa, gate_sa, scale_ff, shift_ff, gate_ff = modulation.chunk(6, dim=-1)
@@ -535,10 +641,12 @@ class CineDubTransformerBlock(nn.Module):
         norm_hidden = self.self_attn_norm(hidden_states) * (1 + scale_sa) + shift_sa
         hidden_states = hidden_states + self.self_attn(norm_hidden, rotary_emb=rotary_emb) * torch.sigmoid(1 - gate_sa)
 
-        hidden_states = hidden_states + self.audio_cross_attn(self.audio_cross_attn_norm(hidden_states), audio_context)
+        hidden_states = hidden_states + self.audio_cross_attn(
+            self.audio_cross_attn_norm(hidden_states), audio_context, context_kv=audio_kv
+        )
         if self.transcript_cross_attn is not None:
             hidden_states = hidden_states + self.transcript_cross_attn(
-                self.transcript_cross_attn_norm(hidden_states), transcript_context
+                self.transcript_cross_attn_norm(hidden_states), transcript_context, context_kv=transcript_kv
             )
 
         norm_hidden = self.ff_norm(hidden_states) * (1 + scale_ff) + shift_ff
@@ -585,7 +693,8 @@ class CineDubTransformer1DModel(ModelMixin, ConfigMixin, PeftAdapterMixin, Atten
     Defaults are the released model's sizes (about 1.4 B parameters). The compute dtype is the dtype of
     `hidden_states`, so `enable_layerwise_casting(storage_dtype=torch.float8_e4m3fn, compute_dtype=torch.bfloat16)`
     on a bfloat16 model runs with bfloat16 inputs. `fuse_qkv_projections()` fuses self-attention Q/K/V and
-    cross-attention K/V.
+    cross-attention K/V. `cache_conditions(conditions)` gives a `CineDubConditionCache` to pass in place of the
+    conditions in a timestep loop: what the forward computes from the conditions alone runs once per call.
 
     Caches (`enable_cache`) that work on this model, each inside `with model.cache_context(name, ...)` around every
     denoiser call (one context per trajectory; the CFG pair is one batched call):
@@ -767,20 +876,92 @@ class CineDubTransformer1DModel(ModelMixin, ConfigMixin, PeftAdapterMixin, Atten
             config = replace(config, raw_vision_callback=_sea_cache_latents)
         super().enable_cache(config)
 
+    def cache_conditions(self, conditions: CineDubConditions) -> CineDubConditionCache:
+        """A `CineDubConditionCache` of `conditions` for one call's timestep loop (filled by the first forward)."""
+        return CineDubConditionCache(conditions)
+
+    def _condition_cache_key(self, conditions: CineDubConditions, dtype: torch.dtype, device: torch.device) -> tuple:
+        """What the cached terms depend on besides the module structure: call dtype and device, the condition
+        tensors, and every weight and adapter state of the modules that compute them."""
+        key: list = [dtype, device]
+        key += [(id(t), t._version) for t in (getattr(conditions, f.name) for f in fields(conditions)) if t is not None]
+        modules = [self.audio_context_proj, self.transcript_context_proj, self.global_proj, self.sync_proj]
+        modules += [self.reference_proj, self.adaln_proj]
+        for block in self.transformer_blocks:
+            for attn in (block.audio_cross_attn, block.transcript_cross_attn):
+                if attn is not None:
+                    key.append((attn.fused_projections, type(attn.processor)))
+                    modules += [m for m in (attn.to_k, attn.to_v, getattr(attn, "to_kv", None)) if m is not None]
+        for module in (m for root in modules for m in root.modules()):
+            key.append(id(module))
+            key += [(id(p), p._version, p.dtype) for p in module.parameters(recurse=False)]
+            if hasattr(module, "merged_adapters"):  # a peft tuner layer
+                scaling = getattr(module, "scaling", {})
+                key.append((tuple(module.active_adapters), tuple(module.merged_adapters), module.disable_adapters))
+                key.append(tuple(sorted(scaling.items())) if isinstance(scaling, dict) else scaling)
+        return tuple(key)
+
+    def _step_invariant(self, conditions: CineDubConditions, dtype: torch.dtype, project_kv: bool) -> _StepInvariant:
+        """The terms of the forward that depend on `conditions` only; with `project_kv` also every block's
+        cross-attention keys / values (the projected contexts are then not kept)."""
+        audio_context = self.audio_context_proj(conditions.audio_context.to(dtype))  # [B, Lc, D]
+        transcript_context = self.transcript_context_proj(conditions.transcript_context.to(dtype))  # [B, Lt, D]
+        if self.config.shared_cross_attention:
+            audio_context, transcript_context = torch.cat([audio_context, transcript_context], dim=1), None
+        global_tokens = self.global_proj(conditions.global_embeds.to(dtype))
+        reference_tokens = None
+        if conditions.reference_latents is not None:
+            reference_tokens = self.reference_proj(conditions.reference_latents.to(dtype).transpose(1, 2))
+        num_prepend = 1 + (0 if reference_tokens is None else reference_tokens.shape[1])
+        # adaLN from the sync tokens; prepended positions get the modulation of a zero input.
+        sync = self.sync_proj(conditions.sync_embeds.to(dtype))
+        adaln = self.adaln_proj(F.pad(sync, (0, 0, num_prepend, 0)))  # [B, L + T, 6 D]
+        kv = None
+        if project_kv:
+            kv = [
+                (
+                    context_kv(block.audio_cross_attn, audio_context),
+                    None if transcript_context is None else context_kv(block.transcript_cross_attn, transcript_context),
+                )
+                for block in self.transformer_blocks
+            ]
+            audio_context = transcript_context = None
+        return _StepInvariant(audio_context, transcript_context, global_tokens, reference_tokens, adaln, kv)
+
+    def _cached_step_invariant(self, cache: CineDubConditionCache, dtype: torch.dtype, device) -> _StepInvariant:
+        """The cache's terms, computed again when what they depend on changed since they were filled."""
+        key = self._condition_cache_key(cache.conditions, dtype, device)
+        if cache._terms is None or cache._key != key:
+            # block-level group offloading places a block's weights only inside its forward: keep keys / values there
+            project_kv = not _is_group_offload_enabled(self) and all(
+                isinstance(attn.processor, CineDubAttnProcessor)
+                for block in self.transformer_blocks
+                for attn in (block.audio_cross_attn, block.transcript_cross_attn)
+                if attn is not None
+            )
+            cache._terms, cache._key = None, None
+            cache._terms, cache._key = self._step_invariant(cache.conditions, dtype, project_kv), key
+            cache.fills += 1
+        return cache._terms
+
     @apply_lora_scale("attention_kwargs")
     def forward(
         self,
         hidden_states: torch.Tensor,
         timestep: torch.Tensor,
-        conditions: CineDubConditions,
+        conditions: CineDubConditions | CineDubConditionCache,
         attention_kwargs: dict | None = None,
         return_dict: bool = True,
     ) -> CineDubTransformerOutput | tuple[torch.Tensor]:
         """Predict v for `hidden_states` `[B, C, T]` (already scaled by c_in) at model time `timestep` `[B]`.
 
         `timestep` is `atan(sigma) * 2 / pi`. The model computes in `hidden_states.dtype` (conditions are cast to
-        it). `attention_kwargs` may carry a LoRA `scale`.
+        it). `conditions` may be a `CineDubConditionCache` (`cache_conditions`), used when gradients are disabled.
+        `attention_kwargs` may carry a LoRA `scale`.
         """
+        cache = conditions if isinstance(conditions, CineDubConditionCache) else None
+        if cache is not None:
+            conditions = cache.conditions
         batch_size, _, num_frames = hidden_states.shape
         if conditions.batch_size != batch_size:
             raise ValueError(f"conditions have {conditions.batch_size} rows but hidden_states has {batch_size}")
@@ -793,34 +974,34 @@ class CineDubTransformer1DModel(ModelMixin, ConfigMixin, PeftAdapterMixin, Atten
         timestep = torch.as_tensor(timestep, device=hidden_states.device, dtype=torch.float32).reshape(-1)
         timestep = timestep.expand(batch_size) if timestep.numel() == 1 else timestep
 
-        audio_context = self.audio_context_proj(conditions.audio_context.to(dtype))  # [B, Lc, D]
-        transcript_context = self.transcript_context_proj(conditions.transcript_context.to(dtype))  # [B, Lt, D]
-        if self.config.shared_cross_attention:
-            audio_context, transcript_context = torch.cat([audio_context, transcript_context], dim=1), None
+        if cache is not None and not torch.is_grad_enabled():
+            terms = self._cached_step_invariant(cache, dtype, hidden_states.device)
+        else:
+            terms = self._step_invariant(conditions, dtype, project_kv=False)
 
         # Global token = seconds embedding + time embedding, prepended after the reference tokens.
         time_features = 2 * math.pi * timestep[:, None] @ self.time_proj_weight.float().T  # [B, 128]
         time_features = torch.cat([time_features.cos(), time_features.sin()], dim=-1).to(dtype)
-        global_token = self.global_proj(conditions.global_embeds.to(dtype)) + self.time_embedding(time_features)
+        global_token = terms.global_tokens + self.time_embedding(time_features)
         prepend = [global_token[:, None]]
-        if conditions.reference_latents is not None:
-            prepend.insert(0, self.reference_proj(conditions.reference_latents.to(dtype).transpose(1, 2)))
+        if terms.reference_tokens is not None:
+            prepend.insert(0, terms.reference_tokens)
         prepend = torch.cat(prepend, dim=1)  # [B, L, D]
         num_prepend = prepend.shape[1]
 
         hidden_states = self.pre_conv(hidden_states) + hidden_states
         hidden_states = torch.cat([prepend, self.proj_in(hidden_states.transpose(1, 2))], dim=1)  # [B, L + T, D]
-
-        # adaLN from the sync tokens; prepended positions get the modulation of a zero input.
-        sync = self.sync_proj(conditions.sync_embeds.to(dtype))
-        adaln = self.adaln_proj(F.pad(sync, (0, 0, num_prepend, 0)))  # [B, L + T, 6 D]
+        adaln, audio_context, transcript_context = terms.adaln, terms.audio_context, terms.transcript_context
         rotary_emb = rotary_frequencies(hidden_states.shape[1], self.rotary_dim, hidden_states.device)
 
-        for block in self.transformer_blocks:
+        for i, block in enumerate(self.transformer_blocks):
             if torch.is_grad_enabled() and self.gradient_checkpointing:
                 hidden_states = self._gradient_checkpointing_func(
                     block, hidden_states, adaln, rotary_emb, audio_context, transcript_context
                 )
+            elif terms.context_kv is not None:
+                audio_kv, transcript_kv = terms.context_kv[i]
+                hidden_states = block(hidden_states, adaln, rotary_emb, None, None, audio_kv, transcript_kv)
             else:
                 hidden_states = block(hidden_states, adaln, rotary_emb, audio_context, transcript_context)
 

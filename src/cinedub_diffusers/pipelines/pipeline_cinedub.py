@@ -634,12 +634,13 @@ class CineDubPipeline(DiffusionPipeline, CineDubLoraLoaderMixin):
         """One generator per prompt row (its first take's) from a per-waveform list; a single one as it is."""
         return generator[::takes] if isinstance(generator, list) else generator
 
-    @staticmethod
-    def _group_conditions(conditions: CineDubConditions, rows: list[int], reference_latents):
-        """One group's row index, its conditions (with its reference latents) and their [cond; null] CFG batch."""
+    def _group_conditions(self, conditions: CineDubConditions, rows: list[int], reference_latents):
+        """One group's row index, its conditions (with its reference latents) and their [cond; null] CFG batch, each
+        as a `CineDubConditionCache`: what the transformer computes from them alone is computed once per call."""
         index = torch.tensor(rows, device=conditions.audio_context.device)
         group = replace(conditions.select(index), reference_latents=reference_latents)
-        return index, group, CineDubConditions.cat([group, group.null()])
+        batched = CineDubConditions.cat([group, group.null()])
+        return index, self.transformer.cache_conditions(group), self.transformer.cache_conditions(batched)
 
     def _denoise_step(self, scheduler, latents, t, conditions, batched, rows: list[int], step_kwargs, cache):
         """One scheduler step for one group of rows, CFG as one batched [cond; null] pass.
