@@ -29,6 +29,7 @@ import safetensors.torch
 import torch
 from diffusers.loaders.lora_base import LORA_WEIGHT_NAME_SAFE, LoraBaseMixin, _fetch_state_dict
 from diffusers.utils import logging
+from huggingface_hub.constants import HF_HUB_OFFLINE
 from huggingface_hub.utils import validate_hf_hub_args
 
 from ._files import is_hub_repo_id, write_atomic
@@ -115,18 +116,29 @@ class CineDubLoraLoaderMixin(LoraBaseMixin):
         hub = {name: kwargs.pop(name, None) for name in _HUB_KWARGS}
         hub["force_download"] = bool(hub["force_download"])
         pretrained = pretrained_model_name_or_path_or_dict
+        on_hub = not isinstance(pretrained, dict) and is_hub_repo_id(str(pretrained))
         if not isinstance(pretrained, dict):
             pretrained = str(pretrained)
-            if not is_hub_repo_id(pretrained):
+            if not on_hub:
                 weight_name = _local_weight_name(Path(pretrained), hub["subfolder"], weight_name)
-        state_dict, metadata = _fetch_state_dict(
-            pretrained_model_name_or_path_or_dict=pretrained,
-            weight_name=weight_name,
-            use_safetensors=True if use_safetensors is None else use_safetensors,
-            user_agent={"file_type": "attn_procs_weights", "framework": "pytorch"},
-            allow_pickle=use_safetensors is None,
-            **hub,
-        )
+            elif weight_name is None and (HF_HUB_OFFLINE or hub["local_files_only"]):
+                weight_name = LORA_WEIGHT_NAME_SAFE  # offline, diffusers cannot list the repo to guess the name
+        try:
+            state_dict, metadata = _fetch_state_dict(
+                pretrained_model_name_or_path_or_dict=pretrained,
+                weight_name=weight_name,
+                use_safetensors=True if use_safetensors is None else use_safetensors,
+                user_agent={"file_type": "attn_procs_weights", "framework": "pytorch"},
+                allow_pickle=use_safetensors is None,
+                **hub,
+            )
+        except OSError as error:
+            if not on_hub:
+                raise
+            offline = " (HF_HUB_OFFLINE is set: only files already in the cache load)" if HF_HUB_OFFLINE else ""
+            raise OSError(
+                f"LoRA {pretrained}: cannot fetch {weight_name or 'the adapter'} from the hub{offline}: {error}"
+            ) from None
         if not any(key.startswith(f"{cls.transformer_name}.") for key in state_dict):
             # a file from `transformer.save_lora_adapter` (no prefix): the pipeline's layout
             state_dict = {f"{cls.transformer_name}.{key}": value for key, value in state_dict.items()}
