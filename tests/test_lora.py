@@ -301,3 +301,22 @@ def test_cli_lora_fuse_writes_a_plain_pipeline(tmp_path, saved_lora, video, capf
     assert main(["lora", "fuse", "tiny-random", str(folder), str(out)]) == 1
     assert "OUT: " in capfd.readouterr().err and sorted(p.name for p in out.iterdir()) == before
     assert main(["lora", "fuse", "tiny-random", str(folder), str(out), "--overwrite"]) == 0
+
+
+def test_scale_and_adapter_changes_between_calls_reach_the_cached_cross_attention(video):
+    """The pipeline caches each call's cross-attention K/V: a LoRA on exactly those projections must still follow
+    the scale, set_adapters and fusion of every call."""
+    pipe = _pipe()
+    _add_lora(pipe, "kv", targets=["audio_cross_attn.to_k", "transcript_cross_attn.to_v"])
+    full = _run(pipe, video)
+    third = _run(pipe, video, attention_kwargs={"scale": 0.3})
+    assert not _close(third, full, 1e-3)
+    assert torch.equal(_run(pipe, video), full)
+    pipe.set_adapters(["kv"], [0.3])  # the same strength, set the other way
+    assert _close(_run(pipe, video), third, 1e-5)
+    pipe.set_adapters(["kv"], [1.0])
+    pipe.fuse_lora()
+    assert _close(_run(pipe, video), full, 1e-4)
+    pipe.unfuse_lora()
+    pipe.disable_lora()
+    assert not _close(_run(pipe, video), full, 1e-3)
