@@ -183,9 +183,7 @@ def main(argv: list[str] | None = None) -> int:
     names = [f"shard-{k:05d}.safetensors" for k in range(len(chunks))]
     mine = [k for k in range(len(chunks)) if k % accelerator.num_processes == accelerator.process_index]
     todo = [k for k in mine if not (output / names[k]).is_file()]
-    bar = tqdm(
-        total=sum(len(chunks[k]) for k in todo), desc="rows", disable=not accelerator.is_local_main_process
-    )
+    bar = tqdm(total=sum(len(chunks[k]) for k in todo), desc="rows", disable=not accelerator.is_local_main_process)
     for k in todo:
         tensors, entries = {}, []
         for row in chunks[k]:

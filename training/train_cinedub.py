@@ -58,25 +58,46 @@ LEARNED_TOKENS = ("audio_meta_token", "transcript_meta_token", "clip_mask_token"
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     data = parser.add_argument_group("model and data")
-    data.add_argument("--pretrained_model_name_or_path", required=True,
-                      help="pipeline folder (a converted model or a stage 1 output), hub repo id, or tiny-random")
-    data.add_argument("--transformer_config", default=None,
-                      help="JSON config of a transformer to train from random weights instead of the pipeline's")
+    data.add_argument(
+        "--pretrained_model_name_or_path",
+        required=True,
+        help="pipeline folder (a converted model or a stage 1 output), hub repo id, or tiny-random",
+    )
+    data.add_argument(
+        "--transformer_config",
+        default=None,
+        help="JSON config of a transformer to train from random weights instead of the pipeline's",
+    )
     data.add_argument("--train_data_dir", required=True, help="folder written by training/precompute_features.py")
     data.add_argument("--output_dir", required=True, help="where the pipeline, checkpoints and logs go")
-    data.add_argument("--stage", choices=("ambient", "linguistic"), required=True,
-                      help="ambient: v2a only (stage 1); linguistic: v2a, v2s and v2sa by --task_probs (stage 2)")
-    data.add_argument("--task_probs", default="v2a=0.3,v2s=0.4,v2sa=0.3",
-                      help="stage 2 task probabilities, renormalised over the tasks each row supports")
-    data.add_argument("--mix_snr_db", default="-5,10",
-                      help="LOW,HIGH speech-to-effects ratio (dB) of the synthetic v2sa mixtures to draw from (those "
-                           "precomputed with --mix_snr_db_grid; the natural mixture is always eligible)")
-    data.add_argument("--condition_dropout_prob", default="0.1",
-                      help="per-row probability of replacing a condition group by the CFG null: one number, or "
-                           f"{','.join(g + '=P' for g in CONDITION_GROUPS)}")
-    data.add_argument("--shared_cross_attention", action="store_true",
-                      help="the paper's ablation: one cross-attention over audio and transcript tokens "
-                           "(random weights)")
+    data.add_argument(
+        "--stage",
+        choices=("ambient", "linguistic"),
+        required=True,
+        help="ambient: v2a only (stage 1); linguistic: v2a, v2s and v2sa by --task_probs (stage 2)",
+    )
+    data.add_argument(
+        "--task_probs",
+        default="v2a=0.3,v2s=0.4,v2sa=0.3",
+        help="stage 2 task probabilities, renormalised over the tasks each row supports",
+    )
+    data.add_argument(
+        "--mix_snr_db",
+        default="-5,10",
+        help="LOW,HIGH speech-to-effects ratio (dB) of the synthetic v2sa mixtures to draw from (those "
+        "precomputed with --mix_snr_db_grid; the natural mixture is always eligible)",
+    )
+    data.add_argument(
+        "--condition_dropout_prob",
+        default="0.1",
+        help="per-row probability of replacing a condition group by the CFG null: one number, or "
+        f"{','.join(g + '=P' for g in CONDITION_GROUPS)}",
+    )
+    data.add_argument(
+        "--shared_cross_attention",
+        action="store_true",
+        help="the paper's ablation: one cross-attention over audio and transcript tokens (random weights)",
+    )
     data.add_argument("--timestep_sampling", choices=("uniform", "logit_normal"), default="uniform")
     data.add_argument("--num_workers", type=int, default=0, help="DataLoader worker processes")
 
@@ -85,18 +106,26 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     optim.add_argument("--train_batch_size", type=int, default=4, help="rows per process per micro-batch")
     optim.add_argument("--gradient_accumulation_steps", type=int, default=1)
     optim.add_argument("--learning_rate", type=float, default=5e-5)
-    optim.add_argument("--meta_token_learning_rate", type=float, default=None,
-                       help="learning rate of the meta and mask tokens (default: --learning_rate); no weight decay")
+    optim.add_argument(
+        "--meta_token_learning_rate",
+        type=float,
+        default=None,
+        help="learning rate of the meta and mask tokens (default: --learning_rate); no weight decay",
+    )
     optim.add_argument("--adam_beta1", type=float, default=0.9)
     optim.add_argument("--adam_beta2", type=float, default=0.999)
     optim.add_argument("--adam_weight_decay", type=float, default=1e-3)
     optim.add_argument("--adam_epsilon", type=float, default=1e-8)
     optim.add_argument("--max_grad_norm", type=float, default=1.0)
-    optim.add_argument("--lr_scheduler", default="constant_with_warmup",
-                       help="diffusers' get_scheduler: constant, constant_with_warmup, linear, cosine, ...")
+    optim.add_argument(
+        "--lr_scheduler",
+        default="constant_with_warmup",
+        help="diffusers' get_scheduler: constant, constant_with_warmup, linear, cosine, ...",
+    )
     optim.add_argument("--lr_warmup_steps", type=int, default=0)
-    optim.add_argument("--mixed_precision", choices=("no", "fp16", "bf16"), default=None,
-                       help="default: accelerate's config")
+    optim.add_argument(
+        "--mixed_precision", choices=("no", "fp16", "bf16"), default=None, help="default: accelerate's config"
+    )
     optim.add_argument("--gradient_checkpointing", action="store_true")
     optim.add_argument("--use_ema", action="store_true", help="keep an EMA of the weights; the output is the EMA")
     optim.add_argument("--ema_decay", type=float, default=0.9999)
@@ -236,8 +265,12 @@ def main(argv: list[str] | None = None) -> int:
     objective = CineDubTrainingObjective(
         transformer,
         ObjectiveConfig(
-            stage=args.stage, task_probs=args.task_probs_dict, dropout_probs=args.dropout_dict,
-            snr_range=args.snr_range, timestep_sampling=args.timestep_sampling, seed=args.seed,
+            stage=args.stage,
+            task_probs=args.task_probs_dict,
+            dropout_probs=args.dropout_dict,
+            snr_range=args.snr_range,
+            timestep_sampling=args.timestep_sampling,
+            seed=args.seed,
         ),  # fmt: skip
         window_seconds,
     )
@@ -336,7 +369,8 @@ def main(argv: list[str] | None = None) -> int:
         transformer = accelerator.unwrap_model(objective).transformer
         if ema is not None:
             ema.copy_to(transformer.parameters())
-        run_validation(args, accelerator, objective, None, vae, scheduler, validation_rows, global_step)
+        if not (args.validation_steps and global_step % args.validation_steps == 0):  # not already done
+            run_validation(args, accelerator, objective, None, vae, scheduler, validation_rows, global_step)
         save_pipeline(args, transformer, output_dir, num_rows=len(dataset), steps=global_step)
     accelerator.end_training()
     return 0
