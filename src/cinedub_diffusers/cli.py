@@ -131,7 +131,9 @@ def _main(argv: list[str]) -> int:
     dub.add_argument("--guidance", type=_guidance, help="CFG scale >= 0 (default: 2.5 for v2a, 7.0 with speech)")
     dub.add_argument("--seed", type=_seed, default=0, help="random seed, 0 to 2**64 - 1")
     dub.add_argument("--device", default="cpu", help="torch device, e.g. cuda")
-    dub.add_argument("--dtype", default="float32", choices=["float32", "bfloat16", "float16"], help="transformer dtype")
+    dub.add_argument("--dtype", default="float32", choices=["float32", "bfloat16", "float16"],
+                     help="dtype of the transformer and the visual encoders (the VAE stays float32); bfloat16 is fast "
+                     "on GPUs and on CPUs with AMX / AVX512-BF16, its error is in the README")  # fmt: skip
     dub.add_argument("--crop", default="center_crop", choices=["center_crop", "pad"], help="Synchformer framing")
     dub.add_argument(
         "--out",
@@ -251,12 +253,17 @@ def _text_argument(value: str | None, name: str) -> str | None:
     return path.read_text().strip()
 
 
+# The components --dtype sets. The VAE stays float32: it runs once per call, and in bfloat16 its decode is 1e-1 off
+# float32 on the fixture (benchmarks/bf16_error.py) where the transformer is 2e-2.
+DTYPE_COMPONENTS = ("transformer", "image_encoder", "video_encoder")
+
+
 def load_pipeline(model: str, device: str = "cpu", dtype: str = "float32", loras: list[tuple[str, float]] = ()):
     """A converted folder, a hub repo id (downloaded with huggingface_hub), or "tiny-random", with `loras` ((path,
     weight) each) loaded and active.
 
-    On a GPU the text encoders load as released (T5Gemma in bfloat16, flan-T5 in float16); on the CPU everything but
-    the transformer (`dtype`) stays float32.
+    The transformer and the visual encoders (`DTYPE_COMPONENTS`) load in `dtype`, the VAE in float32. On a GPU the text
+    encoders load as released (T5Gemma in bfloat16, flan-T5 in float16); on the CPU they stay float32.
     """
     import torch
     from transformers.utils import logging as transformers_logging
@@ -273,10 +280,12 @@ def load_pipeline(model: str, device: str = "cpu", dtype: str = "float32", loras
         )
         pipe = tiny_pipeline()
         if dtype != "float32":  # nn.Module.to: diffusers' own `to` warns about an empty list of float32 modules
-            torch.nn.Module.to(pipe.transformer, getattr(torch, dtype))
+            for name in DTYPE_COMPONENTS:
+                if getattr(pipe, name, None) is not None:
+                    torch.nn.Module.to(getattr(pipe, name), getattr(torch, dtype))
     else:
         model_info(model)  # a folder that is not a converted model, or neither a folder nor a hub repo id, fails here
-        dtypes = {"transformer": getattr(torch, dtype), "default": torch.float32}
+        dtypes = {**dict.fromkeys(DTYPE_COMPONENTS, getattr(torch, dtype)), "default": torch.float32}
         if device.startswith("cuda"):
             dtypes.update(text_encoder=torch.bfloat16, audio_text_encoder=torch.float16)
         pipe = CineDubPipeline.from_pretrained(model, dtype=dtypes)
