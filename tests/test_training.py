@@ -409,3 +409,19 @@ def test_bad_arguments_fail_clearly(data, tmp_path):
         _run("train_cinedub", "--pretrained_model_name_or_path", str(data["pipe"]), "--train_data_dir",
              str(tmp_path / "nothing"), "--output_dir", str(tmp_path / "out"), "--stage", "ambient",
              "--max_train_steps", "1")  # fmt: skip
+
+
+def test_an_audio_only_row_gets_masked_video_features(data, tmp_path):
+    """A recording without video (e.g. a LoRA speaker's audio book) trains with every visual frame masked."""
+    row = json.loads(data["manifest"].read_text().splitlines()[1])
+    base = data["manifest"].parent
+    audio_only = {k: str(base / row[k]) for k in ("speech_wav", "ref_wav")}
+    audio_only.update(id="book", trans_cap=row["trans_cap"], text_prompt="clean speech", dur=row["dur"])
+    manifest = tmp_path / "audio.jsonl"
+    manifest.write_text(json.dumps(audio_only) + "\n")
+    _run("precompute_features", "--manifest", str(manifest), "--pretrained_model_name_or_path", str(data["pipe"]),
+         "--output_dir", str(tmp_path / "features"))  # fmt: skip
+    item = FeatureDataset(tmp_path / "features")[0]
+    assert item["meta"]["latents"] == ["speech"] and item["meta"]["dur"] == row["dur"]
+    assert item["clip_embeds"].shape == (24, 32) and not item["clip_embeds"].any()
+    assert item["sync_embeds"].shape == (64, 24) and not item["sync_embeds"].any()

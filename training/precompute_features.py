@@ -6,10 +6,13 @@
 
 Rows: the released inference schema (`video_path`, `trans_cap`, `text_prompt`, `ref_wav`, `dur`) plus the target
 `wav` (CineDub-Synth's `mix_wav` counts as one) and optional stems `speech_wav` / `sfx_wav`; relative paths are
-read from the manifest's folder. Per row it stores the Synchformer and CLIP features, the T5Gemma and flan-T5
-states of its real tokens, the VAE posteriors (mean, std) of the wav, each stem and synthetic speech + effects
-mixtures at `--mix_snr_db_grid` (the VAE is not linear, so mixtures are mixed as waveforms and encoded: one more
-VAE encode per ratio per row), the packed reference voice and its posterior, and the row's metadata.
+read from the manifest's folder. A row without `video_path` (an audio-only recording) needs `dur`: its visual
+features are all-zero frames, i.e. the learned mask tokens.
+
+Per row it stores the Synchformer and CLIP features, the T5Gemma and flan-T5 states of its real tokens, the VAE
+posteriors (mean, std) of the wav, each stem and synthetic speech + effects mixtures at `--mix_snr_db_grid` (the
+VAE is not linear, so mixtures are mixed as waveforms and encoded: one more VAE encode per ratio per row), the
+packed reference voice and its posterior, and the row's metadata.
 
 Rows are cut into chunks of `--rows_per_shard`; chunk k is `shard-<k>.safetensors`, written atomically, and its
 rows' metadata (failed rows with their reason) is in the shard's header. A re-run skips finished shards; the main
@@ -36,6 +39,7 @@ from cinedub_diffusers.reference_audio import pack_multi, pack_single
 from cinedub_diffusers.requests import resolve_path
 from cinedub_diffusers.training_utils import INDEX_NAME, SILENCE_PEAK, mix_at_snr
 from cinedub_diffusers.transcript import is_no_sound_prompt, is_no_transcript
+from cinedub_diffusers.video_processor import SEGMENT_FRAMES, SEGMENT_STRIDE
 
 STEMS = {"wav": ("wav", "mix_wav"), "speech": ("speech_wav",), "sfx": ("sfx_wav",)}
 
@@ -100,9 +104,9 @@ def encode_row(pipe, row: dict, base: Path, snr_grid: list[float], device) -> tu
     """The tensors (keys without the row prefix) and metadata of one row. Raises on a bad row."""
     if "_error" in row:
         raise ValueError(row["_error"])
-    video = resolve_path(str(row.get("video_path") or ""), base, "video_path") if row.get("video_path") else None
-    if video is None:
-        raise ValueError("`video_path` is required")
+    video = resolve_path(str(row["video_path"]), base, "video_path") if row.get("video_path") else None
+    if video is None and not row.get("dur"):
+        raise ValueError("`video_path` is required (an audio-only row needs `dur` instead)")
     trans_cap, text_prompt = row.get("trans_cap"), row.get("text_prompt")
     has_transcript, has_prompt = not is_no_transcript(trans_cap), not is_no_sound_prompt(text_prompt)
     window = int(pipe.window_seconds * SAMPLE_RATE)
@@ -121,8 +125,13 @@ def encode_row(pipe, row: dict, base: Path, snr_grid: list[float], device) -> tu
             waves[f"mix_snr{snr:g}"] = mix_at_snr(waves["speech"], waves["sfx"], snr)
 
     tensors: dict[str, torch.Tensor] = {}
-    clip_embeds, sync_embeds = pipe.encode_video([str(video)], device)
-    tensors["clip_embeds"], tensors["sync_embeds"] = clip_embeds[0].cpu(), sync_embeds[0].cpu()
+    if video is not None:
+        clip_embeds, sync_embeds = pipe.encode_video([str(video)], device)
+        tensors["clip_embeds"], tensors["sync_embeds"] = clip_embeds[0].cpu(), sync_embeds[0].cpu()
+    else:  # audio only: all-zero frames, which the condition embedder turns into the learned mask tokens
+        tensors["clip_embeds"], tensors["sync_embeds"] = masked_video_features(
+            pipe.transformer.config, float(row["dur"])
+        )
     if has_transcript:
         states, mask = pipe.encode_transcript([trans_cap], device)
         tensors["transcript_embeds"] = states[0, : int(mask[0].sum())].cpu()  # real tokens only
@@ -141,6 +150,8 @@ def encode_row(pipe, row: dict, base: Path, snr_grid: list[float], device) -> tu
         tensors["reference_mean"], tensors["reference_std"] = _posterior(pipe, packed, device)
 
     duration = float(row.get("dur") or row.get("duration") or probed_duration(video, "video_path"))
+    if video is None:
+        duration = min(duration, len(next(iter(waves.values()))) / SAMPLE_RATE)
     meta = {
         "id": row["id"],
         "row": row["row"],
@@ -154,6 +165,14 @@ def encode_row(pipe, row: dict, base: Path, snr_grid: list[float], device) -> tu
         **{k: row[k] for k in ("video_path", "trans_cap", "text_prompt", "task", "split") if k in row},
     }
     return tensors, meta
+
+
+def masked_video_features(config, seconds: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """All-zero CLIP (8 per second) and Synchformer (8 tokens per 16-frame segment, stride 8, at 25 fps) features of
+    a clip of `seconds`: the shapes a video of that length gives, every frame masked."""
+    frames = int(seconds * 25)
+    segments = max(0, (frames - SEGMENT_FRAMES) // SEGMENT_STRIDE + 1)
+    return torch.zeros(int(seconds * 8), config.clip_embed_dim), torch.zeros(segments * 8, config.sync_embed_dim)
 
 
 def write_shard(path: Path, tensors: dict[str, torch.Tensor], entries: list[dict]) -> None:
