@@ -236,6 +236,9 @@ def test_keys_that_match_no_module_fail_naming_them(tmp_path, saved_lora):
         pipe.load_lora_weights(wrong)
     assert "transformer_blocks.0" not in str(error.value)
     assert not getattr(pipe.transformer, "peft_config", None)  # nothing was attached
+    key = next(k for k in layers if ".lora_A." in k)
+    with pytest.raises(ValueError, match=f"do not fit the transformer's layers: {re.escape(key[12:])} \\(4, 7\\)"):
+        pipe.load_lora_weights({**layers, key: torch.zeros(4, 7)})
     with pytest.raises(ValueError, match=f"not LoRA weights .*{META}.*separate file"):
         pipe.load_lora_weights({**layers, f"transformer.{META}": torch.zeros(1)})
     with pytest.raises(ValueError, match="transformer only.*text_encoder.layers.0.q.lora_A.weight"):
@@ -300,7 +303,9 @@ def test_cli_lora_fuse_writes_a_plain_pipeline(tmp_path, saved_lora, video, capf
     before = sorted(p.name for p in out.iterdir())
     assert main(["lora", "fuse", "tiny-random", str(folder), str(out)]) == 1
     assert "OUT: " in capfd.readouterr().err and sorted(p.name for p in out.iterdir()) == before
-    assert main(["lora", "fuse", "tiny-random", str(folder), str(out), "--overwrite"]) == 0
+    assert main(["lora", "fuse", "tiny-random", str(folder), str(out), "--overwrite", "--dtype", "bfloat16"]) == 0
+    saved = safetensors.torch.load_file(next((out / "transformer").glob("*.safetensors")))
+    assert {tensor.dtype for tensor in saved.values()} == {torch.bfloat16}
 
 
 def test_scale_and_adapter_changes_between_calls_reach_the_cached_cross_attention(video):

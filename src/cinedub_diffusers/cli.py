@@ -787,8 +787,10 @@ def _lora_fuse(args: argparse.Namespace) -> int:
         from .loaders import parse_lora_spec, save_fused_pipeline
 
         loras = [parse_lora_spec(text, "LORA") for text in args.loras]
-        pipe = load_pipeline(args.base, "cpu", args.dtype)
-        save_fused_pipeline(pipe, loras, Path(args.out), args.base)
+        import torch
+
+        pipe = load_pipeline(args.base, "cpu", "float32")  # fused in float32, then cast
+        save_fused_pipeline(pipe, loras, Path(args.out), args.base, getattr(torch, args.dtype))
     except (ValueError, FileNotFoundError, RuntimeError, OSError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 1

@@ -80,7 +80,8 @@ def check_target_modules(transformer: torch.nn.Module, target_modules: Iterable[
 
 
 def _check_lora_keys(transformer: torch.nn.Module, state_dict: dict[str, torch.Tensor], source: str) -> None:
-    """Refuse a LoRA state dict (keys without the `transformer.` prefix) whose keys match no module."""
+    """Refuse a LoRA state dict (keys without the `transformer.` prefix) whose keys match no module, or whose
+    low-rank matrices do not fit their linear layer."""
     modules = dict(transformer.named_modules())
     unmatched = sorted(key for key in state_dict if lora_module_name(key) not in modules)
     if unmatched:
@@ -88,6 +89,25 @@ def _check_lora_keys(transformer: torch.nn.Module, state_dict: dict[str, torch.T
         raise ValueError(
             f"LoRA {source}: {len(unmatched)} of {len(state_dict)} keys match no module of the transformer: {shown} "
             f"(an adapter for another model, or for a transformer of another configuration)"
+        )
+    wrong = []
+    for key, value in state_dict.items():
+        module = modules[lora_module_name(key)]
+        module = getattr(module, "base_layer", module)  # a layer that already holds another adapter
+        side = "lora_A" if ".lora_A." in key else "lora_B" if ".lora_B." in key else None
+        if side is None or value.ndim != 2:
+            continue
+        if not isinstance(module, torch.nn.Linear):
+            wrong.append(f"{key} (not a linear layer)")
+        elif value.shape[1 if side == "lora_A" else 0] != (
+            module.in_features if side == "lora_A" else module.out_features
+        ):
+            wrong.append(f"{key} {tuple(value.shape)} for a {module.in_features} -> {module.out_features} layer")
+    if wrong:
+        shown = ", ".join(wrong[:4]) + (f" and {len(wrong) - 4} more" if len(wrong) > 4 else "")
+        raise ValueError(
+            f"LoRA {source}: keys that do not fit the transformer's layers: {shown} (an adapter for a "
+            "transformer of another configuration)"
         )
 
 
@@ -456,9 +476,12 @@ def apply_loras(pipe: CineDubLoraLoaderMixin, loras: list[tuple[str, float]]) ->
     return names
 
 
-def save_fused_pipeline(pipe, loras: list[tuple[str, float]], output: Path, base: str) -> Path:
-    """Fuse `loras` into `pipe`'s transformer, unload the adapters, and save the plain pipeline (with a model card)
-    to `output`, renamed into place whole. Refuses to save if any adapter layer is left."""
+def save_fused_pipeline(
+    pipe, loras: list[tuple[str, float]], output: Path, base: str, dtype: torch.dtype | None = None
+) -> Path:
+    """Fuse `loras` into `pipe`'s transformer, unload the adapters, cast the transformer to `dtype` (fusing is best
+    done in float32), and save the plain pipeline (with a model card) to `output`, renamed into place whole. Refuses
+    to save if any adapter layer is left."""
     from peft.tuners.tuners_utils import BaseTunerLayer
 
     from ._files import staged_folder
@@ -470,6 +493,8 @@ def save_fused_pipeline(pipe, loras: list[tuple[str, float]], output: Path, base
     transformer = getattr(pipe, TRANSFORMER_NAME)
     if any(isinstance(m, BaseTunerLayer) for m in transformer.modules()) or getattr(transformer, "peft_config", None):
         raise RuntimeError("lora fuse: adapter layers are still attached after unloading; nothing was saved")
+    if dtype is not None:
+        transformer.to(dtype)
 
     def card_of(path: str) -> str | None:
         readme = Path(path) / "README.md"
