@@ -2,6 +2,7 @@
 several adapters mix with their weights, fuse / unfuse / unload return to the base, the meta tokens travel beside
 the adapter, bad files fail naming their keys, and `cinedub dub --lora` / `cinedub lora fuse` work."""
 
+import json
 import re
 
 import numpy as np
@@ -285,6 +286,12 @@ def test_cli_lora_changes_the_output_and_weight_zero_does_not(tmp_path, saved_lo
     assert np.abs(outputs["two"] - outputs["lora"]).max() < 1e-3  # two halves of one adapter make the whole
     argv = ["dub", str(video), "--transcript", TRANSCRIPT, "--out", str(tmp_path / "x"), "--lora", str(tmp_path)]
     assert main(argv) == 1 and "no pytorch_lora_weights.safetensors" in capfd.readouterr().err
+    requests = tmp_path / "requests.jsonl"  # batch takes --lora too
+    requests.write_text(json.dumps({"video_path": str(video), "trans_cap": TRANSCRIPT, "text_prompt": "clean speech",
+                                    "id": "row"}) + "\n")  # fmt: skip
+    argv = ["batch", str(requests), "--out", str(tmp_path / "batch"), "--steps", "2", "--lora", str(folder)]
+    assert main(argv) == 0, capfd.readouterr().err
+    assert np.array_equal(sf.read(tmp_path / "batch" / "row.wav")[0], outputs["lora"])
 
 
 def test_cli_lora_fuse_writes_a_plain_pipeline(tmp_path, saved_lora, video, capfd):
