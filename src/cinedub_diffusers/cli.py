@@ -135,6 +135,12 @@ def _main(argv: list[str]) -> int:
                      help="dtype of the transformer and the visual encoders (the VAE stays float32); bfloat16 is fast "
                      "on GPUs and on CPUs with AMX / AVX512-BF16, its error is in the README")  # fmt: skip
     dub.add_argument("--crop", default="center_crop", choices=["center_crop", "pad"], help="Synchformer framing")
+    dub.add_argument("--feature-batch-size", type=_at_least(1), metavar="N",
+                     help="Synchformer segments / CLIP frames per encoder pass (default 8 / 16); more is faster where "
+                     "memory allows")  # fmt: skip
+    dub.add_argument("--feature-cache", metavar="DIR",
+                     help="keep the visual features in DIR, keyed by the video's content, crop and encoders: dubbing "
+                     "the same video again (another transcript or voice) skips the encoders")  # fmt: skip
     dub.add_argument(
         "--out",
         help="output folder for STEM.wav and STEM.dubbed.mp4 (default: the video's folder); or a file name for the "
@@ -166,9 +172,11 @@ def _main(argv: list[str]) -> int:
         "released examples name them from their repository's root)",
     )
     batch.add_argument("--out", required=True, help="output folder: <id>.wav, <id>.dubbed.mp4, results.jsonl")
-    for flag in ("--model", "--steps", "--guidance", "--seed", "--device", "--dtype", "--crop", "--container"):
+    for flag in ("--model", "--steps", "--guidance", "--seed", "--device", "--dtype", "--crop", "--container",
+                 "--feature-batch-size", "--feature-cache"):  # fmt: skip
         action = next(a for a in dub._actions if flag in a.option_strings)
-        batch.add_argument(flag, default=action.default, type=action.type, choices=action.choices, help=action.help)
+        batch.add_argument(flag, default=action.default, type=action.type, choices=action.choices, help=action.help,
+                           metavar=action.metavar)  # fmt: skip
     batch.add_argument("--overwrite", action="store_true", help="replace existing outputs and results.jsonl")
     _add_lora_argument(batch)
     batch.add_argument(
@@ -433,6 +441,8 @@ def _dub(args: argparse.Namespace) -> int:
             if path.exists() and not args.overwrite:
                 raise ValueError(f"{path} exists; pass --overwrite to replace it")
         check_writable_folder(wav_path.parent, "--out")
+        if args.feature_cache is not None:
+            check_writable_folder(Path(args.feature_cache), "--feature-cache")
         transcript = _text_argument(args.transcript, "transcript")
         sound_prompt = _text_argument(args.sound_prompt, "sound-prompt")
         has_transcript, has_prompt = not is_no_transcript(transcript), not is_no_sound_prompt(sound_prompt)
@@ -490,7 +500,7 @@ def _dub(args: argparse.Namespace) -> int:
                 duration=None if clip is None else clip_info.duration, transcript=transcript,
                 audio_prompt=sound_prompt, reference_audio=reference_audio, task=task,
                 num_inference_steps=args.steps, guidance_scale=args.guidance, crop=args.crop,
-                generator=torch.Generator().manual_seed(args.seed),
+                generator=torch.Generator().manual_seed(args.seed), **_feature_options(args),
             )  # fmt: skip
         _write_outputs(video, out.audios[0][0], out.sample_rate, wav_path, mp4_path,
                        None if clip is None else clip_info.duration)  # fmt: skip
@@ -640,6 +650,11 @@ def _done_rows(results_path) -> dict:
     return done
 
 
+def _feature_options(args: argparse.Namespace, prefix: str = "feature_") -> dict:
+    """--feature-batch-size / --feature-cache as keyword arguments of the pipeline (`prefix=""`: of encode_video)."""
+    return {f"{prefix}batch_size": args.feature_batch_size, "feature_cache": args.feature_cache}
+
+
 def _run_row(pipe, plan: dict, args) -> dict:
     """Dub one planned row; its outputs are written both or neither."""
     import torch
@@ -651,7 +666,9 @@ def _run_row(pipe, plan: dict, args) -> dict:
         from .models.transformer_cinedub import zero_time_ranges
         from .requests import snap_mask_ranges
 
-        clip_embeds, sync_embeds = pipe.encode_video([str(plan["video"])], pipe._execution_device, crop=args.crop)
+        clip_embeds, sync_embeds = pipe.encode_video(
+            [str(plan["video"])], pipe._execution_device, crop=args.crop, **_feature_options(args, prefix="")
+        )
         for kind, embeds, rate in (("clip", clip_embeds, 8), ("sync", sync_embeds, 24)):
             if kind in plan["masks"]:
                 embeds[0] = zero_time_ranges(embeds[0], snap_mask_ranges(plan["masks"][kind]), rate)
@@ -661,7 +678,7 @@ def _run_row(pipe, plan: dict, args) -> dict:
             sync_embeds=sync_embeds, transcript=plan["transcript"], audio_prompt=plan["prompt"],
             reference_audio=plan["reference"], task=plan["task"], duration=plan["duration"],
             num_inference_steps=args.steps, guidance_scale=args.guidance, crop=args.crop,
-            generator=torch.Generator().manual_seed(args.seed),
+            generator=torch.Generator().manual_seed(args.seed), **_feature_options(args),
         )  # fmt: skip
     _write_outputs(plan["video"], out.audios[0][0], out.sample_rate, plan["wav"], plan["mp4"], plan["duration"])
     result = {"status": "ok", "wav": plan["wav"].name}
@@ -695,6 +712,8 @@ def _batch(args: argparse.Namespace) -> int:
         if out_dir.exists() and not out_dir.is_dir():
             raise ValueError(f"--out: {out_dir} exists and is not a folder")
         check_writable_folder(out_dir, "--out")
+        if args.feature_cache is not None:
+            check_writable_folder(Path(args.feature_cache), "--feature-cache")
         if results_path.exists() and not (args.overwrite or args.resume):
             raise ValueError(f"{results_path} exists from an earlier run; pass --resume to continue it or "
                              "--overwrite to start again")  # fmt: skip

@@ -6,6 +6,7 @@ from __future__ import annotations
 import copy
 import inspect
 import math
+import os
 import warnings
 from collections.abc import Callable
 from dataclasses import replace
@@ -19,6 +20,7 @@ from diffusers.utils import logging
 from diffusers.utils.torch_utils import randn_tensor
 from tqdm.auto import tqdm
 
+from ..feature_cache import FeatureCache, encoder_fingerprint
 from ..loaders import CineDubLoraLoaderMixin
 from ..media import probed_duration, read_frames, video_frame_rate
 from ..models.synchformer import SynchformerVisionModel
@@ -321,17 +323,36 @@ class CineDubPipeline(DiffusionPipeline, CineDubLoraLoaderMixin):
 
     @torch.no_grad()
     def encode_video(
-        self, videos: list, device, crop: str = "center_crop"
+        self,
+        videos: list,
+        device,
+        crop: str = "center_crop",
+        batch_size: int | None = None,
+        feature_cache: FeatureCache | str | os.PathLike | None = None,
     ) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
         """CLIP (8 per second, L2-normalised) and Synchformer (24 tokens per second) features of each video file.
 
         The whole video is read, as released (a request's duration only sets `seconds_total` and the trim). Frames
         are resized as they are decoded (uint8, as released), so memory is bounded by the model inputs.
+
+        Args:
+            batch_size: Synchformer segments and CLIP frames per encoder pass (default
+                `SYNCHFORMER_SEGMENTS_PER_PASS` / `CLIP_FRAMES_PER_PASS`); more is faster where memory allows.
+            feature_cache: a folder (or `FeatureCache`) of features keyed by the video's content, crop and encoders:
+                a video already there is neither decoded nor encoded.
         """
         if self.image_encoder is None or self.video_encoder is None:
             raise ValueError(
                 "this pipeline has no image_encoder / video_encoder: pass precomputed `clip_embeds` and `sync_embeds`"
             )
+        if batch_size is not None and (
+            isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1
+        ):
+            raise ValueError(f"`batch_size` must be a positive integer, got {batch_size!r}")
+        cache = FeatureCache(feature_cache) if isinstance(feature_cache, str | os.PathLike) else feature_cache
+        encoders = None
+        if cache is not None:
+            encoders = "|".join(encoder_fingerprint(e) for e in (self.image_encoder, self.video_encoder))
         clip_size = self.image_encoder.config.image_size
         sync_size = self.video_encoder.config.image_size
         transforms = {
@@ -340,28 +361,36 @@ class CineDubPipeline(DiffusionPipeline, CineDubLoraLoaderMixin):
         }
         clip_embeds, sync_embeds = [], []
         for video in videos:
+            key = None if cache is None else cache.key(video, crop, encoders)
+            stored = None if cache is None else cache.load(key)
+            if stored is not None:
+                clip_embeds.append(stored[0].to(device))
+                sync_embeds.append(stored[1].to(device))
+                continue
             frames = read_frames(video, rates=(25, 8), transforms=transforms)
             sync_pixels = synchformer_pixel_values(frames[25], size=sync_size, crop=crop)  # [S, 16, 3, H, W]
             clip_pixels = clip_pixel_values(frames[8], size=clip_size)  # [Tc, 3, H, W]
-            sync_embeds.append(self._encode_synchformer(sync_pixels, device))  # [S * 8, D]
-            clip_embeds.append(self._encode_clip(clip_pixels, device))  # [Tc, Dc]
+            sync_embeds.append(self._encode_synchformer(sync_pixels, device, batch_size))  # [S * 8, D]
+            clip_embeds.append(self._encode_clip(clip_pixels, device, batch_size))  # [Tc, Dc]
+            if cache is not None:
+                cache.save(key, clip_embeds[-1], sync_embeds[-1], source=video)
         return clip_embeds, sync_embeds
 
-    def _encode_synchformer(self, pixels: torch.Tensor, device) -> torch.Tensor:
+    def _encode_synchformer(self, pixels: torch.Tensor, device, batch_size: int | None = None) -> torch.Tensor:
         """`[S, 16, 3, H, W]` segments -> `[S * 8, D]` tokens, a few segments per pass (segments are independent)."""
         tokens = []
         with self._progress(len(pixels), "Synchformer segments") as bar:
-            for chunk in pixels.split(SYNCHFORMER_SEGMENTS_PER_PASS):
+            for chunk in pixels.split(batch_size or SYNCHFORMER_SEGMENTS_PER_PASS):
                 out = self.video_encoder(chunk[None].to(device, self.video_encoder.dtype))  # [1, s, 8, D]
                 tokens.append(out[0].flatten(0, 1).float())
                 bar.update(len(chunk))
         return torch.cat(tokens)
 
-    def _encode_clip(self, pixels: torch.Tensor, device) -> torch.Tensor:
+    def _encode_clip(self, pixels: torch.Tensor, device, batch_size: int | None = None) -> torch.Tensor:
         """`[Tc, 3, H, W]` frames -> L2-normalised `[Tc, Dc]` image embeddings."""
         embeds = []
         with self._progress(len(pixels), "CLIP frames") as bar:
-            for chunk in pixels.split(CLIP_FRAMES_PER_PASS):
+            for chunk in pixels.split(batch_size or CLIP_FRAMES_PER_PASS):
                 image = self.image_encoder(pixel_values=chunk.to(device, self.image_encoder.dtype)).image_embeds
                 embeds.append(torch.nn.functional.normalize(image.float(), dim=-1))
                 bar.update(len(chunk))
@@ -452,6 +481,8 @@ class CineDubPipeline(DiffusionPipeline, CineDubLoraLoaderMixin):
         callback_on_step_end: Callable | PipelineCallback | MultiPipelineCallbacks | None = None,
         callback_on_step_end_tensor_inputs: list[str] = ["latents"],  # noqa: B006 (diffusers convention)
         crop: str = "center_crop",
+        feature_batch_size: int | None = None,
+        feature_cache: str | os.PathLike | FeatureCache | None = None,
     ) -> CineDubPipelineOutput | tuple:
         r"""Generate the audio of one clip or a batch.
 
@@ -483,6 +514,8 @@ class CineDubPipeline(DiffusionPipeline, CineDubLoraLoaderMixin):
                 diffusers `PipelineCallback` / `MultiPipelineCallbacks`. `callback_kwargs` holds the tensors named in
                 `callback_on_step_end_tensor_inputs` (`latents` and the condition tensors, full batch).
             crop: how video frames reach the Synchformer: "center_crop" (released) or "pad" (letterbox).
+            feature_batch_size: Synchformer segments / CLIP frames per encoder pass (see `encode_video`).
+            feature_cache: a folder of visual features keyed by the video's content (see `encode_video`).
 
         Returns:
             `CineDubPipelineOutput`: `audios` `[B * takes, 1, samples]`, zero past each row's `audio_lengths` (a row is
@@ -527,7 +560,9 @@ class CineDubPipeline(DiffusionPipeline, CineDubLoraLoaderMixin):
 
         # 2. Encode (once per call)
         if use_video:
-            clip_embeds, sync_embeds = self.encode_video(videos, device, crop=crop)
+            clip_embeds, sync_embeds = self.encode_video(
+                videos, device, crop=crop, batch_size=feature_batch_size, feature_cache=feature_cache
+            )
         if transcript_embeds is None:
             texts = [t if has else None for t, has in zip(transcripts, has_transcript)]
             transcript_embeds, transcript_attention_mask = self.encode_transcript(texts, device)
