@@ -207,6 +207,14 @@ def test_meta_tokens_round_trip_and_are_restored_on_unload(tmp_path, base_output
     pipe.unload_lora_weights()
     assert torch.equal(pipe.transformer.condition_embedder.transcript_meta_token, original)
     assert torch.equal(_run(pipe, video), base_output)
+    # they belong to the adapter that brought them: deleting another adapter keeps them, deleting it restores
+    pipe.load_lora_weights(tmp_path / "lora", adapter_name="tokens")
+    pipe.load_lora_weights(tmp_path / "lora" / "pytorch_lora_weights.safetensors", adapter_name="plain",
+                           load_meta_tokens=False)  # fmt: skip
+    pipe.delete_adapters("plain")
+    assert torch.equal(pipe.transformer.condition_embedder.transcript_meta_token, token)
+    pipe.delete_adapters(["tokens"])
+    assert torch.equal(pipe.transformer.condition_embedder.transcript_meta_token, original)
     # fused, they stay with the fused weights
     pipe.load_lora_weights(tmp_path / "lora")
     pipe.fuse_lora()

@@ -218,6 +218,7 @@ class CineDubLoraLoaderMixin(LoraBaseMixin):
             meta_tokens = _load_meta_tokens(str(pretrained_model_name_or_path_or_dict), hub)
             if meta_tokens is not None:
                 _check_meta_tokens(transformer, meta_tokens, source)
+        before = set(getattr(transformer, "peft_config", {}))
         self.load_lora_into_transformer(
             state_dict,
             transformer=transformer,
@@ -228,7 +229,8 @@ class CineDubLoraLoaderMixin(LoraBaseMixin):
             hotswap=hotswap,
         )
         if meta_tokens is not None:
-            self._set_meta_tokens(meta_tokens)
+            added = set(transformer.peft_config) - before
+            self._set_meta_tokens(meta_tokens, adapter_name or next(iter(added), "default"))
 
     @classmethod
     def load_lora_into_transformer(
@@ -348,33 +350,49 @@ class CineDubLoraLoaderMixin(LoraBaseMixin):
             adapter_names=adapter_names,
             **kwargs,
         )
-        self._cinedub_meta_tokens_fused = True
+        self._meta_tokens_state()["fused"] = True
 
     def unfuse_lora(self, components: list[str] | None = None, **kwargs) -> None:
         """Take the fused adapters back out of the transformer's weights (the adapters stay loaded)."""
         super().unfuse_lora(components=components or [self.transformer_name], **kwargs)
-        self._cinedub_meta_tokens_fused = False
+        self._meta_tokens_state()["fused"] = False
 
     def unload_lora_weights(self) -> None:
         """Remove every adapter; restore the meta tokens as they were before any adapter set them (unless fused)."""
         super().unload_lora_weights()
-        original = getattr(self, "_cinedub_original_meta_tokens", None)
-        if original and not getattr(self, "_cinedub_meta_tokens_fused", False):
-            self._copy_meta_tokens(original)
-        self._cinedub_original_meta_tokens = None
-        self._cinedub_meta_tokens_fused = self._cinedub_meta_tokens_loaded = False
+        self._restore_meta_tokens()
 
-    def _set_meta_tokens(self, meta_tokens: dict[str, torch.Tensor]) -> None:
-        transformer = getattr(self, self.transformer_name)
-        parameters = dict(transformer.named_parameters())
-        if getattr(self, "_cinedub_original_meta_tokens", None) is None:
-            self._cinedub_original_meta_tokens = {
-                key: parameters[key].detach().clone() for key in META_TOKEN_KEYS if key in parameters
-            }
-        elif getattr(self, "_cinedub_meta_tokens_loaded", None):
-            logger.warning("load_lora_weights: this adapter's meta tokens replace those of an adapter loaded before")
+    def delete_adapters(self, adapter_names: list[str] | str) -> None:
+        """Remove these adapters; if one of them set the meta tokens, restore the originals (unless fused)."""
+        super().delete_adapters(adapter_names)
+        names = [adapter_names] if isinstance(adapter_names, str) else adapter_names
+        if self._meta_tokens_state()["owner"] in names:
+            self._restore_meta_tokens()
+
+    def _meta_tokens_state(self) -> dict:
+        """Per pipeline: the meta tokens before any adapter set them, the adapter whose tokens are in place, and
+        whether they were fused."""
+        if "_cinedub_meta_tokens" not in self.__dict__:
+            self._cinedub_meta_tokens = {"original": None, "owner": None, "fused": False}
+        return self._cinedub_meta_tokens
+
+    def _set_meta_tokens(self, meta_tokens: dict[str, torch.Tensor], adapter_name: str) -> None:
+        state = self._meta_tokens_state()
+        parameters = dict(getattr(self, self.transformer_name).named_parameters())
+        if state["original"] is None:
+            state["original"] = {key: parameters[key].detach().clone() for key in META_TOKEN_KEYS if key in parameters}
+        elif state["owner"] is not None:
+            logger.warning(
+                f"load_lora_weights: the meta tokens of {adapter_name!r} replace those of {state['owner']!r}"
+            )
         self._copy_meta_tokens(meta_tokens)
-        self._cinedub_meta_tokens_loaded = True
+        state["owner"] = adapter_name
+
+    def _restore_meta_tokens(self) -> None:
+        state = self._meta_tokens_state()
+        if state["original"] is not None and not state["fused"]:
+            self._copy_meta_tokens(state["original"])
+        state.update(original=None, owner=None, fused=False)
 
     def _copy_meta_tokens(self, tensors: dict[str, torch.Tensor]) -> None:
         parameters = dict(getattr(self, self.transformer_name).named_parameters())
