@@ -231,6 +231,9 @@ def _main(argv: list[str]) -> int:
     synth.add_argument("--test-fraction", type=float, default=0.2, help="share of clips in the test split")
     synth.add_argument("--workers", type=int, default=None, help="worker processes (default: one per core)")
     synth.add_argument("--overwrite", action="store_true", help="replace a non-empty --out folder")
+    from .evaluation.cli import add_evaluate_parser  # argparse only: the metrics load when the command runs
+
+    add_evaluate_parser(commands)
     if not argv or argv[0] in ("-h", "--help") or argv[0] not in commands.choices:
         parser.parse_args(argv or ["--help"])
         return 0
@@ -244,6 +247,10 @@ def _main(argv: list[str]) -> int:
         return _synth(parser.parse_args(argv))
     if argv[0] == "batch":
         return _batch(parser.parse_args(argv))
+    if argv[0] == "evaluate":
+        from .evaluation.cli import run_evaluate
+
+        return run_evaluate(parser.parse_args(argv))
     if argv[0] == "lora":
         return _lora_fuse(parser.parse_args(argv))
     return 2  # pragma: no cover
