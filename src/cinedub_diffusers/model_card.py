@@ -353,3 +353,25 @@ def fused_model_card(
 
 def _as_list(value: str | list[str] | None) -> list[str]:
     return [value] if isinstance(value, str) else list(value or ())
+
+
+def vae_model_card(
+    *, base_model: str | None, hyperparameters: dict, num_train_clips: int, num_steps: int, results: dict | None = None
+) -> str:
+    """The README.md of a VAE folder written by `training/train_vae.py` (`results`: its held-out reconstruction)."""
+    origin = f"fine-tuned from the VAE of `{base_model}`" if base_model else "trained from scratch"
+    return _render(
+        title="CineDub VAE (AutoencoderOobleck)",
+        summary=f"A 16 kHz mono waveform VAE {origin} with `cinedub-diffusers` (`training/train_vae.py`: "
+        "multi-resolution STFT + waveform L1 + KL). Put it into a pipeline with `--into_pipeline`.",
+        facts=[("base model", f"`{base_model}`" if base_model else "none (from scratch)")],
+        snippet="```python\nfrom diffusers import AutoencoderOobleck\n\n"
+        'vae = AutoencoderOobleck.from_pretrained("path/to/this/folder")\n```',
+        licenses=_licenses(["vae"], () if base_model else ("vae",)),
+        base_model=base_model,
+        base_model_relation="finetune",
+        tags=["diffusers-training", "vae"],
+        training=[("training clips", f"{num_train_clips:,}"), ("optimisation steps", f"{num_steps:,}")],
+        hyperparameters=hyperparameters,
+        results=results,
+    )

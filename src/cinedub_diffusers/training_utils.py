@@ -445,6 +445,97 @@ def _to(value: torch.Tensor | None, device) -> torch.Tensor | None:
 
 
 # ----------------------------------------------------------------------------------------------------------------------
+# The VAE: reconstruction losses and figures (pure functions), and its training objective
+# ----------------------------------------------------------------------------------------------------------------------
+
+STFT_RESOLUTIONS = ((2048, 512), (1024, 256), (512, 128), (256, 64), (128, 32))  # (n_fft, hop) of the loss
+
+
+def stft_magnitude(wave: torch.Tensor, n_fft: int, hop: int) -> torch.Tensor:
+    """|STFT| `[B, F, frames]` of `[B, N]` waveforms (Hann window, centred)."""
+    window = torch.hann_window(n_fft, device=wave.device, dtype=wave.dtype)
+    return torch.stft(wave, n_fft, hop, window=window, return_complex=True).abs()
+
+
+def multi_resolution_stft_loss(
+    prediction: torch.Tensor, target: torch.Tensor, resolutions: Sequence[tuple[int, int]] = STFT_RESOLUTIONS
+) -> torch.Tensor:
+    """Mean over resolutions of spectral convergence + log-magnitude L1 (Yamamoto et al., as stable-audio-tools'
+    `MultiResolutionSTFTLoss`), on `[B, N]` waveforms."""
+    losses = []
+    for n_fft, hop in resolutions:
+        p, t = stft_magnitude(prediction, n_fft, hop), stft_magnitude(target, n_fft, hop)
+        convergence = torch.linalg.norm(t - p) / torch.linalg.norm(t).clamp_min(1e-7)  # over the batch, as auraloss
+        log_l1 = (torch.log(p.clamp_min(1e-7)) - torch.log(t.clamp_min(1e-7))).abs().mean()
+        losses.append(convergence + log_l1)
+    return torch.stack(losses).mean()
+
+
+def si_sdr(estimate: torch.Tensor, reference: torch.Tensor) -> torch.Tensor:
+    """Scale-invariant signal-to-distortion ratio in dB per row of `[B, N]` (Le Roux et al. 2019, zero-mean)."""
+    estimate = estimate - estimate.mean(dim=-1, keepdim=True)
+    reference = reference - reference.mean(dim=-1, keepdim=True)
+    scale = (estimate * reference).sum(-1, keepdim=True) / (reference**2).sum(-1, keepdim=True).clamp_min(1e-12)
+    target = scale * reference
+    return 10 * torch.log10((target**2).sum(-1).clamp_min(1e-12) / ((estimate - target) ** 2).sum(-1).clamp_min(1e-12))
+
+
+def mel_filterbank(sample_rate: int, n_fft: int, n_mels: int) -> torch.Tensor:
+    """Triangular HTK-mel filters `[n_mels, n_fft // 2 + 1]` from 0 Hz to Nyquist (unnormalised)."""
+    mel = torch.linspace(0, 2595 * math.log10(1 + sample_rate / 2 / 700), n_mels + 2)
+    hz = 700 * (10 ** (mel / 2595) - 1)
+    bins = torch.linspace(0, sample_rate / 2, n_fft // 2 + 1)
+    low, centre, high = hz[:-2, None], hz[1:-1, None], hz[2:, None]
+    rising, falling = (bins - low) / (centre - low), (high - bins) / (high - centre)
+    return torch.clamp(torch.minimum(rising, falling), min=0)
+
+
+def mel_distance(
+    estimate: torch.Tensor,
+    reference: torch.Tensor,
+    sample_rate: int,
+    n_fft: int = 1024,
+    hop: int = 256,
+    n_mels: int = 80,
+) -> torch.Tensor:
+    """Mean |log10 mel(estimate) - log10 mel(reference)| per row of `[B, N]` (80 HTK mels, 1024 / 256 STFT)."""
+    filters = mel_filterbank(sample_rate, n_fft, n_mels).to(estimate)
+    mels = [filters @ stft_magnitude(w, n_fft, hop) for w in (estimate, reference)]
+    return (torch.log10(mels[0].clamp_min(1e-5)) - torch.log10(mels[1].clamp_min(1e-5))).abs().mean(dim=(1, 2))
+
+
+class VAETrainingObjective(torch.nn.Module):
+    """`AutoencoderOobleck` reconstruction loss as one module (accelerate wraps one forward per micro-batch):
+    `stft_weight * MR-STFT + l1_weight * |x - x_hat| + kl_weight * KL`, the posterior sampled with `generator`."""
+
+    def __init__(self, vae, stft_weight: float = 1.0, l1_weight: float = 1.0, kl_weight: float = 1e-4):
+        super().__init__()
+        self.vae = vae
+        self.stft_weight, self.l1_weight, self.kl_weight = stft_weight, l1_weight, kl_weight
+
+    def forward(self, waves: torch.Tensor, noise: torch.Tensor | None = None) -> tuple[torch.Tensor, dict]:
+        """`waves` `[B, 1, N]`; `noise` (posterior noise, the latents' shape) makes the draw reproducible."""
+        posterior = self.vae.encode(waves).latent_dist
+        latents = posterior.mean + posterior.std * (noise if noise is not None else torch.randn_like(posterior.mean))
+        decoded = self.vae.decode(latents).sample[..., : waves.shape[-1]]
+        parts = {
+            "stft": multi_resolution_stft_loss(decoded[:, 0], waves[:, 0]),
+            "l1": (decoded - waves).abs().mean(),
+            "kl": posterior.kl(),
+        }
+        loss = self.stft_weight * parts["stft"] + self.l1_weight * parts["l1"] + self.kl_weight * parts["kl"]
+        return loss, {k: v.detach() for k, v in parts.items()}
+
+
+def random_crop(audio: np.ndarray, samples: int, generator: torch.Generator) -> np.ndarray:
+    """A `samples`-long window of `audio` at a random start (zero-padded when shorter)."""
+    if len(audio) <= samples:
+        return np.pad(audio, (0, samples - len(audio)))
+    start = int(torch.randint(len(audio) - samples + 1, (), generator=generator))
+    return audio[start : start + samples]
+
+
+# ----------------------------------------------------------------------------------------------------------------------
 # What the scripts share around the objective: flags, accelerator, data, optimiser, the loop, checkpoints, validation
 # ----------------------------------------------------------------------------------------------------------------------
 

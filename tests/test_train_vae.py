@@ -1,0 +1,102 @@
+"""training/train_vae.py and its losses and figures: SI-SDR, log-mel distance, multi-resolution STFT."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from diffusers import AutoencoderOobleck
+from huggingface_hub import ModelCard
+
+from cinedub_diffusers.media import write_wav
+from cinedub_diffusers.testing import tiny_pipeline
+from cinedub_diffusers.training_utils import mel_distance, multi_resolution_stft_loss, si_sdr
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _main(argv: list[str]) -> int:
+    from accelerate.state import AcceleratorState, GradientState, PartialState
+
+    for state in (AcceleratorState, GradientState, PartialState):
+        state._reset_state()
+    spec = importlib.util.spec_from_file_location("train_vae", ROOT / "training" / "train_vae.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module.main(argv)
+
+
+def test_si_sdr_is_scale_invariant_and_reads_the_noise_level():
+    generator = torch.Generator().manual_seed(0)
+    clean = torch.randn(2, 16000, generator=generator)
+    noise = torch.randn(2, 16000, generator=generator)
+    assert bool((si_sdr(clean, clean) > 100).all()) and bool((si_sdr(0.3 * clean, clean) > 100).all())
+    for snr in (0.0, 10.0, 20.0):
+        noisy = clean + noise * (clean.std() / noise.std()) * 10 ** (-snr / 20)
+        assert si_sdr(noisy, clean).tolist() == pytest.approx([snr, snr], abs=0.3)
+
+
+def test_reconstruction_losses_are_zero_only_for_the_same_audio():
+    generator = torch.Generator().manual_seed(1)
+    wave = torch.randn(2, 8000, generator=generator) * 0.1
+    assert float(multi_resolution_stft_loss(wave, wave)) == 0.0
+    assert mel_distance(wave, wave, 16000).tolist() == [0.0, 0.0]
+    other = wave + 0.05 * torch.randn(2, 8000, generator=generator)
+    assert float(multi_resolution_stft_loss(other, wave)) > 0.1
+    assert bool((mel_distance(other, wave, 16000) > 0.01).all())
+    silent = torch.zeros(2, 8000)  # a silent target is no division by zero
+    assert torch.isfinite(multi_resolution_stft_loss(other, silent))
+
+
+@pytest.fixture(scope="module")
+def clips(tmp_path_factory) -> Path:
+    folder = tmp_path_factory.mktemp("vae_clips")
+    rng = np.random.default_rng(0)
+    t = np.arange(16000) / 16000
+    for i in range(5):
+        tone = 0.3 * np.sin(2 * np.pi * (200 + 100 * i) * t) * (rng.random() + 0.5)
+        write_wav(folder / f"clip{i}.wav", tone.astype(np.float32), 16000)
+    write_wav(folder / "silent.wav", np.zeros(8000, np.float32), 16000)  # skipped: nothing to learn
+    return folder
+
+
+def test_train_vae_writes_a_vae_its_figures_and_card_and_places_it_into_a_pipeline(clips, tmp_path):
+    config = tmp_path / "vae.json"
+    config.write_text(json.dumps(dict(tiny_pipeline().vae.config)))
+    pipe_dir = tmp_path / "pipe"
+    tiny_pipeline().save_pretrained(pipe_dir)
+    out = tmp_path / "vae"
+    argv = ["--train_data", str(clips), "--output_dir", str(out), "--vae_config", str(config), "--max_train_steps",
+            "3", "--train_batch_size", "2", "--segment_seconds", "0.25", "--holdout", "2", "--learning_rate", "1e-3",
+            "--into_pipeline", str(pipe_dir)]  # fmt: skip
+    with pytest.raises(ValueError, match="--into_pipeline: .*vae exists; pass --overwrite"):
+        _main(argv)
+    assert _main([*argv, "--overwrite"]) == 0
+    log = [json.loads(line) for line in (out / "train_log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in log] == [1, 2, 3] and all(np.isfinite(r["loss"]) and r["kl"] >= 0 for r in log)
+    assert {"stft", "l1", "kl", "lr"} <= set(log[0])
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["holdout"]["clips"] == 2 and np.isfinite(metrics["holdout"]["si_sdr_db"])
+    vae = AutoencoderOobleck.from_pretrained(out)
+    placed = AutoencoderOobleck.from_pretrained(pipe_dir / "vae")
+    assert all(torch.equal(a, b) for a, b in zip(vae.state_dict().values(), placed.state_dict().values()))
+    card = ModelCard.load(out / "README.md")
+    assert card.data.library_name == "diffusers" and "held-out SI-SDR (dB)" in card.text
+
+    wide = dict(tiny_pipeline().vae.config, decoder_input_channels=8)
+    config.write_text(json.dumps(wide))
+    with pytest.raises(ValueError, match="transformer takes 4 latent channels but the VAE makes 8"):
+        _main([*argv[:3], str(tmp_path / "vae8"), *argv[4:], "--overwrite"])
+
+
+def test_train_vae_refuses_missing_or_silent_data(tmp_path):
+    with pytest.raises(FileNotFoundError, match="--train_data: no such folder or manifest"):
+        _main(["--train_data", str(tmp_path / "none"), "--output_dir", str(tmp_path / "o"), "--max_train_steps", "1"])
+    (tmp_path / "quiet").mkdir()
+    write_wav(tmp_path / "quiet" / "a.wav", np.zeros(4000, np.float32), 16000)
+    with pytest.raises(ValueError, match="every audio file .* is silent"):
+        _main(["--train_data", str(tmp_path / "quiet"), "--output_dir", str(tmp_path / "o"), "--max_train_steps", "1"])

@@ -1,0 +1,353 @@
+# Copyright 2026 The cinedub-diffusers authors. Licensed under the Apache License, Version 2.0.
+"""Train an `AutoencoderOobleck` (the CineDub VAE) on a folder or manifest of audio, with accelerate.
+
+    accelerate launch training/train_vae.py --train_data WAVS_OR_MANIFEST --output_dir OUT \\
+        [--vae_config vae.json | --pretrained_model_name_or_path PIPE] --max_train_steps 5000 \\
+        [--into_pipeline PIPE_DIR]
+
+The loss is multi-resolution STFT + waveform L1 + KL (weights `--stft_weight`, `--l1_weight`, `--kl_weight`), with
+an optional adversarial term (`--adversarial_weight`, off by default: a multi-resolution STFT discriminator with
+hinge losses and feature matching). Training crops `--segment_seconds` windows at random; `--holdout` clips (whole)
+are kept out and scored at the end: SI-SDR (dB) and log-mel distance of the posterior-mean reconstruction, in
+`OUT/metrics.json` and the model card. `OUT` is a VAE folder (`AutoencoderOobleck.from_pretrained(OUT)`);
+`--into_pipeline` then puts it into a pipeline folder as its `vae` (the transformer's latent channels must match).
+The released model keeps its own VAE: this is for a new audio domain (and the CineDub-Synth demo).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import shutil
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from accelerate import Accelerator
+from accelerate.utils import ProjectConfiguration, set_seed
+from diffusers import AutoencoderOobleck
+from diffusers.optimization import get_scheduler
+from tqdm.auto import tqdm
+
+from cinedub_diffusers._files import staged_folder
+from cinedub_diffusers.media import SAMPLE_RATE, load_audio
+from cinedub_diffusers.model_card import vae_model_card
+from cinedub_diffusers.requests import resolve_path
+from cinedub_diffusers.training_utils import (
+    SILENCE_PEAK,
+    STFT_RESOLUTIONS,
+    EpochSampler,
+    VAETrainingObjective,
+    mel_distance,
+    random_crop,
+    row_generator,
+    si_sdr,
+    stft_magnitude,
+)
+
+AUDIO_SUFFIXES = (".wav", ".flac", ".ogg", ".mp3", ".m4a")
+MANIFEST_KEYS = ("wav", "mix_wav", "speech_wav", "sfx_wav")
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--train_data", required=True, help="a folder of audio files, or a JSONL manifest")
+    parser.add_argument(
+        "--manifest_keys", default=",".join(MANIFEST_KEYS), help="manifest columns naming audio files to train on"
+    )
+    parser.add_argument("--output_dir", required=True, help="the VAE folder to write (plus checkpoints and logs)")
+    start = parser.add_mutually_exclusive_group()
+    start.add_argument("--vae_config", help="JSON config of an AutoencoderOobleck to train from random weights")
+    start.add_argument("--pretrained_model_name_or_path", help="a pipeline (or VAE) folder whose VAE to fine-tune")
+    parser.add_argument("--into_pipeline", help="after training, make this pipeline folder's vae the trained one")
+    parser.add_argument("--segment_seconds", type=float, default=1.0, help="training crop length")
+    parser.add_argument("--holdout", type=int, default=4, help="clips kept out of training and scored at the end")
+    parser.add_argument("--max_train_steps", type=int, required=True)
+    parser.add_argument("--train_batch_size", type=int, default=8)
+    parser.add_argument("--gradient_accumulation_steps", type=int, default=1)
+    parser.add_argument("--learning_rate", type=float, default=1e-4)
+    parser.add_argument("--lr_scheduler", default="constant_with_warmup")
+    parser.add_argument("--lr_warmup_steps", type=int, default=0)
+    parser.add_argument("--max_grad_norm", type=float, default=1.0)
+    parser.add_argument("--stft_weight", type=float, default=1.0)
+    parser.add_argument("--l1_weight", type=float, default=1.0)
+    parser.add_argument("--kl_weight", type=float, default=1e-4)
+    parser.add_argument("--adversarial_weight", type=float, default=0.0, help="0 (default): no discriminator")
+    parser.add_argument("--mixed_precision", choices=("no", "fp16", "bf16"), default=None)
+    parser.add_argument("--checkpointing_steps", type=int, default=500)
+    parser.add_argument("--resume_from_checkpoint", default=None, help="a checkpoint folder, or 'latest'")
+    parser.add_argument("--report_to", choices=("tensorboard", "wandb", "none"), default="none")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--overwrite", action="store_true", help="replace a non-empty --into_pipeline vae")
+    args = parser.parse_args(argv)
+    for name in ("max_train_steps", "train_batch_size", "gradient_accumulation_steps", "checkpointing_steps"):
+        if getattr(args, name) < 1:
+            parser.error(f"--{name} must be at least 1")
+    if args.segment_seconds <= 0:
+        parser.error("--segment_seconds must be positive")
+    return args
+
+
+def audio_files(source: Path, keys: list[str]) -> list[Path]:
+    """The audio files of a folder (recursively, sorted) or of a manifest's `keys` columns (in row order)."""
+    if source.is_dir():
+        files = sorted(p for p in source.rglob("*") if p.suffix.lower() in AUDIO_SUFFIXES)
+    elif source.is_file():
+        files = []
+        for line in source.read_text().splitlines():
+            if line.strip():
+                row = json.loads(line)
+                files += [resolve_path(row[k], source.parent, k) for k in keys if row.get(k)]
+    else:
+        raise FileNotFoundError(f"--train_data: no such folder or manifest: {source}")
+    if not files:
+        raise ValueError(f"--train_data: no audio files in {source} (looked for {', '.join(AUDIO_SUFFIXES)})")
+    return files
+
+
+class CropDataset(torch.utils.data.Dataset):
+    """Clips in memory; item i of epoch e is a crop drawn from `row_generator(seed, e, i)` (set `.epoch`)."""
+
+    def __init__(self, clips: list[np.ndarray], samples: int, seed: int):
+        self.clips, self.samples, self.seed, self.epoch = clips, samples, seed, 0
+
+    def __len__(self) -> int:
+        return len(self.clips)
+
+    def __getitem__(self, i: int) -> dict:
+        generator = row_generator(self.seed, self.epoch, i)
+        crop = random_crop(self.clips[i], self.samples, generator)
+        return {"wave": torch.from_numpy(np.ascontiguousarray(crop))[None], "index": i, "epoch": self.epoch}
+
+
+class STFTDiscriminator(torch.nn.Module):
+    """A small multi-resolution discriminator on log-magnitude spectrograms (one conv stack per resolution)."""
+
+    def __init__(self, resolutions=STFT_RESOLUTIONS[1:4], channels: int = 16):
+        super().__init__()
+        self.resolutions = resolutions
+        self.stacks = torch.nn.ModuleList(
+            torch.nn.ModuleList(
+                [
+                    torch.nn.Conv2d(1, channels, (3, 9), padding=(1, 4)),
+                    torch.nn.Conv2d(channels, channels, (3, 9), stride=(1, 2), padding=(1, 4)),
+                    torch.nn.Conv2d(channels, channels, (3, 9), stride=(1, 2), padding=(1, 4)),
+                    torch.nn.Conv2d(channels, 1, (3, 3), padding=(1, 1)),
+                ]
+            )
+            for _ in resolutions
+        )
+
+    def forward(self, wave: torch.Tensor) -> list[list[torch.Tensor]]:
+        """Per resolution, the feature maps of each layer (the last is the logit map); `wave` is `[B, N]`."""
+        outputs = []
+        for (n_fft, hop), stack in zip(self.resolutions, self.stacks):
+            x = torch.log(stft_magnitude(wave, n_fft, hop).clamp_min(1e-5))[:, None].transpose(2, 3)
+            features = []
+            for i, conv in enumerate(stack):
+                x = conv(x)
+                if i < len(stack) - 1:
+                    x = F.leaky_relu(x, 0.1)
+                features.append(x)
+            outputs.append(features)
+        return outputs
+
+
+@torch.no_grad()
+def score(vae: AutoencoderOobleck, clips: list[np.ndarray], device) -> dict:
+    """SI-SDR (dB) and log-mel distance of posterior-mean reconstructions of whole clips: mean and per clip."""
+    hop = int(np.prod(vae.config.downsampling_ratios))
+    sdr, mel = [], []
+    for clip in clips:
+        wave = torch.from_numpy(np.pad(clip, (0, -len(clip) % hop)))[None, None].to(device)
+        decoded = vae.decode(vae.encode(wave).latent_dist.mean).sample[..., : wave.shape[-1]]
+        sdr.append(float(si_sdr(decoded[:, 0].float(), wave[:, 0])[0]))
+        mel.append(float(mel_distance(decoded[:, 0].float(), wave[:, 0], vae.config.sampling_rate)[0]))
+    return {"si_sdr_db": float(np.mean(sdr)), "mel_distance": float(np.mean(mel)), "clips": len(clips),
+            "si_sdr_db_per_clip": sdr, "mel_distance_per_clip": mel}  # fmt: skip
+
+
+def initial_vae(args) -> AutoencoderOobleck:
+    if args.vae_config:
+        return AutoencoderOobleck.from_config(json.loads(Path(args.vae_config).read_text()))
+    if args.pretrained_model_name_or_path:
+        folder = Path(args.pretrained_model_name_or_path)
+        subfolder = "vae" if (folder / "vae").is_dir() else None
+        return AutoencoderOobleck.from_pretrained(args.pretrained_model_name_or_path, subfolder=subfolder)
+    raise ValueError("give --vae_config (train from random weights) or --pretrained_model_name_or_path (fine-tune)")
+
+
+def check_pipeline_target(pipeline: Path, latent_channels: int, overwrite: bool) -> None:
+    """Refuse, before training, a `--into_pipeline` that is no pipeline, takes other latents, or has a VAE to keep."""
+    transformer_config = pipeline / "transformer" / "config.json"
+    if not transformer_config.is_file():
+        raise FileNotFoundError(f"--into_pipeline: {pipeline} is not a pipeline folder (no transformer/config.json)")
+    channels = json.loads(transformer_config.read_text())["in_channels"]
+    if channels != latent_channels:
+        raise ValueError(
+            f"--into_pipeline: the transformer takes {channels} latent channels but the VAE makes {latent_channels}"
+        )
+    if (pipeline / "vae").is_dir() and not overwrite:
+        raise ValueError(f"--into_pipeline: {pipeline / 'vae'} exists; pass --overwrite to replace it")
+
+
+def place_into_pipeline(vae_dir: Path, pipeline: Path) -> None:
+    """Copy the trained VAE into `pipeline/vae`, staged: a failure leaves the old one."""
+    with staged_folder(pipeline / "vae") as tmp:
+        for name in ("config.json", "diffusion_pytorch_model.safetensors"):
+            shutil.copy2(vae_dir / name, tmp / name)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    output_dir = Path(args.output_dir)
+    accelerator = Accelerator(
+        gradient_accumulation_steps=args.gradient_accumulation_steps,
+        mixed_precision=args.mixed_precision,
+        log_with=None if args.report_to == "none" else args.report_to,
+        project_config=ProjectConfiguration(project_dir=str(output_dir), logging_dir=str(output_dir / "logs")),
+    )
+    set_seed(args.seed)
+    files = audio_files(Path(args.train_data), args.manifest_keys.split(","))
+    clips = [
+        clip for f in files if np.abs(clip := load_audio(f, argument="--train_data")).max(initial=0) >= SILENCE_PEAK
+    ]
+    if not clips:
+        raise ValueError(f"--train_data: every audio file in {args.train_data} is silent")
+    if args.holdout >= len(clips):
+        raise ValueError(f"--holdout {args.holdout} leaves no training clip out of {len(clips)}")
+    holdout, train = clips[: args.holdout], clips[args.holdout :]
+    vae = initial_vae(args).float().train()
+    if vae.config.sampling_rate != SAMPLE_RATE or vae.config.audio_channels != 1:
+        raise ValueError(f"the VAE must be mono at {SAMPLE_RATE} Hz (CineDub's audio), got {dict(vae.config)}")
+    if args.into_pipeline:
+        check_pipeline_target(Path(args.into_pipeline), vae.config.decoder_input_channels, args.overwrite)
+
+    objective = VAETrainingObjective(vae, args.stft_weight, args.l1_weight, args.kl_weight)
+    hop = int(np.prod(vae.config.downsampling_ratios))
+    crop = math.ceil(args.segment_seconds * SAMPLE_RATE / hop) * hop  # whole latent frames
+    dataset = CropDataset(train, crop, args.seed)
+    sampler = EpochSampler(len(dataset), args.seed)
+    dataloader = torch.utils.data.DataLoader(dataset, batch_size=args.train_batch_size, sampler=sampler)
+    optimizer = torch.optim.AdamW(vae.parameters(), lr=args.learning_rate, betas=(0.8, 0.99))
+    lr_scheduler = get_scheduler(
+        args.lr_scheduler, optimizer, num_warmup_steps=args.lr_warmup_steps * accelerator.num_processes,
+        num_training_steps=args.max_train_steps * accelerator.num_processes,
+    )  # fmt: skip
+    models = [objective, optimizer, dataloader, lr_scheduler]
+    discriminator = None
+    if args.adversarial_weight > 0:
+        discriminator = STFTDiscriminator()
+        disc_optimizer = torch.optim.AdamW(discriminator.parameters(), lr=args.learning_rate, betas=(0.8, 0.99))
+        models += [discriminator, disc_optimizer]
+    prepared = accelerator.prepare(*models)
+    objective, optimizer, dataloader, lr_scheduler = prepared[:4]
+    if discriminator is not None:
+        discriminator, disc_optimizer = prepared[4:]
+    if accelerator.is_main_process:
+        accelerator.init_trackers("cinedub-vae", config={k: v for k, v in vars(args).items() if v is not None})
+
+    global_step = 0
+    if args.resume_from_checkpoint:
+        found = sorted(output_dir.glob("checkpoint-*"), key=lambda p: int(p.name.split("-")[1]))
+        checkpoint = (found[-1] if found else None) if args.resume_from_checkpoint == "latest" else Path(
+            args.resume_from_checkpoint)  # fmt: skip
+        if checkpoint is not None:
+            accelerator.load_state(str(checkpoint))
+            global_step = int(checkpoint.name.split("-")[1])
+    log_path = output_dir / "train_log.jsonl"
+    if accelerator.is_main_process:
+        output_dir.mkdir(parents=True, exist_ok=True)
+        kept = [line for line in log_path.read_text().splitlines() if json.loads(line)["step"] <= global_step] \
+            if log_path.is_file() and global_step else []  # fmt: skip
+        log_path.write_text("".join(line + "\n" for line in kept))
+
+    steps_per_epoch = math.ceil(len(dataloader) / args.gradient_accumulation_steps)
+    epoch, skip = global_step // steps_per_epoch, (global_step % steps_per_epoch) * args.gradient_accumulation_steps
+    bar = tqdm(total=args.max_train_steps, initial=global_step, desc="VAE steps",
+               disable=not accelerator.is_local_main_process)  # fmt: skip
+    latent_frames = crop // hop
+    while global_step < args.max_train_steps:
+        sampler.epoch = dataset.epoch = epoch
+        batches = accelerator.skip_first_batches(dataloader, skip) if skip else dataloader
+        skip = 0
+        for batch in batches:
+            waves = batch["wave"]
+            noise = torch.stack([torch.randn(vae.config.decoder_input_channels, latent_frames,
+                                             generator=row_generator(args.seed + 1, epoch, int(i)))
+                                 for i in batch["index"]]).to(waves)  # fmt: skip
+            with accelerator.accumulate(objective):
+                loss, parts = objective(waves, noise)
+                if discriminator is not None:
+                    decoded = (
+                        accelerator.unwrap_model(objective)
+                        .vae.decode(accelerator.unwrap_model(objective).vae.encode(waves).latent_dist.mean)
+                        .sample[..., : waves.shape[-1]]
+                    )
+                    fake, real = discriminator(decoded[:, 0]), discriminator(waves[:, 0])
+                    adversarial = sum(F.relu(1 - f[-1]).mean() for f in fake) / len(fake)
+                    matching = sum(F.l1_loss(a, b.detach()) for fr, rr in zip(fake, real) for a, b in zip(fr, rr))
+                    loss = loss + args.adversarial_weight * (adversarial + matching / len(fake))
+                    parts["adversarial"] = adversarial.detach()
+                accelerator.backward(loss)
+                if accelerator.sync_gradients and args.max_grad_norm > 0:
+                    accelerator.clip_grad_norm_(objective.parameters(), args.max_grad_norm)
+                optimizer.step()
+                lr_scheduler.step()
+                optimizer.zero_grad()
+                if discriminator is not None:
+                    fake, real = discriminator(decoded[:, 0].detach()), discriminator(waves[:, 0])
+                    disc_loss = sum(F.relu(1 + f[-1]).mean() + F.relu(1 - r[-1]).mean() for f, r in zip(fake, real))
+                    accelerator.backward(disc_loss / len(fake))
+                    disc_optimizer.step()
+                    disc_optimizer.zero_grad()
+            if not accelerator.sync_gradients:
+                continue
+            global_step += 1
+            bar.update()
+            values = accelerator.reduce(torch.stack([loss.detach(), *parts.values()]), reduction="mean")
+            record = {"step": global_step, **dict(zip(["loss", *parts], map(float, values)))}
+            record["lr"] = lr_scheduler.get_last_lr()[0]
+            accelerator.log(record, step=global_step)
+            bar.set_postfix(loss=f"{record['loss']:.4f}")
+            if accelerator.is_main_process:
+                with log_path.open("a") as log:
+                    log.write(json.dumps(record) + "\n")
+            if global_step % args.checkpointing_steps == 0 or global_step == args.max_train_steps:
+                accelerator.save_state(str(output_dir / f"checkpoint-{global_step}"))
+            if global_step >= args.max_train_steps:
+                break
+        epoch += 1
+    bar.close()
+
+    accelerator.wait_for_everyone()
+    if accelerator.is_main_process:
+        trained = accelerator.unwrap_model(objective).vae.eval()
+        metrics = {"holdout": score(trained, holdout, accelerator.device)}
+        metrics["train_sample"] = score(trained, train[: args.holdout], accelerator.device)
+        trained.save_pretrained(str(output_dir))
+        (output_dir / "metrics.json").write_text(json.dumps(metrics, indent=2))
+        results = {"held-out SI-SDR (dB)": round(metrics["holdout"]["si_sdr_db"], 2),
+                   "held-out log-mel distance": round(metrics["holdout"]["mel_distance"], 4)}  # fmt: skip
+        hyperparameters = {k: v for k, v in vars(args).items() if isinstance(v, int | float | str | bool | type(None))}
+        (output_dir / "README.md").write_text(
+            vae_model_card(
+                base_model=args.pretrained_model_name_or_path,
+                hyperparameters=hyperparameters,
+                num_train_clips=len(train),
+                num_steps=global_step,
+                results=results,
+            )  # fmt: skip
+        )
+        accelerator.print(f"held-out: SI-SDR {results['held-out SI-SDR (dB)']} dB, "
+                          f"log-mel distance {results['held-out log-mel distance']}")  # fmt: skip
+        if args.into_pipeline:
+            place_into_pipeline(output_dir, Path(args.into_pipeline))
+    accelerator.end_training()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
