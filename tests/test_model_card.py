@@ -60,6 +60,10 @@ def test_base_model_and_relation_follow_the_kind():
     assert cards["scratch"]["component_licenses"]["transformer"] == "other"  # the trainer's weights, not the release
     assert cards["lora"]["base_model"] == "org/cinedub-synth" and cards["lora"]["base_model_relation"] == "adapter"
     assert "lora" in cards["lora"]["tags"] and cards["lora"]["datasets"] == ["cinedub-synth"]
+    # the release's DiT licence only where the base is the release; another base's DiT and VAE are that model's
+    assert cards["trained"]["component_licenses"]["transformer"] == "see Dalision/cinedub"
+    assert cards["lora"]["component_licenses"]["transformer"] == "other"
+    assert "from `org/cinedub-synth`: its licence" in _cards()["lora"]
 
 
 def test_training_details_and_results_are_in_the_body_without_secrets():

@@ -201,16 +201,23 @@ def _render(
     return str(card)
 
 
-def _licenses(components: Iterable[str], trained_by_you: Iterable[str] = ()) -> dict[str, tuple[str, str]]:
+def _licenses(
+    components: Iterable[str], trained_by_you: Iterable[str] = (), derived_from: str | None = None
+) -> dict[str, tuple[str, str]]:
     """The licence of each component; `trained_by_you` are weights the card's author trained (their licence is the
-    author's to state)."""
+    author's to state); with `derived_from` (a base other than the release) the DiT and VAE are that model's."""
     mine = set(trained_by_you)
-    return {
-        name: ("other", "trained from scratch with cinedub-diffusers: the licence its author states")
-        if name in mine
-        else LICENSES.get(name, ("other", "see the component's source"))
-        for name in components
-    }
+    derived = derived_from not in (None, SOURCE_REPO)
+    licenses = {}
+    for name in components:
+        if name in mine:
+            licenses[name] = ("other", "trained from scratch with cinedub-diffusers: the licence its author states")
+        elif derived and name in ("transformer", "vae"):
+            licenses[name] = ("other", f"from `{derived_from}`: its licence (the CineDub release's where it descends "
+                                       f"from {SOURCE_REPO})")  # fmt: skip
+        else:
+            licenses[name] = LICENSES.get(name, ("other", "see the component's source"))
+    return licenses
 
 
 def converted_model_card(checkpoint: str, use_ema: bool, dtype: str, components: list[str], num_parameters: int) -> str:
@@ -263,7 +270,7 @@ def trained_model_card(
         f"`--stage {stage}`).",
         facts=[("base model", f"`{base_model}`" if base_model else "none (from scratch)"), ("stage", stage)],
         snippet=_pipeline_snippet(),
-        licenses=_licenses(components, () if base_model else ("transformer",)),
+        licenses=_licenses(components, () if base_model else ("transformer",), derived_from=base_model),
         base_model=base_model,
         base_model_relation="finetune",
         tags=["diffusers-training", f"stage-{stage}"],
@@ -304,7 +311,7 @@ def lora_model_card(
             ("target modules", targets),
         ],
         snippet=_pipeline_snippet(base, lora=True),
-        licenses=_licenses(ALL_COMPONENTS),
+        licenses=_licenses(ALL_COMPONENTS, derived_from=base_model),
         base_model=base_model,
         base_model_relation="adapter",
         tags=["lora", "diffusers-training", "speaker-adaptation"],
