@@ -12,6 +12,7 @@ from cinedub_diffusers.model_card import (
     fused_model_card,
     lora_model_card,
     trained_model_card,
+    vae_model_card,
 )
 from cinedub_diffusers.testing import make_test_video, tiny_pipeline
 
@@ -112,3 +113,12 @@ def test_usage_snippet_runs(tmp_path):
     scope: dict = {}
     exec(compile(code, "snippet", "exec"), scope)  # noqa: S102 - the card's own snippet
     assert scope["audio"].shape == (1, 16000)
+
+
+def test_vae_card_has_one_runnable_snippet(tmp_path):
+    text = vae_model_card(base_model=None, hyperparameters={"learning_rate": 1e-4}, num_train_clips=3, num_steps=4)
+    assert text.count("```python") == 1 and ModelCard(text).data.component_licenses == {"vae": "other"}
+    tiny_pipeline().vae.save_pretrained(tmp_path / "vae")
+    scope: dict = {}
+    exec(_snippet(text).replace(model_card.MODEL_PATH, str(tmp_path / "vae")), scope)  # noqa: S102
+    assert type(scope["vae"]).__name__ == "AutoencoderOobleck"

@@ -372,9 +372,8 @@ def vae_model_card(
         summary=f"A 16 kHz mono waveform VAE {origin} with `cinedub-diffusers` (`training/train_vae.py`: "
         "multi-resolution STFT + waveform L1 + KL). Put it into a pipeline with `--into_pipeline`.",
         facts=[("base model", f"`{base_model}`" if base_model else "none (from scratch)")],
-        snippet="```python\nfrom diffusers import AutoencoderOobleck\n\n"
-        'vae = AutoencoderOobleck.from_pretrained("path/to/this/folder")\n```',
-        licenses=_licenses(["vae"], () if base_model else ("vae",)),
+        snippet=f'from diffusers import AutoencoderOobleck\n\nvae = AutoencoderOobleck.from_pretrained("{MODEL_PATH}")',
+        licenses=_licenses(["vae"], () if base_model else ("vae",), derived_from=base_model),
         base_model=base_model,
         base_model_relation="finetune",
         tags=["diffusers-training", "vae"],
