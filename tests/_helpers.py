@@ -213,3 +213,30 @@ def tiny_open_clip_state_dict(seed: int = 0) -> dict[str, torch.Tensor]:
             p + "mlp.c_proj.weight": r(WIDTH, 4 * WIDTH), p + "mlp.c_proj.bias": r(WIDTH),
         })  # fmt: skip
     return sd
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# The training scripts, run in this process
+# ----------------------------------------------------------------------------------------------------------------------
+
+
+def training_script(name: str):
+    """`training/<name>.py` as a module (the scripts are not a package)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(name, REPO_ROOT / "training" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def run_training_script(script: str, *argv: str, entry=None):
+    """Run a training script's `main(argv)` (or `entry(argv)`) in this process with a fresh accelerate state; `main`
+    must return 0, `entry`'s result is returned."""
+    from accelerate.state import AcceleratorState, GradientState, PartialState
+
+    for state in (AcceleratorState, GradientState, PartialState):
+        state._reset_state()
+    if entry is not None:
+        return entry(list(argv))
+    assert training_script(script).main(list(argv)) == 0

@@ -3,7 +3,6 @@ real (a few steps of each stage, exact resume, two processes against one, the ou
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
 import subprocess
@@ -15,6 +14,8 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
+from _helpers import run_training_script as _run
+from _helpers import training_script as _script
 from cinedub_diffusers import CineDubPipeline
 from cinedub_diffusers.pipelines.pipeline_cinedub import CineDubPipeline as _Pipeline
 from cinedub_diffusers.synthetic import SynthOptions, generate_corpus
@@ -35,22 +36,6 @@ from cinedub_diffusers.training_utils import (
 )
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def _script(name: str):
-    spec = importlib.util.spec_from_file_location(name, ROOT / "training" / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-def _run(script: str, *argv: str) -> None:
-    """Run a training script's `main` in this process (a fresh accelerate state each time)."""
-    from accelerate.state import AcceleratorState, GradientState, PartialState
-
-    for state in (AcceleratorState, GradientState, PartialState):
-        state._reset_state()
-    assert _script(script).main(list(argv)) == 0
 
 
 def _weights(folder: Path) -> dict[str, torch.Tensor]:
