@@ -10,6 +10,7 @@ import pytest
 import safetensors.torch
 import soundfile as sf
 import torch
+from diffusers.training_utils import _collate_lora_metadata
 from huggingface_hub import ModelCard
 from peft import LoraConfig
 from peft.tuners.tuners_utils import BaseTunerLayer
@@ -81,7 +82,13 @@ def saved_lora(tmp_path_factory, video):
     """A saved adapter with alpha != rank, and the output of the pipeline that trained it."""
     pipe = _pipe()
     _add_lora(pipe, rank=4, alpha=16.0)
-    return _save(pipe, tmp_path_factory.mktemp("adapter")), _run(pipe, video)
+    folder = tmp_path_factory.mktemp("adapter")
+    CineDubPipeline.save_lora_weights(  # exactly as diffusers' training scripts call it
+        folder,
+        transformer_lora_layers=get_peft_model_state_dict(pipe.transformer),
+        **_collate_lora_metadata({"transformer": pipe.transformer}),
+    )
+    return folder, _run(pipe, video)
 
 
 def test_save_then_load_gives_identical_outputs_and_alpha(saved_lora, base_output, video):
