@@ -10,6 +10,7 @@ import os
 import pathlib
 import pickle
 import re
+import zipfile
 from collections.abc import Callable
 from pathlib import Path
 
@@ -22,6 +23,9 @@ from torch.torch_version import TorchVersion
 ARGUMENTS = ("checkpoint", "model_config", "output", "overwrite", "use_ema", "dtype", "text_encoder",
              "audio_text_encoder", "image_encoder", "video_encoder", "image_size")  # fmt: skip
 _PLACEHOLDER = re.compile(r"\{(" + "|".join(ARGUMENTS) + r")\}")
+
+# Converted folders are written in shards of at most this size: saving holds one shard's bytes at a time.
+MAX_SHARD_SIZE = "1GB"
 
 # Types a Lightning checkpoint legitimately holds besides tensors and builtins (rebuilt without running code).
 _CHECKPOINT_TYPES = [collections.defaultdict, argparse.Namespace, pathlib.PosixPath, pathlib.WindowsPath, TorchVersion]
@@ -56,7 +60,7 @@ def load_checkpoint(path: str | os.PathLike, argument: str = "checkpoint") -> di
         return load_file(str(path))
     try:
         with torch.serialization.safe_globals(_CHECKPOINT_TYPES):
-            checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+            checkpoint = _torch_load(path)
     except pickle.UnpicklingError as error:
         raise ConversionError(
             f"refusing to load {path}: it holds pickled objects that would run code when loaded "
@@ -70,6 +74,15 @@ def load_checkpoint(path: str | os.PathLike, argument: str = "checkpoint") -> di
     if not isinstance(state_dict, dict):
         raise ConversionError(f"{path} holds no state dict", argument)
     return state_dict
+
+
+def _torch_load(path: Path):
+    """`torch.load(weights_only=True)`, memory-mapped where the format allows (a zip checkpoint, what torch.save has
+    written since 1.6): a tensor's bytes are read only when used, so the tower not converted (EMA or training) is
+    never read and the tensors converted are read as they are written."""
+    if zipfile.is_zipfile(path):
+        return torch.load(path, map_location="cpu", weights_only=True, mmap=True)
+    return torch.load(path, map_location="cpu", weights_only=True)  # the legacy tar / pickle format
 
 
 class _Source:
@@ -134,7 +147,7 @@ class _Target:
         tensor = self.source.take(src)
         if tensor is not None:
             for dst, part in zip(dsts, tensor.chunk(len(dsts), dim=0)):
-                self.tensors[dst] = part.clone()
+                self.tensors[dst] = part  # a view (row blocks are contiguous): no copy of the checkpoint's bytes
                 self.origin[dst] = (src, list(tensor.shape))
 
     def load_into(self, model: torch.nn.Module, mismatch: str = "the checkpoint's tensors disagree in size") -> None:

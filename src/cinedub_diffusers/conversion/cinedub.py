@@ -15,7 +15,7 @@ from pathlib import Path
 import torch
 
 from .._files import check_output_folder, is_hub_repo_id, staged_folder
-from ._source import ConversionError, _Source, _Target, load_checkpoint
+from ._source import MAX_SHARD_SIZE, ConversionError, _Source, _Target, load_checkpoint
 from .clip import convert_clip_state_dict
 from .synchformer import convert_synchformer_state_dict
 
@@ -458,6 +458,6 @@ def convert(
         num_parameters=sum(p.numel() for p in transformer.parameters()),
     )
     with staged_folder(output) as tmp:
-        pipe.save_pretrained(tmp)
+        pipe.save_pretrained(tmp, max_shard_size=MAX_SHARD_SIZE)
         (tmp / "README.md").write_text(card)
     return output

@@ -9,7 +9,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from .._files import check_output_folder, staged_folder
-from ._source import ConversionError, load_checkpoint
+from ._source import MAX_SHARD_SIZE, ConversionError, load_checkpoint
 from .cinedub import DTYPES, convert
 from .clip import convert_clip_state_dict
 from .synchformer import convert_synchformer_state_dict
@@ -74,7 +74,7 @@ def _convert_tower(args: argparse.Namespace, convert_tower: Callable) -> int:
         except ConversionError as error:
             raise error.about("checkpoint") from None
         with staged_folder(output) as tmp:
-            model.save_pretrained(tmp)
+            model.save_pretrained(tmp, max_shard_size=MAX_SHARD_SIZE)
     except ValueError as error:
         return _fail(error)
     print(f"wrote {output}")
