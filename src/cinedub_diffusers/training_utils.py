@@ -771,34 +771,10 @@ def save_checkpoint(accelerator, args: argparse.Namespace, step: int) -> None:
     accelerator.save_state(str(output_dir / f"checkpoint-{step}"))
 
 
-def train_loop(
-    accelerator,
-    args: argparse.Namespace,
-    objective: torch.nn.Module,
-    optimizer,
-    dataloader,
-    lr_scheduler,
-    sampler,
-    *,
-    project_name: str,
-    on_step: Callable[[], None] | None = None,
-    validate: Callable[[int], None] | None = None,
-    sources: Sequence[str] = (),
-) -> int:
-    """Resume (`--resume_from_checkpoint`), then train the prepared `objective` to `--max_train_steps`; returns the
-    last step.
-
-    Per optimisation step: `on_step()` (e.g. an EMA update), one line of `OUTPUT_DIR/train_log.jsonl` and the tracker
-    (the mean loss, the loss per task and, for rows with a `source` among `sources`, per source), a checkpoint every
-    `--checkpointing_steps` and at the end, and `validate(step)` on the main process every `--validation_steps`.
-    Batches resume mid-epoch where the checkpoint stopped, so a resumed run continues bit for bit.
-    """
+def resume_training(accelerator, args: argparse.Namespace) -> int:
+    """Load the state of `--resume_from_checkpoint` (a folder, or 'latest') if any; `OUTPUT_DIR/train_log.jsonl` is
+    cut to the steps before it (emptied for a new run). Returns the step to continue from (0: a new run)."""
     output_dir = Path(args.output_dir)
-    steps_per_epoch = math.ceil(len(dataloader) / args.gradient_accumulation_steps)
-    if accelerator.is_main_process:
-        tracked = {k: v for k, v in vars(args).items() if isinstance(v, int | float | str | bool)}
-        accelerator.init_trackers(project_name, config=tracked)
-
     global_step = 0
     if args.resume_from_checkpoint:
         checkpoint = find_checkpoint(output_dir, args.resume_from_checkpoint)
@@ -814,6 +790,36 @@ def train_loop(
         kept = [line for line in log_path.read_text().splitlines() if json.loads(line)["step"] <= global_step] \
             if log_path.is_file() and global_step else []  # fmt: skip
         log_path.write_text("".join(line + "\n" for line in kept))
+    return global_step
+
+
+def train_loop(
+    accelerator,
+    args: argparse.Namespace,
+    objective: torch.nn.Module,
+    optimizer,
+    dataloader,
+    lr_scheduler,
+    sampler,
+    *,
+    project_name: str,
+    on_step: Callable[[], None] | None = None,
+    validate: Callable[[int], None] | None = None,
+    sources: Sequence[str] = (),
+) -> int:
+    """Resume (`resume_training`), then train the prepared `objective` to `--max_train_steps`; returns the last step.
+
+    Per optimisation step: `on_step()` (e.g. an EMA update), one line of `OUTPUT_DIR/train_log.jsonl` and the tracker
+    (the mean loss, the loss per task and, for rows with a `source` among `sources`, per source), a checkpoint every
+    `--checkpointing_steps` and at the end, and `validate(step)` on the main process every `--validation_steps`.
+    Batches resume mid-epoch where the checkpoint stopped, so a resumed run continues bit for bit.
+    """
+    steps_per_epoch = math.ceil(len(dataloader) / args.gradient_accumulation_steps)
+    if accelerator.is_main_process:
+        tracked = {k: v for k, v in vars(args).items() if isinstance(v, int | float | str | bool)}
+        accelerator.init_trackers(project_name, config=tracked)
+    global_step = resume_training(accelerator, args)
+    log_path = Path(args.output_dir) / "train_log.jsonl"
 
     from tqdm.auto import tqdm
 
