@@ -4,8 +4,8 @@
 Built as diffusers' own single-denoiser loaders are (`SanaLoraLoaderMixin`, `SD3LoraLoaderMixin`): adapters live on
 the `transformer` (peft), files are diffusers' `pytorch_lora_weights.safetensors` with the peft config in the
 safetensors header (so `lora_alpha != r` reloads identically). `set_adapters`, `fuse_lora` / `unfuse_lora`,
-`unload_lora_weights`, `disable_lora` / `enable_lora`, `get_active_adapters` and `delete_adapters` come from
-`LoraBaseMixin`; the scale of a call is `pipe(..., attention_kwargs={"scale": s})`.
+`unload_lora_weights`, `disable_lora` / `enable_lora`, `get_active_adapters` and `delete_adapters` are
+`LoraBaseMixin`'s; the scale of a call is `pipe(..., attention_kwargs={"scale": s})`.
 
 On top of diffusers this adds what a CineDub speaker adapter needs:
 
@@ -13,9 +13,10 @@ On top of diffusers this adds what a CineDub speaker adapter needs:
   inside peft), and `check_target_modules` for a training script's `--target_modules`;
 - the trained meta tokens (`condition_embedder.audio_meta_token` / `transcript_meta_token`), which are whole
   parameters, not low-rank deltas, so LoRA files cannot hold them: `save_lora_weights(..., meta_tokens=...)` writes
-  them to `cinedub_meta_tokens.safetensors` beside the adapter, `load_lora_weights` loads them back when present,
-  and `unload_lora_weights` restores the originals (unless the LoRA was fused: then they stay, like the fused
-  weights). The last adapter loaded with meta tokens sets them.
+  them to `cinedub_meta_tokens.safetensors` beside the adapter, and `load_lora_weights` loads them back when
+  present. They belong to the adapter that loaded them (the last one loaded with meta tokens wins):
+  `unload_lora_weights`, or `delete_adapters` of that adapter, restores the originals, unless the LoRA was fused
+  (then they stay, like the fused weights).
 """
 
 from __future__ import annotations
