@@ -392,6 +392,7 @@ def read_frames(
     duration: float | None = None,
     argument: str = "video",
     transforms: Mapping[float, Callable[[np.ndarray], np.ndarray]] | None = None,
+    start: float = 0.0,
 ) -> dict[float, np.ndarray]:
     """Decode once and sample frames at each rate exactly as the released reader does (moviepy 1.0.3 on ffmpeg):
     ticks `t = i / rate` for `i < int(duration * rate)`, `duration` defaulting to `video_duration(path)`; tick t takes
@@ -403,61 +404,100 @@ def read_frames(
     `transforms` maps a rate to a function from one uint8 `[H, W, 3]` RGB frame to a fixed-shape array (a resize, say),
     applied as frames are decoded, so memory stays bounded by the outputs. Returns `{rate: [n, H, W, 3] uint8}`, or the
     transformed frames stacked for the rates with a transform.
+
+    With `start`, the ticks are `t = start + i / rate` for `i < int((duration - start) * rate)`: the window from `start`
+    to `duration` of a longer video, each tick taking the frame the whole-video reader takes at t (see
+    `read_frame_windows` for many windows in one decoding pass).
     """
+    return next(read_frame_windows(path, rates, [(start, duration)], argument, transforms))
+
+
+def read_frame_windows(
+    path: str | os.PathLike,
+    rates: tuple[float, ...],
+    windows: Iterable[tuple[float, float | None]],
+    argument: str = "video",
+    transforms: Mapping[float, Callable[[np.ndarray], np.ndarray]] | None = None,
+) -> Iterator[dict[float, np.ndarray]]:
+    """`read_frames` of each `(start, end)` window (`end` None: the video's duration), in one decoding pass: yields
+    each window's `{rate: frames}` as soon as its last tick is decoded, so only the windows in progress (two, where
+    windows overlap) are held in memory. Windows are given in order of their start."""
     transforms = transforms or {}
     path, container = _open_video(path, argument)
     with container:
         stream = container.streams.video[0]
         timeline = _timeline(container, stream)
-        duration = timeline.duration if duration is None else duration
-        if duration is None:
-            raise ValueError(f"{argument}: {path} does not state its duration")
+        spans = []
+        for begin, end in windows:
+            end = timeline.duration if end is None else end
+            if end is None:
+                raise ValueError(f"{argument}: {path} does not state its duration")
+            if spans and begin < spans[-1][0]:
+                raise ValueError(f"{argument}: windows must come in order of their start, got {begin} after {spans[-1]}")
+            spans.append((float(begin), float(end)))
         pipe = _follows_pipe(timeline)
-        wanted: dict[float, list[int]] = {}  # for each rate, the pipe slot each tick reads (non-decreasing)
-        for rate in rates:
-            ticks = []
-            for i in range(int(duration * rate)):
-                t = i / rate
-                if t >= duration:
-                    break
-                ticks.append(int(timeline.fps * t + 0.00001) if pipe else int(t * 1_000_000 + 0.5))
-            wanted[rate] = ticks
-        filled = dict.fromkeys(rates, 0)
-        out: dict[float, np.ndarray] = {}
+        wanted: list[dict[float, list[int]]] = []  # per window and rate, the pipe slot each tick reads (non-decreasing)
+        for begin, end in spans:
+            wanted.append({})
+            for rate in rates:
+                ticks = []
+                for i in range(int((end - begin) * rate)):
+                    t = begin + i / rate
+                    if t >= end:
+                        break
+                    ticks.append(int(timeline.fps * t + 0.00001) if pipe else int(t * 1_000_000 + 0.5))
+                wanted[-1][rate] = ticks
+        filled = [dict.fromkeys(rates, 0) for _ in spans]
+        outs: list[dict[float, np.ndarray]] = [{} for _ in spans]
+        done = 0  # windows handed on so far
 
         def show(decoded: _Decoded, end: int) -> None:  # pipe slots before `end` hold `decoded`
-            for rate, ticks in wanted.items():
-                k = filled[rate]
-                while k < len(ticks) and ticks[k] < end:
-                    image = decoded.image(rate, transforms.get(rate))
-                    if rate not in out:  # written in place: no list of frames, no stacking copy
+            for w in range(done, len(spans)):
+                out = outs[w]
+                for rate, ticks in wanted[w].items():
+                    k = filled[w][rate]
+                    while k < len(ticks) and ticks[k] < end:
+                        image = decoded.image(rate, transforms.get(rate))
+                        if rate not in out:  # written in place: no list of frames, no stacking copy
+                            out[rate] = np.empty((len(ticks), *image.shape), image.dtype)
+                        elif image.shape != out[rate].shape[1:]:
+                            raise ValueError(f"{argument}: {path}: {_describe(stream)}: frame shape changes from "
+                                             f"{out[rate].shape[1:]} to {image.shape} mid-stream")  # fmt: skip
+                        out[rate][k] = image
+                        k += 1
+                    filled[w][rate] = k
+
+        def finish(w: int, last: _Decoded) -> dict[float, np.ndarray]:
+            out = outs[w]
+            for rate, ticks in wanted[w].items():  # past the pipe's end, moviepy repeats the last frame it read
+                k = filled[w][rate]
+                if k < len(ticks):
+                    image = out[rate][k - 1] if k else last.image(rate, transforms.get(rate))
+                    if rate not in out:
                         out[rate] = np.empty((len(ticks), *image.shape), image.dtype)
-                    elif image.shape != out[rate].shape[1:]:
-                        raise ValueError(f"{argument}: {path}: {_describe(stream)}: frame shape changes from "
-                                         f"{out[rate].shape[1:]} to {image.shape} mid-stream")  # fmt: skip
-                    out[rate][k] = image
-                    k += 1
-                filled[rate] = k
+                    out[rate][k:] = image
+                elif rate not in out:  # no ticks at this rate
+                    image = last.image(rate, transforms.get(rate))
+                    out[rate] = np.empty((0, *image.shape), image.dtype)
+            outs[w] = {}
+            return out
 
         last = None
         try:
             for decoded, end in _pipe(container, stream, _slots(container, stream, timeline, tuple(rates))):
                 show(decoded, end)
                 last = decoded
-                if all(filled[rate] == len(wanted[rate]) for rate in rates):
+                while done < len(spans) and all(filled[done][r] == len(wanted[done][r]) for r in rates):
+                    done += 1
+                    yield finish(done - 1, last)
+                if done == len(spans):
                     break
         except av.error.FFmpegError as error:
             raise ValueError(f"{argument}: {path}: {_describe(stream)}: {_av_problem(error)}") from None
         if last is None:
             raise ValueError(f"{argument}: {path}: {_describe(stream)}: no decodable video frames")
-        for rate, ticks in wanted.items():  # past the pipe's end, moviepy repeats the last frame it read for that rate
-            k = filled[rate]  # > 0: tick 0 reads the first output frame
-            if k < len(ticks):
-                out[rate][k:] = out[rate][k - 1]
-            elif rate not in out:  # no ticks at this rate
-                image = last.image(rate, transforms.get(rate))
-                out[rate] = np.empty((0, *image.shape), image.dtype)
-    return out
+        for w in range(done, len(spans)):
+            yield finish(w, last)
 
 
 def _rotated(frame) -> np.ndarray:

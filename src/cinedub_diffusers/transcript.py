@@ -21,6 +21,7 @@ after `strip().lower()` as the released code does.
 
 from __future__ import annotations
 
+import math
 import re
 import warnings
 from collections.abc import Iterable, Sequence
@@ -30,6 +31,7 @@ START, END = "<S>", "<E>"
 NO_TRANSCRIPT = "none_speech"
 NO_SOUND_PROMPT = "clean speech"
 _DELIMITER = re.compile(r"<S>|<E>")
+_SEGMENT_KEYS = {"description", "text", "start", "end", "speaker"}
 
 
 def is_no_transcript(value: str | None) -> bool:
@@ -44,10 +46,18 @@ def is_no_sound_prompt(value: str | None) -> bool:
 
 @dataclass(frozen=True)
 class TranscriptSegment:
-    """One utterance: who speaks and how (`description`), and what is said (`text`)."""
+    """One utterance: who speaks and how (`description`), and what is said (`text`).
+
+    For long videos (`cinedub_diffusers.longform`) a segment may also say when it is spoken (`start` / `end`, seconds
+    on the video's timeline) and by whom (`speaker`, a name that keys reference voices and descriptions). The encoder
+    never reads them: `str()` is the same with or without.
+    """
 
     description: str
     text: str
+    start: float | None = None
+    end: float | None = None
+    speaker: str | None = None
 
     def __post_init__(self):
         if not self.text.strip():
@@ -55,6 +65,17 @@ class TranscriptSegment:
         for part, name in ((self.description, "description"), (self.text, "text")):
             if START in part or END in part:
                 raise ValueError(f"the {name} {part!r} contains a <S> or <E> delimiter")
+        for name in ("start", "end"):
+            value = getattr(self, name)
+            if value is not None and not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
+                raise ValueError(f"segment {self.text!r}: `{name}` must be seconds >= 0, got {value!r}")
+        if self.start is not None and self.end is not None and not self.end > self.start:
+            raise ValueError(f"segment {self.text!r}: `end` ({self.end}) must be after `start` ({self.start})")
+
+    @property
+    def timed(self) -> bool:
+        """Whether the segment says when it is spoken (both `start` and `end`)."""
+        return self.start is not None and self.end is not None
 
     def __str__(self) -> str:
         prefix = f"{self.description.strip()} " if self.description.strip() else ""
@@ -110,9 +131,10 @@ class BundledTranscript:
 
     @classmethod
     def from_value(
-        cls, value: str | BundledTranscript | Iterable[TranscriptSegment | tuple[str, str]]
+        cls, value: str | BundledTranscript | Iterable[TranscriptSegment | tuple[str, str] | dict]
     ) -> BundledTranscript:
-        """Accept a string, a BundledTranscript, or a list of segments or (description, text) pairs."""
+        """Accept a string, a BundledTranscript, or a list of segments, (description, text) pairs or dicts with
+        `text` and optionally `description`, `start`, `end`, `speaker`."""
         if isinstance(value, BundledTranscript):
             return value
         if isinstance(value, str):
@@ -123,8 +145,13 @@ class BundledTranscript:
                 segments.append(item)
             elif isinstance(item, Sequence) and len(item) == 2 and all(isinstance(x, str) for x in item):
                 segments.append(TranscriptSegment(item[0].strip(), item[1].strip()))
+            elif isinstance(item, dict) and isinstance(item.get("text"), str) and set(item) <= _SEGMENT_KEYS:
+                segments.append(TranscriptSegment(**{"description": "", **item}))
             else:
-                raise ValueError(f"transcript entries must be TranscriptSegment or (description, text), got {item!r}")
+                raise ValueError(
+                    "transcript entries must be TranscriptSegment, (description, text) or a dict with 'text' (and "
+                    f"optionally {', '.join(sorted(_SEGMENT_KEYS - {'text'}))}), got {item!r}"
+                )
         return cls(tuple(segments))
 
     def __str__(self) -> str:
