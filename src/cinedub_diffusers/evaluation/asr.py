@@ -37,29 +37,34 @@ def _one_or_more(jsgf: str) -> str:
 
 
 class PocketSphinx:
-    """pocketsphinx with its bundled en-us model; `grammar` is JSGF text, or None for the bundled language model."""
+    """pocketsphinx with its bundled en-us model; `grammar` is JSGF text, or None for the bundled language model.
+
+    Each call decodes with a fresh decoder: pocketsphinx carries noise, normalisation and dither state from one
+    utterance to the next, so the same audio would otherwise read differently depending on what came before.
+    """
 
     def __init__(self, grammar: str | None = None):
         from pocketsphinx import Decoder
 
-        # dither: espeak-like digital silence otherwise gives -inf log energies and a derailed search
-        options = {"samprate": SAMPLE_RATE, "loglevel": "FATAL", "dither": True}
+        # dither (seeded): exact digital silence otherwise gives -inf log energies and a derailed search
+        self._options = {"samprate": SAMPLE_RATE, "loglevel": "FATAL", "dither": True, "seed": 1}
         self.name = "pocketsphinx" + ("+jsgf" if grammar else "")
         self.segmented = True  # decodes speech segments one at a time and joins them (see report.evaluate)
-        if grammar is None:
-            self._decoder = Decoder(**options)
-            return
-        with tempfile.TemporaryDirectory() as folder:
-            path = Path(folder) / "grammar.jsgf"
+        self._folder = tempfile.TemporaryDirectory()
+        if grammar is not None:
+            path = Path(self._folder.name) / "grammar.jsgf"
             path.write_text(_one_or_more(grammar))
-            self._decoder = Decoder(jsgf=str(path), **options)
+            self._options["jsgf"] = str(path)
+        self._decoder_class = Decoder
+        self._decoder_class(**self._options)  # a bad grammar fails here, not at the first clip
 
     def transcribe(self, audio: np.ndarray) -> str:
+        decoder = self._decoder_class(**self._options)
         pcm = (np.clip(np.asarray(audio, np.float32), -1.0, 1.0) * 32767).astype(np.int16)
-        self._decoder.start_utt()
-        self._decoder.process_raw(pcm.tobytes(), full_utt=True)
-        self._decoder.end_utt()
-        hypothesis = self._decoder.hyp()
+        decoder.start_utt()
+        decoder.process_raw(pcm.tobytes(), full_utt=True)
+        decoder.end_utt()
+        hypothesis = decoder.hyp()
         return hypothesis.hypstr if hypothesis is not None else ""
 
 

@@ -163,6 +163,9 @@ def evaluate(generated: str | os.PathLike, manifest: str | os.PathLike, metrics=
         "onset_tolerance_s": sync.ONSET_TOLERANCE,
         "lip_lag_search_s": sync.MAX_LAG,
         "sync": "proxies, not Desync / LSE (see not_computed)",
+        "sim": "cosine of speaker embeddings, generated (trimmed) vs the truth wav (not trimmed), as released",
+        "sim_ref": "per speaker: the generated audio at their true segment times vs their reference voice, averaged "
+        "(without true segments: the whole clip vs each reference)",
     }
     return {"corpus": corpus, "clips": clips, "settings": settings, "not_computed": not_computed, "missing": missing}
 
@@ -203,7 +206,7 @@ def _score_clip(row: _Row, path: Path, metrics, recogniser, encoder, audio_model
         if truth is not None:
             clip["sim"] = similarity(embedding, encoder.embed(truth))  # the truth is not trimmed, as released
         if voices:
-            clip["sim_ref"] = float(np.mean([similarity(embedding, v) for v in voices.values()]))
+            clip["sim_ref"] = _similarity_to_references(row, audio, embedding, encoder, voices)
     if speech and truth is not None and "mcd" in metrics:
         try:
             gen22 = load_audio(path, mcd_lib.MCD_SAMPLE_RATE, seconds=seconds)
@@ -226,6 +229,19 @@ def _score_clip(row: _Row, path: Path, metrics, recogniser, encoder, audio_model
     if errors:
         clip["errors"] = errors
     return {k: _round(v) for k, v in clip.items()}
+
+
+def _similarity_to_references(row: _Row, audio: np.ndarray, embedding, encoder, voices: dict) -> float:
+    """Mean over speakers of the cosine between their reference voice and the generated audio at their true segment
+    times; without true segments, the whole clip against each reference."""
+    spans: dict[str, list[np.ndarray]] = {}
+    for segment in row.row.get("segments") or []:
+        piece = audio[int(segment["start"] * SAMPLE_RATE) : int(segment["end"] * SAMPLE_RATE)]
+        if segment.get("speaker") in voices and len(piece):
+            spans.setdefault(segment["speaker"], []).append(piece)
+    if not spans:
+        return float(np.mean([similarity(embedding, v) for v in voices.values()]))
+    return float(np.mean([similarity(encoder.embed(np.concatenate(p)), voices[s]) for s, p in spans.items()]))
 
 
 def dist_kl(p_truth, p_gen) -> float:
