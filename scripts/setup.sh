@@ -13,4 +13,4 @@ if ! ldconfig -p 2>/dev/null | grep -q libespeak-ng; then
     fi
 fi
 python -m pip install --quiet --disable-pip-version-check "torch==2.13.0"
-python -m pip install --quiet --disable-pip-version-check -e ".[dev,eval]"
+python -m pip install --quiet --disable-pip-version-check -e ".[dev,eval,train]"

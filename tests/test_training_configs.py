@@ -47,8 +47,18 @@ def test_accelerate_launch_runs_both_scripts_with_the_single_config(tmp_path):
                    check=True, capture_output=True)  # fmt: skip
     subprocess.run([*launch, str(REPO_ROOT / "training" / "train_cinedub.py"), "--pretrained_model_name_or_path",
                     str(tmp_path / "tiny"), "--train_data_dir", str(tmp_path / "f"), "--output_dir",
-                    str(tmp_path / "out"), "--stage", "linguistic", "--max_train_steps", "2",
-                    "--num_validation_rows", "0"], check=True, capture_output=True)  # fmt: skip
+                    str(tmp_path / "out"), "--stage", "linguistic", "--max_train_steps", "2", "--report_to",
+                    "tensorboard", "--validation_steps", "2", "--num_validation_rows", "1",
+                    "--validation_inference_steps", "2"], check=True, capture_output=True)  # fmt: skip
     log = [json.loads(line) for line in (tmp_path / "out" / "train_log.jsonl").read_text().splitlines()]
     assert [r["step"] for r in log] == [1, 2]
     assert (tmp_path / "out" / "model_index.json").is_file()
+    # the tracker got the losses and the validation audio; the wav is on disk too
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    events = EventAccumulator(str(next((tmp_path / "out" / "logs").rglob("events.out.tfevents.*")).parent),
+                              size_guidance={"audio": 0, "scalars": 0})  # fmt: skip
+    events.Reload()
+    assert [e.step for e in events.Scalars("loss")] == [1, 2]
+    assert any(tag.startswith("validation/") for tag in events.Tags()["audio"])
+    assert len(list((tmp_path / "out" / "validation").glob("step-000002_*.wav"))) == 1
