@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 from pathlib import Path
 
@@ -12,22 +11,15 @@ import torch
 from diffusers import AutoencoderOobleck
 from huggingface_hub import ModelCard
 
+from _helpers import run_training_script, training_script
 from cinedub_diffusers.media import write_wav
 from cinedub_diffusers.testing import tiny_pipeline
 from cinedub_diffusers.training_utils import mel_distance, multi_resolution_stft_loss, si_sdr
 
-ROOT = Path(__file__).resolve().parents[1]
-
 
 def _main(argv: list[str]) -> int:
-    from accelerate.state import AcceleratorState, GradientState, PartialState
-
-    for state in (AcceleratorState, GradientState, PartialState):
-        state._reset_state()
-    spec = importlib.util.spec_from_file_location("train_vae", ROOT / "training" / "train_vae.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module.main(argv)
+    module = training_script("train_vae")
+    return run_training_script("train_vae", *argv, entry=module.main)
 
 
 def test_si_sdr_is_scale_invariant_and_reads_the_noise_level():
