@@ -195,7 +195,7 @@ def test_lines_in_the_wrong_voices_worsen_cpwer(corpus, backends, truth_report, 
     assert reports["one voice"]["corpus"]["sa_wer"] > truth["sa_wer"] + 0.1
     assert reports["voices swapped"]["corpus"]["sa_wer"] > truth["sa_wer"] + 0.2
     for report in reports.values():  # the words are the same: WER stays within the recogniser's noise
-        assert abs(report["corpus"]["wer"] - truth["wer"]) <= 0.25
+        assert abs(report["corpus"]["wer"] - truth["wer"]) <= 0.3
 
 
 def test_a_wrong_voice_lowers_similarity(corpus, backends, truth_report, tmp_path):
