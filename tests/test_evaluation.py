@@ -238,6 +238,7 @@ def test_cli_writes_report_table_and_plot(corpus, tmp_path, capsys):
     out, rows = corpus
     generated = _generated(tmp_path / "generated", corpus, _truth(corpus))
     (generated / f"{rows[1]['id']}.wav").unlink()
+    (generated / f"{rows[0]['id']}.wav").write_bytes(b"not a wav")
     report_path, plot = tmp_path / "report.json", tmp_path / "report.png"
     code = main(["evaluate", "--generated", str(generated), "--manifest", str(out / "manifest.jsonl"),
                  "--metrics", "sync,onset", "--out", str(report_path), "--plot", str(plot)])  # fmt: skip
@@ -245,6 +246,8 @@ def test_cli_writes_report_table_and_plot(corpus, tmp_path, capsys):
     assert code == 0
     report = json.loads(report_path.read_text())
     assert report["missing"] == [rows[1]["id"]] and report["corpus"]["clips"] == CLIPS - 1
+    unreadable, scored = report["clips"]
+    assert unreadable["id"] == rows[0]["id"] and "generated" in unreadable["errors"] and "speech_iou" in scored
     assert "speech_iou" in printed and f"missing (1): {rows[1]['id']}" in printed
     assert plot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and plot.stat().st_size > 10_000
 

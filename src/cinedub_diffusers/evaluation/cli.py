@@ -95,13 +95,6 @@ def run_evaluate(args: argparse.Namespace) -> int:
             from ..cli import check_device
 
             check_device(args.device)
-    except ImportError as error:
-        print(f"error: {error.name or error} is missing: {INSTALL_HINT}", file=sys.stderr)
-        return 1
-    except (ValueError, FileNotFoundError) as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 1
-    try:
         return _run(args, metrics, out)
     except ImportError as error:
         print(f"error: {error.name or error} is missing: {INSTALL_HINT}", file=sys.stderr)

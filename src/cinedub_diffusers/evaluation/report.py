@@ -175,7 +175,10 @@ def _score_clip(row: _Row, path: Path, metrics, recogniser, encoder, audio_model
     errors: dict[str, str] = {}
     truth = load_audio(row.wav) if row.wav is not None and row.wav.is_file() else None
     seconds = row.duration if row.duration is not None else (len(truth) / SAMPLE_RATE if truth is not None else None)
-    audio = load_audio(path, seconds=seconds)
+    try:
+        audio = load_audio(path, seconds=seconds)
+    except (OSError, RuntimeError) as error:  # soundfile cannot read it: this clip says so, the others still run
+        return {"id": row.id, "task": row.row.get("task"), "generated": str(path), "errors": {"generated": str(error)}}
     clip["seconds"] = round(len(audio) / SAMPLE_RATE, 4)
     speech = bool(row.text)
     reference = row.normalise(row.text) if speech else ""
@@ -341,7 +344,7 @@ def plot_report(report: dict, path: str | os.PathLike, manifest: str | os.PathLi
 
     names = [n for n in TABLE_ORDER if any(c.get(n) is not None for c in report["clips"])]
     rows_by_id = {r["id"]: r for r in read_manifest(manifest)} if manifest else {}
-    example = next((c for c in report["clips"] if rows_by_id.get(c["id"], {}).get("segments")), None)
+    example = next((c for c in report["clips"] if "seconds" in c and rows_by_id.get(c["id"], {}).get("segments")), None)
     columns = max(1, min(4, len(names)))
     grid_rows = math.ceil(len(names) / columns) if names else 0
     fig = plt.figure(figsize=(4 * columns, 2.6 * grid_rows + (5 if example else 0.5)))
