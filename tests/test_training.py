@@ -410,3 +410,25 @@ def test_an_audio_only_row_gets_masked_video_features(data, tmp_path):
     assert item["meta"]["latents"] == ["speech"] and item["meta"]["dur"] == row["dur"]
     assert item["clip_embeds"].shape == (24, 32) and not item["clip_embeds"].any()
     assert item["sync_embeds"].shape == (64, 24) and not item["sync_embeds"].any()
+
+
+def test_a_row_without_ref_wav_takes_a_cut_of_another_utterance_of_its_speaker(data, tmp_path):
+    """Voice cloning by infilling: two rows of one speaker, no `ref_wav`: each row's reference is the first 3 s of the
+    other's speech, packed as released."""
+    from cinedub_diffusers.reference_audio import pack_single
+
+    base = data["manifest"].parent
+    row = json.loads(data["manifest"].read_text().splitlines()[1])  # a one-speaker v2s row
+    rows = []
+    for name in ("first", "second"):
+        rows.append({"id": name, "video_path": str(base / row["video_path"]), "trans_cap": row["trans_cap"],
+                     "speech_wav": str(base / row["speech_wav"]), "speaker": "anna", "dur": row["dur"]})  # fmt: skip
+    rows[1]["speech_wav"] = str(base / row["ref_wav"])  # another utterance of the same voice
+    manifest = tmp_path / "m.jsonl"
+    manifest.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    _run("precompute_features", "--manifest", str(manifest), "--pretrained_model_name_or_path", str(data["pipe"]),
+         "--output_dir", str(tmp_path / "features"))  # fmt: skip
+    first, second = (FeatureDataset(tmp_path / "features")[i] for i in range(2))
+    assert first["meta"]["reference"] == "cut from another utterance"
+    np.testing.assert_array_equal(first["reference_wave"].numpy(), pack_single((rows[1]["speech_wav"], 0.0, 3.0)))
+    np.testing.assert_array_equal(second["reference_wave"].numpy(), pack_single((rows[0]["speech_wav"], 0.0, 3.0)))

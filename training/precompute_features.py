@@ -12,7 +12,9 @@ features are all-zero frames, i.e. the learned mask tokens.
 Per row it stores the Synchformer and CLIP features, the T5Gemma and flan-T5 states of its real tokens, the VAE
 posteriors (mean, std) of the wav, each stem and synthetic speech + effects mixtures at `--mix_snr_db_grid` (the
 VAE is not linear, so mixtures are mixed as waveforms and encoded: one more VAE encode per ratio per row), the
-packed reference voice and its posterior, and the row's metadata.
+packed reference voice and its posterior, and the row's metadata. A single-speaker row without `ref_wav` whose
+speaker (`speaker`, or CineDub-Synth's `speakers`) has another row takes the first 3 s of that row's speech as its
+reference (voice cloning by infilling from another utterance).
 
 Rows are cut into chunks of `--rows_per_shard`; chunk k is `shard-<k>.safetensors`, written atomically, and its
 rows' metadata (failed rows with their reason) is in the shard's header. A re-run skips finished shards; the main
@@ -90,6 +92,38 @@ def read_manifest(path: Path) -> list[dict]:
     return rows
 
 
+def _is_cut(value) -> bool:
+    return isinstance(value, list | tuple) and len(value) == 3 and isinstance(value[1], int | float)
+
+
+def speaker_of(row: dict) -> str | None:
+    """The one speaker of a row (`speaker`, or a single entry of CineDub-Synth's `speakers`), else None."""
+    if isinstance(row.get("speaker"), str):
+        return row["speaker"]
+    speakers = row.get("speakers")
+    if isinstance(speakers, list) and len(speakers) == 1 and isinstance(speakers[0], dict):
+        return speakers[0].get("id")
+    return None
+
+
+def add_reference_cuts(rows: list[dict], seconds: float = 3.0) -> None:
+    """Give each single-speaker row without `ref_wav` a reference cut from another row of the same speaker: the
+    first `seconds` of that row's speech stem (else its wav), as `_reference_cut` = [path, 0, seconds]."""
+    by_speaker: dict[str, list[dict]] = {}
+    for row in rows:
+        if (speaker := speaker_of(row)) is not None:
+            by_speaker.setdefault(speaker, []).append(row)
+    for row in rows:
+        speaker = speaker_of(row)
+        if row.get("ref_wav") or speaker is None or is_no_transcript(row.get("trans_cap")):
+            continue
+        for other in by_speaker[speaker]:
+            source = other.get("speech_wav") or other.get("wav")
+            if other is not row and source:
+                row["_reference_cut"] = [source, 0.0, seconds]
+                break
+
+
 def _posterior(pipe, audio: np.ndarray, device) -> tuple[torch.Tensor, torch.Tensor]:
     """The VAE posterior (mean, std) `[C, T]` of a mono waveform, padded to a whole number of latent frames."""
     hop = int(np.prod(pipe.vae.config.downsampling_ratios))
@@ -140,10 +174,12 @@ def encode_row(pipe, row: dict, base: Path, snr_grid: list[float], device) -> tu
         tensors["audio_prompt_embeds"] = states[0, : int(mask[0].sum())].cpu()
     for name, audio in waves.items():
         tensors[f"{name}_mean"], tensors[f"{name}_std"] = _posterior(pipe, audio, device)
-    reference = row.get("ref_wav")
+    reference = row.get("ref_wav") or row.get("_reference_cut")
     if reference:
-        if isinstance(reference, list):
+        if isinstance(reference, list) and not _is_cut(reference):
             packed = pack_multi([str(resolve_path(r, base, "ref_wav")) for r in reference])
+        elif _is_cut(reference):  # (another utterance of the speaker, start_s, end_s)
+            packed = pack_single((str(resolve_path(reference[0], base, "ref_wav")), *reference[1:]))
         else:
             packed = pack_single(str(resolve_path(reference, base, "ref_wav")))
         tensors["reference_wave"] = torch.from_numpy(packed)
@@ -160,7 +196,7 @@ def encode_row(pipe, row: dict, base: Path, snr_grid: list[float], device) -> tu
         "has_transcript": has_transcript,
         "has_prompt": has_prompt,
         "latents": sorted(waves),
-        "reference": bool(reference),
+        "reference": "cut from another utterance" if row.get("_reference_cut") else bool(reference),
         "frames": int(tensors[f"{next(iter(waves))}_mean"].shape[-1]),
         **{k: row[k] for k in ("video_path", "trans_cap", "text_prompt", "task", "split") if k in row},
     }
@@ -191,6 +227,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     manifest = Path(args.manifest)
     rows = read_manifest(manifest)
+    add_reference_cuts(rows)
     output = Path(args.output_dir)
     output.mkdir(parents=True, exist_ok=True)
     accelerator = Accelerator()
