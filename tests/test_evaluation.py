@@ -415,3 +415,23 @@ def test_whisper_wavlm_and_audio_classifier_from_local_folders(corpus, tmp_path,
     for clip in report["clips"]:
         assert isinstance(clip["hypothesis"], str) and clip["sim"] == pytest.approx(1.0, abs=1e-4)
         assert clip["kl"] == pytest.approx(0.0, abs=1e-6)
+
+
+def test_released_gt_schema_rows(corpus, backends, tmp_path):
+    """A row as the released harness's GT JSONL has it: no id (the wav's stem names it), `trans`, `dur`, `dataset`
+    (GRID normalisation), `ref_wav` as [[path, start_s, end_s]]; absolute paths."""
+    out, rows = corpus
+    row = rows[1]
+    wav = tmp_path / "truth" / f"{row['id']}.wav"
+    wav.parent.mkdir()
+    shutil.copy(out / row["mix_wav"], wav)
+    released = {"wav": str(wav), "trans": row["trans_cap"], "dur": row["dur"], "dataset": "grid",
+                "ref_wav": [[str(out / row["speakers"][0]["ref_wav"]), 0.0, 2.0]]}  # fmt: skip
+    generated = tmp_path / "generated"
+    generated.mkdir()
+    shutil.copy(wav, generated / wav.name)
+    report = evaluate(generated, _manifest(tmp_path / "gt.jsonl", [released]), ("wer", "sim"), *backends)
+    clip = report["clips"][0]
+    assert clip["id"] == row["id"] and report["missing"] == []
+    assert clip["reference"] == normalise_grid(row["flat_transcript"])  # GRID digits spelt out, not "2"
+    assert clip["sim"] == pytest.approx(1.0, abs=1e-4) and 0 < clip["sim_ref"] < 1
