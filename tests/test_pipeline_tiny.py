@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from cinedub_diffusers import CineDubPipeline
-from cinedub_diffusers.media import load_audio, video_duration, write_wav
+from cinedub_diffusers.media import load_audio, probed_duration, video_duration, write_wav
 from cinedub_diffusers.testing import make_test_video, tiny_pipeline
 
 TRANSCRIPT = "A woman says angrily: <S>You're late!<E> A man replies: <S>Traffic.<E>"
@@ -60,8 +60,9 @@ def test_mixed_batch_of_tasks_and_references(pipe, scene, tmp_path):
 
 def test_clip_length_limits(pipe, tmp_path):
     long = str(make_test_video(tmp_path / "long.mp4", seconds=10.5))
-    with pytest.raises(ValueError, match=r"lasts 10.5\d s but the model generates 10 s"):
-        pipe(video=long, transcript=TRANSCRIPT, num_inference_steps=1)
+    # longer than the window: dubbed window by window (cinedub_diffusers.longform), one waveform of the clip's length
+    out = pipe(video=long, transcript=TRANSCRIPT, num_inference_steps=1)
+    assert out.audios.shape == (1, 1, int(probed_duration(long) * 16000)) == (1, 1, out.audio_lengths[0])
     # an ordinary "10 s" clip: 300 frames at 29.97 fps last 10.01 s (the window plus one source frame is accepted,
     # seconds_total clamped to 10 as released, the output the window's 160000 samples)
     ntsc = str(make_test_video(tmp_path / "ntsc.mp4", seconds=300 * 1001 / 30000, fps=30000 / 1001, size=(64, 36),

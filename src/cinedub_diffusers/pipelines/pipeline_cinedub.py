@@ -483,6 +483,11 @@ class CineDubPipeline(DiffusionPipeline, CineDubLoraLoaderMixin):
         crop: str = "center_crop",
         feature_batch_size: int | None = None,
         feature_cache: str | os.PathLike | FeatureCache | None = None,
+        max_window_seconds: float | None = None,
+        overlap_seconds: float | None = None,
+        window_batch: int = 1,
+        speaker_descriptions: dict[str, str] | None = None,
+        return_windows: bool = False,
     ) -> CineDubPipelineOutput | tuple:
         r"""Generate the audio of one clip or a batch.
 
@@ -516,11 +521,19 @@ class CineDubPipeline(DiffusionPipeline, CineDubLoraLoaderMixin):
             crop: how video frames reach the Synchformer: "center_crop" (released) or "pad" (letterbox).
             feature_batch_size: Synchformer segments / CLIP frames per encoder pass (see `encode_video`).
             feature_cache: a folder of visual features keyed by the video's content (see `encode_video`).
+            max_window_seconds / overlap_seconds / window_batch / speaker_descriptions / return_windows: long videos.
+                A single video longer than the window (or with timed segments, or any of these set) is dubbed window by
+                window and joined into one waveform of its length (`cinedub_diffusers.longform.run_long_form`).
 
         Returns:
             `CineDubPipelineOutput`: `audios` `[B * takes, 1, samples]`, zero past each row's `audio_lengths` (a row is
             trimmed to its duration), and `sample_rate`; or the latents with `output_type="latent"`.
         """
+        arguments = {k: v for k, v in locals().items() if k != "self"}  # the call's arguments, nothing else yet
+        from ..longform import needs_long_form, run_long_form  # here: longform imports the pipelines package
+
+        if needs_long_form(self, video, transcript, duration, clip_embeds, sync_embeds, arguments):
+            return run_long_form(self, **arguments)
         if isinstance(callback_on_step_end, PipelineCallback | MultiPipelineCallbacks):
             callback_on_step_end_tensor_inputs = callback_on_step_end.tensor_inputs
         device = self._execution_device
