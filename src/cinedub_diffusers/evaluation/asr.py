@@ -86,11 +86,13 @@ class Whisper:
 
         inputs = self.processor(np.asarray(audio, np.float32), sampling_rate=SAMPLE_RATE, return_tensors="pt")
         features = inputs.input_features.to(self.device, self.model.dtype)
+        # English, transcribe: forced on multilingual checkpoints (English-only ones refuse the arguments)
+        multilingual = getattr(self.model.generation_config, "is_multilingual", True)
+        forced = {"language": "en", "task": "transcribe"} if multilingual else {}
         with torch.no_grad():
             ids = self.model.generate(
-                features, language="en", task="transcribe", do_sample=False, num_beams=1,
-                max_new_tokens=self.max_new_tokens,
-            )  # fmt: skip
+                features, do_sample=False, num_beams=1, max_new_tokens=self.max_new_tokens, **forced
+            )
         return self.processor.batch_decode(ids, skip_special_tokens=True)[0].strip()
 
 
