@@ -52,8 +52,9 @@ class Resemblyzer:
     name = "resemblyzer"
 
     def __init__(self, device: str = "cpu"):
-        with warnings.catch_warnings():  # webrtcvad imports pkg_resources, which warns that it is deprecated
+        with warnings.catch_warnings():  # pkg_resources (webrtcvad) and scipy.ndimage.morphology are deprecated
             warnings.simplefilter("ignore", UserWarning)
+            warnings.simplefilter("ignore", DeprecationWarning)
             from resemblyzer import VoiceEncoder, preprocess_wav
         self._preprocess = preprocess_wav
         self._encoder = VoiceEncoder(device, verbose=False)
