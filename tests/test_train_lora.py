@@ -16,7 +16,13 @@ from cinedub_diffusers import CineDubPipeline
 from cinedub_diffusers.loaders import META_TOKEN_KEYS, META_TOKENS_WEIGHT_NAME
 from cinedub_diffusers.synthetic import SynthOptions, generate_corpus
 from cinedub_diffusers.testing import tiny_pipeline
-from cinedub_diffusers.training_utils import FeatureDataset
+from cinedub_diffusers.training_utils import (
+    CineDubTrainingObjective,
+    FeatureDataset,
+    ObjectiveConfig,
+    PriorPreservationDataset,
+    PriorPreservationSampler,
+)
 
 
 @pytest.fixture(scope="module")
@@ -116,17 +122,18 @@ def _first_id(data) -> str:
     return FeatureDataset(data["speaker"])[0]["meta"]["id"]
 
 
-def test_meta_tokens_prior_preservation_and_bf16(data, tmp_path):
+def test_meta_tokens_prior_preservation_bf16_and_checkpointing(data, tmp_path):
     """--train_meta_tokens: the tokens move, are saved beside the adapter and load back; --prior_data_dir: every
-    step's loss has both sources, prior rows drawn with their own keys; bf16: base weights in bf16, the trained
-    parameters float32 (cast_training_params)."""
+    step's loss has both sources; bf16: base weights in bf16, the trained parameters float32 (cast_training_params);
+    gradient checkpointing still trains the adapter."""
     output = tmp_path / "lora"
     trained = _train(data, output, "--max_train_steps", "2", "--train_meta_tokens", "--prior_data_dir",
                      str(data["prior"]), "--prior_loss_weight", "0.5", "--train_batch_size", "1",
-                     "--mixed_precision", "bf16")  # fmt: skip
+                     "--mixed_precision", "bf16", "--gradient_checkpointing")  # fmt: skip
     trainable = {n: p for n, p in trained.named_parameters() if p.requires_grad}
     assert {n for n in trainable if "lora_" not in n} == set(META_TOKEN_KEYS)
     assert all(p.dtype == torch.float32 for p in trainable.values())
+    assert all(p.abs().max() > 0 for n, p in trainable.items() if "lora_B" in n)  # gradients through checkpointing
     assert trained.proj_in.weight.dtype == torch.bfloat16 and not trained.proj_in.weight.requires_grad
     base = CineDubPipeline.from_pretrained(data["pipe"])
     tokens = load_file(str(output / META_TOKENS_WEIGHT_NAME))
@@ -141,6 +148,33 @@ def test_meta_tokens_prior_preservation_and_bf16(data, tmp_path):
     assert all({"loss_instance", "loss_prior", "loss_v2s"} <= set(r) for r in log)
     for r in log:  # one row of each source per step, so the mean is their mean
         assert r["loss"] == pytest.approx((r["loss_instance"] + r["loss_prior"]) / 2, rel=1e-5)
+
+
+def test_the_prior_sampler_pairs_every_speaker_row_with_a_prior_row(data):
+    """Each epoch: every speaker row once, each followed by a prior row (the prior shuffled, cycled when shorter), a
+    function of (seed, epoch) alone; prior rows carry their weight and a generator key of their own."""
+    sampler = PriorPreservationSampler(5, 2, seed=3)
+    orders = {}
+    for epoch in (0, 1, 0):
+        sampler.epoch = epoch
+        order = list(sampler)
+        assert len(order) == len(sampler) == 10 and sorted(order[0::2]) == list(range(5))
+        assert set(order[1::2]) == {5, 6} and order[1::2].count(5) + order[1::2].count(6) == 5
+        assert orders.setdefault(epoch, order) == order
+    assert orders[0] != orders[1]
+    dataset = PriorPreservationDataset(FeatureDataset(data["speaker"]), FeatureDataset(data["prior"]), 0.25)
+    speaker, prior = dataset[0], dataset[2]
+    assert speaker["source"] == "instance" and "loss_weight" not in speaker and "generator_key" not in speaker
+    assert prior["source"] == "prior" and prior["loss_weight"] == 0.25
+    assert prior["generator_key"] == f"prior/{prior['meta']['row']}" and prior["meta"]["row"] == speaker["meta"]["row"]
+    # the objective: prior rows weighted in the loss (the logged row losses are not), drawn apart from speaker rows
+    pipe = CineDubPipeline.from_pretrained(data["pipe"])
+    config = ObjectiveConfig(task_probs={"v2s": 1.0})
+    objective = CineDubTrainingObjective(pipe.transformer, config, pipe.window_seconds)
+    loss, row_losses, _ = objective([speaker, prior], epoch=0)
+    torch.testing.assert_close(loss.detach(), (row_losses[0] + 0.25 * row_losses[1]) / 2)
+    unkeyed = {k: v for k, v in prior.items() if k != "generator_key"}
+    assert objective.draw(unkeyed, 0)["t"] == objective.draw(speaker, 0)["t"] != objective.draw(prior, 0)["t"]
 
 
 def test_resume_gives_the_adapter_of_an_uninterrupted_run(data, tmp_path):

@@ -884,8 +884,41 @@ def train_loop(
     return global_step
 
 
+def dub_feature_row(
+    pipe,
+    row: dict,
+    *,
+    stage: str = "linguistic",
+    task_probs: dict[str, float] | None = None,
+    snr_range: tuple[float, float] = (-5.0, 10.0),
+    num_inference_steps: int = 25,
+    seed: int = 0,
+) -> tuple[str, torch.Tensor]:
+    """`(task, wav [N])`: `pipe` dubbing one shard row from its stored features (CLIP, Synchformer, transcript and
+    sound-prompt states, packed reference voice), as the richest task the row supports in `stage` by `task_probs`
+    (default: every task)."""
+    meta = row["meta"]
+    options = stage_tasks(meta, stage, task_probs or dict.fromkeys(TASKS, 1.0), snr_range)
+    task = "v2sa" if "v2sa" in options else "v2s" if "v2s" in options else "v2a"
+    speech, effects = task != "v2a", task != "v2s"
+    audio = pipe(
+        clip_embeds=[row["clip_embeds"]],
+        sync_embeds=[row["sync_embeds"]],
+        transcript=None if speech else "none_speech",
+        transcript_embeds=row["transcript_embeds"][None] if speech else None,
+        audio_prompt=None if effects else "clean speech",
+        audio_prompt_embeds=row["audio_prompt_embeds"][None] if effects else None,
+        reference_audio=row["reference_wave"][None, None] if speech and "reference_wave" in row else None,
+        task=task,
+        duration=min(float(meta["dur"]), pipe.window_seconds),
+        num_inference_steps=num_inference_steps,
+        generator=torch.Generator().manual_seed(seed),
+    ).audios[0, 0]
+    return task, audio
+
+
 def validation_wavs(args: argparse.Namespace, accelerator, transformer, vae, scheduler, rows: list[dict], step: int):
-    """Dub `rows` from their features (the richest task each row supports in `args.stage`); wavs go to
+    """Dub `rows` from their features (`dub_feature_row`); wavs go to
     `OUTPUT_DIR/validation/step-<step>_<id>_<task>.wav` and to the tensorboard / wandb tracker."""
     from .media import write_wav
     from .pipelines.pipeline_cinedub import CineDubPipeline
@@ -897,22 +930,10 @@ def validation_wavs(args: argparse.Namespace, accelerator, transformer, vae, sch
     transformer.eval()
     for row in rows:
         meta = row["meta"]
-        options = stage_tasks(meta, args.stage, args.task_probs_dict, args.snr_range)
-        task = "v2sa" if "v2sa" in options else "v2s" if "v2s" in options else "v2a"
-        speech, effects = task != "v2a", task != "v2s"
-        audio = pipe(
-            clip_embeds=[row["clip_embeds"]],
-            sync_embeds=[row["sync_embeds"]],
-            transcript=None if speech else "none_speech",
-            transcript_embeds=row["transcript_embeds"][None] if speech else None,
-            audio_prompt=None if effects else "clean speech",
-            audio_prompt_embeds=row["audio_prompt_embeds"][None] if effects else None,
-            reference_audio=row["reference_wave"][None, None] if speech and "reference_wave" in row else None,
-            task=task,
-            duration=min(float(meta["dur"]), pipe.window_seconds),
-            num_inference_steps=args.validation_inference_steps,
-            generator=torch.Generator().manual_seed(args.seed),
-        ).audios[0, 0]
+        task, audio = dub_feature_row(
+            pipe, row, stage=args.stage, task_probs=args.task_probs_dict, snr_range=args.snr_range,
+            num_inference_steps=args.validation_inference_steps, seed=args.seed,
+        )  # fmt: skip
         write_wav(folder / f"step-{step:06d}_{meta['id']}_{task}.wav", audio, pipe.sample_rate)
         for tracker in accelerator.trackers:
             if tracker.name == "tensorboard":
