@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 EPS = 1e-10
+SAMPLE_RATE = 16000
 
 
 def kl_divergence(p_truth: np.ndarray, p_generated: np.ndarray) -> np.ndarray:
@@ -47,7 +48,7 @@ def inception_score(p_generated: np.ndarray) -> float:
 
 class AudioClassifier:
     """`AutoModelForAudioClassification` + its feature extractor from a local folder: (softmax probabilities,
-    mean-pooled last hidden state) per clip."""
+    mean-pooled last hidden state) per 16 kHz clip, resampled to the extractor's rate."""
 
     def __init__(self, path: str | os.PathLike, device: str = "cpu"):
         from transformers import AutoFeatureExtractor, AutoModelForAudioClassification
@@ -64,7 +65,12 @@ class AudioClassifier:
     def __call__(self, audio: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         import torch
 
-        inputs = self.extractor(np.asarray(audio, np.float32), sampling_rate=self.sample_rate, return_tensors="pt")
+        audio = np.asarray(audio, np.float32)
+        if self.sample_rate != SAMPLE_RATE:
+            import soxr
+
+            audio = soxr.resample(audio, SAMPLE_RATE, self.sample_rate, quality="HQ").astype(np.float32)
+        inputs = self.extractor(audio, sampling_rate=self.sample_rate, return_tensors="pt")
         with torch.no_grad():
             out = self.model(**{k: v.to(self.device) for k, v in inputs.items()}, output_hidden_states=True)
         probs = torch.softmax(out.logits[0].float(), dim=-1).cpu().numpy()

@@ -19,6 +19,7 @@ from . import mcd as mcd_lib
 from . import sync
 from .audio import SAMPLE_RATE, load_audio, spans_activity, speech_activity
 from .cli import METRICS
+from .distribution import frechet_distance, inception_score, kl_divergence
 from .normalise import normaliser_for, speech_text
 from .speaker import similarity
 from .wer import by_speaker, clip_wer, corpus_wer, cpwer, sa_wer, transcribe_segments
@@ -228,7 +229,7 @@ def _score_clip(row: _Row, path: Path, metrics, recogniser, encoder, audio_model
         (p_gen, e_gen), (p_truth, e_truth) = audio_model(audio), audio_model(truth)
         dist["generated"].append((p_gen, e_gen))
         dist["truth"].append((p_truth, e_truth))
-        clip["kl"] = float(dist_kl(p_truth, p_gen))
+        clip["kl"] = float(kl_divergence(p_truth[None], p_gen[None])[0])
     if errors:
         clip["errors"] = errors
     return {k: _round(v) for k, v in clip.items()}
@@ -245,12 +246,6 @@ def _similarity_to_references(row: _Row, audio: np.ndarray, embedding, encoder, 
     if not spans:
         return float(np.mean([similarity(embedding, v) for v in voices.values()]))
     return float(np.mean([similarity(encoder.embed(np.concatenate(p)), voices[s]) for s, p in spans.items()]))
-
-
-def dist_kl(p_truth, p_gen) -> float:
-    from .distribution import kl_divergence
-
-    return float(kl_divergence(p_truth[None], p_gen[None])[0])
 
 
 def _sync(row: _Row, audio: np.ndarray, truth, clip: dict, errors: dict) -> None:
@@ -291,8 +286,6 @@ def _corpus(clips: list[dict], dist, metrics, audio_model, not_computed: dict) -
     if lags:
         corpus["lip_lag_abs_ms"] = float(np.mean(lags))
     if "dist" in metrics and audio_model is not None and dist["generated"]:
-        from .distribution import frechet_distance, inception_score
-
         p_gen = np.stack([p for p, _ in dist["generated"]])
         corpus["is"] = inception_score(p_gen)
         try:
