@@ -432,3 +432,20 @@ def test_a_row_without_ref_wav_takes_a_cut_of_another_utterance_of_its_speaker(d
     assert first["meta"]["reference"] == "cut from another utterance"
     np.testing.assert_array_equal(first["reference_wave"].numpy(), pack_single((rows[1]["speech_wav"], 0.0, 3.0)))
     np.testing.assert_array_equal(second["reference_wave"].numpy(), pack_single((rows[0]["speech_wav"], 0.0, 3.0)))
+
+
+def test_precompute_in_two_processes_writes_what_one_process_writes(data, tmp_path):
+    """Data-parallel precompute (torchrun + accelerate, gloo): each process encodes its shards, the main process
+    merges the index; the index equals the one-process run's, every tensor within float32 rounding (one thread per
+    process here against two in this process: the encoders' sums run in another order)."""
+    env = {**os.environ, "ACCELERATE_USE_CPU": "true", "OMP_NUM_THREADS": "1"}
+    subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29519",
+                    str(ROOT / "training" / "precompute_features.py"), "--manifest", str(data["manifest"]),
+                    "--pretrained_model_name_or_path", str(data["pipe"]), "--output_dir", str(tmp_path / "two"),
+                    "--rows_per_shard", "3"], check=True, env=env, capture_output=True)  # fmt: skip
+    assert (tmp_path / "two" / "index.jsonl").read_text() == (data["features"] / "index.jsonl").read_text()
+    for shard in sorted(data["features"].glob("shard-*.safetensors")):
+        one, two = load_file(str(shard)), load_file(str(tmp_path / "two" / shard.name))
+        assert one.keys() == two.keys()
+        for key in one:
+            torch.testing.assert_close(two[key], one[key], rtol=1e-4, atol=1e-5)
