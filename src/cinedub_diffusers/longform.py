@@ -284,7 +284,7 @@ def _allowed(forbidden: list[tuple[float, float]], low: float, high: float) -> l
     it is part of (-inf / inf where that stretch is unbounded): (lo, hi, free_lo, free_hi)."""
     out, at = [], -math.inf
     for a, b in sorted(forbidden) + [(math.inf, math.inf)]:
-        if a > at:
+        if a >= at:  # touching segments leave the point between them
             lo, hi = max(at, low), min(a, high)
             if lo <= hi:
                 out.append((lo, hi, at, a))
@@ -384,16 +384,14 @@ def loudness(audio: np.ndarray, sample_rate: int = SAMPLE_RATE) -> float:
 
 
 def window_gains(audios: Sequence[np.ndarray], max_gain_db: float = MAX_GAIN_DB) -> list[float]:
-    """A gain per window bringing its loudness to the last non-silent window's before it (as adjusted), at most
-    `max_gain_db` up or down; 1 for the first and for silent windows."""
-    gains, level = [], 0.0
-    limit = 10 ** (max_gain_db / 20)
-    for audio in audios:
-        own = loudness(audio)
-        gain = float(np.clip(level / own, 1 / limit, limit)) if own > 0 and level > 0 else 1.0
-        gains.append(gain)
-        level = own * gain if own > 0 else level
-    return gains
+    """A gain per window bringing its loudness to the median of the non-silent windows' (one common level, so a quiet
+    window does not drag the ones after it down), by at most `max_gain_db` up or down; 1 for silent windows."""
+    levels = [loudness(audio) for audio in audios]
+    heard = [level for level in levels if level > 0]
+    if not heard:
+        return [1.0] * len(levels)
+    target, limit = float(np.median(heard)), 10 ** (max_gain_db / 20)
+    return [float(np.clip(target / level, 1 / limit, limit)) if level > 0 else 1.0 for level in levels]
 
 
 def window_samples(windows: Sequence[Window], total_samples: int, sample_rate: int = SAMPLE_RATE) -> list[range]:
