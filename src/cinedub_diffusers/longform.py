@@ -25,12 +25,15 @@ import warnings
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from .media import SAMPLE_RATE, probed_duration, read_frame_windows, video_frame_rate
-from .pipelines.pipeline_output import CineDubPipelineOutput
 from .transcript import BundledTranscript, TranscriptSegment, is_no_sound_prompt, is_no_transcript
+
+if TYPE_CHECKING:  # the pipelines import diffusers: the CLI plans before it loads them
+    from .pipelines.pipeline_output import CineDubPipelineOutput
 
 DEFAULT_OVERLAP_SECONDS = 1.0
 WORDS_PER_SECOND = 2.5  # ~150 words a minute, conversational English
@@ -520,14 +523,6 @@ class WindowOutput:
     reference_sources: dict[str, str | int] = field(default_factory=dict)
 
 
-@dataclass
-class CineDubLongFormOutput(CineDubPipelineOutput):
-    """`CineDubPipelineOutput` of a long video (one row, the video's length), with `windows` when
-    `return_windows=True`."""
-
-    windows: list[WindowOutput] | None = None
-
-
 LONG_FORM_OPTIONS = ("max_window_seconds", "overlap_seconds", "window_batch", "speaker_descriptions", "return_windows")
 
 
@@ -587,7 +582,7 @@ def run_long_form(
     crop: str = "center_crop",
     feature_batch_size: int | None = None,
     **call_kwargs,
-) -> CineDubLongFormOutput | tuple:
+) -> CineDubPipelineOutput | tuple:
     """Dub one video of any length: plan windows on the segments' times, run each batch of `window_batch` windows
     through the one-window pipeline call, join. See `CineDubPipeline.__call__` for the shared arguments.
 
@@ -596,6 +591,7 @@ def run_long_form(
     """
     import torch
 
+    from .pipelines.pipeline_output import CineDubPipelineOutput
     from .requests import resolve_task
     from .video_processor import clip_pixel_values, synchformer_pixel_values
 
@@ -684,5 +680,5 @@ def run_long_form(
         audios = torch.from_numpy(audios)
     if not return_dict:
         return (audios,)
-    return CineDubLongFormOutput(audios=audios, sample_rate=pipe.sample_rate, audio_lengths=[total_samples],
+    return CineDubPipelineOutput(audios=audios, sample_rate=pipe.sample_rate, audio_lengths=[total_samples],
                                  windows=results if return_windows else None)  # fmt: skip

@@ -16,8 +16,10 @@ class CineDubPipelineOutput(BaseOutput):
             duration long (`audio_lengths`) and zero after it. With `output_type="latent"`, the latents `[B, C, T]`.
         sample_rate: samples per second of `audios`.
         audio_lengths: samples of each row's clip (`audios[i, :, :audio_lengths[i]]` is row i trimmed).
+        windows: for a long video with `return_windows=True`, what each window made (`longform.WindowOutput`s).
     """
 
     audios: np.ndarray | torch.Tensor
     sample_rate: int
     audio_lengths: list[int] | None = None
+    windows: list | None = None
