@@ -97,7 +97,6 @@ def test_dub_input_errors_come_before_the_model(capsys, media, extra, transcript
 @pytest.mark.parametrize(
     "video, message",
     [
-        ("long.mp4", "VIDEO: the clip lasts 12.00 s but the model generates 10 s at a time"),
         ("notes.mp4", "not a media file"),
         ("nope.mp4", "VIDEO: no such file"),
     ],
@@ -149,12 +148,13 @@ def test_checks_run_without_importing_diffusers(media):
     """A fresh interpreter: an input error is reported before diffusers (the model's first import) is imported."""
     code = (
         "import sys\nfrom cinedub_diffusers.cli import main\n"
-        f"rc = main(['dub', {str(media / 'long.mp4')!r}, '--transcript', 'A: <S>Hi.<E>'])\n"
+        f"rc = main(['dub', {str(media / 'long.mp4')!r}, '--transcript', 'A: <S>Hi.<E>', '--speaker-descriptions', "
+        "'Zed=a cat'])\n"
         "print(rc, sorted({'diffusers', 'transformers'} & set(sys.modules)))"
     )
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert done.stdout.strip() == "1 []", done.stdout + done.stderr
-    assert done.stderr.count("\n") == 1 and "lasts 12.00 s" in done.stderr
+    assert done.stderr.count("\n") == 1 and "Zed speak(s) no segment" in done.stderr  # a long video's plan, too
 
 
 # ----------------------------------------------------------------------------------------------------------------------

@@ -104,8 +104,28 @@ def _main(argv: list[str]) -> int:
         "checked before the model loads.",
         epilog=DUB_EXIT_CODES,
     )
-    dub.add_argument("video", help="the clip to dub (at most the model's 10 s window)")
+    dub.add_argument("video", help="the video to dub, of any length (longer than the model's 10 s window: dubbed "
+                     "window by window and joined)")  # fmt: skip
     dub.add_argument("--transcript", help="semantic-bundled transcript, e.g. 'A man says: <S>Hi.<E>', or @FILE")
+    dub.add_argument("--transcript-file", metavar="SUBTITLES",
+                     help="the transcript as timed subtitles, scene.srt or scene.vtt (speakers from WebVTT <v Name> "
+                     "tags or a NAME: prefix); instead of --transcript")  # fmt: skip
+    dub.add_argument(
+        "--speaker-descriptions",
+        metavar='NAME="DESCRIPTION"',
+        action="append",
+        default=[],
+        help='how a speaker of the transcript sounds, e.g. Anna="a woman with a low voice" (repeatable)',
+    )
+    dub.add_argument("--window-batch", type=_at_least(1), default=1, metavar="N",
+                     help="long videos: windows generated in one batch (faster on a GPU; voices then carry over from "
+                     "earlier batches)")  # fmt: skip
+    dub.add_argument(
+        "--max-window-seconds", type=float, metavar="S", help="long videos: the longest window (default: the model's)"
+    )
+    dub.add_argument(
+        "--overlap-seconds", type=float, metavar="S", help="long videos: the crossfade between windows (default 1)"
+    )
     dub.add_argument("--sound-prompt", help="caption of the sound effects, or @FILE")
     dub.add_argument(
         "--reference-audio", help="voice(s) to clone: A.wav or A.wav,B.wav (packed into 3 s; at most two are used)"
@@ -425,6 +445,8 @@ def _dub(args: argparse.Namespace) -> int:
     )
     from .transcript import BundledTranscript, is_no_sound_prompt, is_no_transcript
 
+    long_form = {"window_batch": args.window_batch, "max_window_seconds": args.max_window_seconds,
+                 "overlap_seconds": args.overlap_seconds}  # fmt: skip
     # 1. Everything the request points at, before the model loads
     notes = []
     try:
@@ -452,8 +474,10 @@ def _dub(args: argparse.Namespace) -> int:
             check_writable_folder(Path(args.feature_cache), "--feature-cache")
         transcript = _text_argument(args.transcript, "transcript")
         sound_prompt = _text_argument(args.sound_prompt, "sound-prompt")
-        has_transcript, has_prompt = not is_no_transcript(transcript), not is_no_sound_prompt(sound_prompt)
-        if has_transcript:
+        segments = _subtitles(args, transcript)
+        has_transcript = segments is not None or not is_no_transcript(transcript)
+        has_prompt = not is_no_sound_prompt(sound_prompt)
+        if has_transcript and segments is None:
             try:
                 BundledTranscript.parse(transcript)
             except ValueError as error:
@@ -472,7 +496,11 @@ def _dub(args: argparse.Namespace) -> int:
             )
         _check_encoders(info, has_transcript, has_prompt, clip is None, " (or pass precomputed features)")
         clip_info = check_video(video, "VIDEO")
-        check_duration(clip_info.duration, clip_info.fps, info.window_seconds, "VIDEO", needs_frames=clip is None)
+        windowed = clip is None and _fits_windows(info.window_seconds)  # frames are read window by window
+        check_duration(clip_info.duration, clip_info.fps, None if windowed else info.window_seconds, "VIDEO",
+                       needs_frames=clip is None)  # fmt: skip
+        descriptions = _plan_long_form(args, clip_info, info.window_seconds, transcript if segments is None else
+                                       segments, task, windowed, long_form)  # fmt: skip
         for feature, flag in ((clip, "--clip-features"), (sync, "--sync-features")):
             if feature is not None and abs(feature.seconds - clip_info.duration) > 0.5:
                 notes.append(
@@ -504,7 +532,9 @@ def _dub(args: argparse.Namespace) -> int:
                 video=str(video) if clip is None else None,
                 clip_embeds=None if clip is None else [clip.load()],
                 sync_embeds=None if sync is None else [sync.load()],
-                duration=None if clip is None else clip_info.duration, transcript=transcript,
+                duration=None if clip is None else clip_info.duration,
+                transcript=transcript if segments is None else segments,
+                speaker_descriptions=descriptions or None, **long_form,
                 audio_prompt=sound_prompt, reference_audio=reference_audio, task=task,
                 num_inference_steps=args.steps, guidance_scale=args.guidance, crop=args.crop,
                 generator=torch.Generator().manual_seed(args.seed), **_feature_options(args),
@@ -516,6 +546,65 @@ def _dub(args: argparse.Namespace) -> int:
         return 1
     print(f"wrote {wav_path}\nwrote {mp4_path}")
     return 0
+
+
+def _subtitles(args: argparse.Namespace, transcript: str | None) -> list | None:
+    """The segments of --transcript-file (None without one)."""
+    if args.transcript_file is None:
+        return None
+    if transcript is not None:
+        raise ValueError("--transcript and --transcript-file: give one of them")
+    from .longform import read_subtitles
+
+    return read_subtitles(args.transcript_file, "--transcript-file")
+
+
+def _fits_windows(window: float) -> bool:
+    from .longform import MIN_WINDOW_SECONDS
+
+    return window >= 2 * MIN_WINDOW_SECONDS
+
+
+def _plan_long_form(args, clip_info, window: float, transcript, task: str, windowed: bool, options: dict) -> dict:
+    """Check a long video's plan before the model loads (the windows fit the segments, the described speakers
+    speak); return --speaker-descriptions as a dict."""
+    from .longform import DEFAULT_OVERLAP_SECONDS, place_segments, plan_windows, speaker_key, to_segments
+
+    descriptions = {}
+    for item in args.speaker_descriptions:
+        name, equals, text = item.partition("=")
+        if not equals or not name.strip() or not text.strip():
+            raise ValueError(f'--speaker-descriptions {item!r}: give NAME="a description", e.g. Anna="a woman"')
+        descriptions[name.strip()] = text.strip()
+    chosen = [f"--{k.replace('_', '-')}" for k, v in options.items() if v not in (None, 1)]
+    chosen += ["--speaker-descriptions"] if descriptions else []
+    long = clip_info.duration > window + 1 / clip_info.fps + 1e-6 or not isinstance(transcript, str | None)
+    if not windowed:
+        if chosen:
+            raise ValueError(f"{chosen[0]}: long-video options need the video's frames (leave out --clip-features)")
+        return descriptions
+    if not (long or chosen):
+        return descriptions
+    if args.feature_cache is not None:
+        raise ValueError("--feature-cache: not used for videos longer than the model's window; leave it out")
+    max_window = window if args.max_window_seconds is None else args.max_window_seconds
+    if max_window > window:
+        raise ValueError(f"--max-window-seconds {max_window:g}: the model generates {window:g} s at a time")
+    overlap = DEFAULT_OVERLAP_SECONDS if args.overlap_seconds is None else args.overlap_seconds
+    segments = [] if task == "v2a" else place_segments(to_segments(transcript), clip_info.duration)
+    try:
+        plan_windows(clip_info.duration, segments, max_window, overlap)
+    except ValueError as error:
+        flags = {"`max_window_seconds`": "--max-window-seconds", "`overlap_seconds`": "--overlap-seconds"}
+        message = str(error)
+        for name, flag in flags.items():
+            message = message.replace(name, flag)
+        raise ValueError(f"VIDEO: {message}") from None
+    speakers = {speaker_key(s) for s in segments}
+    unknown = sorted(k for k in descriptions if k not in speakers)
+    if unknown:
+        raise ValueError(f"--speaker-descriptions: {', '.join(unknown)} speak(s) no segment of the transcript")
+    return descriptions
 
 
 def _ref_entries(ref, base) -> list:
