@@ -6,12 +6,15 @@
 Models have random weights (timing only). Sizes: the DiT at a medium size (768 wide, 12 blocks); the released
 Synchformer (ViT-B/16), flan-t5-base encoder, a T5Gemma encoder of the released width (1152, 26 layers) and the
 released VAE. CLIP: ViT-B/16 at 384 px by default; `--real-clip` uses the released ViT-H/14 (slow on a CPU).
-Baseline in the same run: frame extraction against a plain PyAV decode of every frame.
+Baselines in the same run: frame extraction against a plain PyAV decode of every frame; each `after:` row (issue 15:
+bf16 encoders, the feature cache, the condition cache and bf16 for the denoising step, timed interleaved with the
+uncached float32 step) against the float32 stage above it, with its max relative error.
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
 import statistics
 import tempfile
 import time
@@ -19,6 +22,10 @@ from pathlib import Path
 
 import av
 import torch
+
+
+def relative_error(actual: torch.Tensor, expected: torch.Tensor) -> float:
+    return ((actual.double() - expected.double()).abs().max() / expected.double().abs().max()).item()
 
 
 def timed(fn, repeats: int = 1):
@@ -43,6 +50,7 @@ def main() -> None:
     from transformers.models.t5gemma.configuration_t5gemma import T5GemmaModuleConfig
 
     from cinedub_diffusers import CineDubConditions, CineDubTransformer1DModel, SynchformerVisionModel
+    from cinedub_diffusers.feature_cache import FeatureCache
     from cinedub_diffusers.media import mux_audio, read_frames
     from cinedub_diffusers.testing import make_test_video
     from cinedub_diffusers.video_processor import clip_pixel_values, synchformer_pixel_values
@@ -76,6 +84,11 @@ def main() -> None:
         synch = SynchformerVisionModel().to(device).eval()
         t_sync, sync = timed(lambda: synch(sync_px[None].to(device)))
         rows.append(("Synchformer (ViT-B/16, released)", t_sync, f"{tuple(sync.shape)}"))
+        synch = synch.to(torch.bfloat16)
+        t_sync16, sync16 = timed(lambda: synch(sync_px[None].to(device, torch.bfloat16)).float())
+        rows.append(("after: Synchformer in bf16 (--dtype bfloat16)", t_sync16,
+                     f"{t_sync16 / t_sync:.2f}x; max rel err {relative_error(sync16, sync):.1e}"))  # fmt: skip
+        synch = None
         clip_cfg = (
             CLIPVisionConfig(hidden_size=1280, intermediate_size=5120, num_hidden_layers=32, num_attention_heads=16,
                              image_size=384, patch_size=14, projection_dim=1024, hidden_act="quick_gelu")
@@ -84,10 +97,21 @@ def main() -> None:
                                   image_size=384, patch_size=16, projection_dim=1024, hidden_act="quick_gelu")
         )  # fmt: skip
         clip = CLIPVisionModelWithProjection(clip_cfg).to(device).eval()
-        t_clip, _ = timed(lambda: clip(pixel_values=clip_px.to(device)).image_embeds)
+        t_clip, image = timed(lambda: clip(pixel_values=clip_px.to(device)).image_embeds)
         rows.append(
             (f"CLIP ({'ViT-H/14, released' if args.real_clip else 'ViT-B/16 stand-in'}) x 80 frames", t_clip, "")
         )
+        clip = clip.to(torch.bfloat16)
+        t_clip16, image16 = timed(lambda: clip(pixel_values=clip_px.to(device, torch.bfloat16)).image_embeds.float())
+        rows.append(("after: CLIP in bf16 (--dtype bfloat16)", t_clip16,
+                     f"{t_clip16 / t_clip:.2f}x; max rel err {relative_error(image16, image):.1e}"))  # fmt: skip
+        cache = FeatureCache(Path(tmp) / "features")
+        key = cache.key(video, "center_crop", "encoders")
+        cache.save(key, image.float(), sync[0].flatten(0, 1).float(), source=video)
+        t_hit, _ = timed(lambda: cache.load(cache.key(video, "center_crop", "encoders")), repeats=3)
+        skipped = t_read + t_pre + t_sync + t_clip
+        rows.append(("after: --feature-cache hit (hash the file, read the features; median of 3)", t_hit,
+                     f"instead of decode + resize + both encoders ({skipped:.1f} s)"))  # fmt: skip
 
         ids = torch.randint(0, 1000, (1, 196), device=device)
         # a 32k vocabulary instead of the real one: the embedding lookup costs nothing, its size only memory
@@ -117,9 +141,23 @@ def main() -> None:
         ).to(device)  # fmt: skip
         batched = CineDubConditions.cat([conditions, conditions.null()])
         x, t = torch.randn(2, 64, 250, device=device), torch.full((2,), 0.5, device=device)
-        dit(x, t, batched)  # warm-up
-        t_step, _ = timed(lambda: dit(x, t, batched).sample, repeats=args.steps)
+        cache, dit16 = dit.cache_conditions(batched), copy.deepcopy(dit).to(torch.bfloat16)
+        cache16 = dit16.cache_conditions(batched.to(dtype=torch.bfloat16))
+        variants = {"uncached": lambda: dit(x, t, batched).sample, "cached": lambda: dit(x, t, cache).sample,
+                    "bf16 cached": lambda: dit16(x.bfloat16(), t, cache16).sample.float()}  # fmt: skip
+        outputs = {name: fn() for name, fn in variants.items()}  # warm-up, fills the caches
+        times = {name: [] for name in variants}
+        for _ in range(args.steps):  # interleaved
+            for name, fn in variants.items():
+                times[name].append(timed(fn)[0])
+        t_step = statistics.median(times["uncached"])
         rows.append(("denoising step (medium DiT, CFG batch 2)", t_step, "per step; x100 for the demo setting"))
+        for name in ("cached", "bf16 cached"):
+            ratio = statistics.median(a / b for a, b in zip(times[name], times["uncached"]))
+            error = relative_error(outputs[name], outputs["uncached"])
+            rows.append((f"after: denoising step, {name} (condition cache)", statistics.median(times[name]),
+                         f"{ratio:.2f}x (interleaved); max rel err {error:.1e}"))  # fmt: skip
+        dit = dit16 = cache = cache16 = None
 
         vae = AutoencoderOobleck(encoder_hidden_size=128, downsampling_ratios=[2, 2, 4, 4, 10],
                                  channel_multiples=[1, 2, 4, 8, 16], decoder_channels=128, decoder_input_channels=64,

@@ -4,16 +4,25 @@
     python benchmarks/transformer_forward.py                      # CPU, float32, released + medium size
     python benchmarks/transformer_forward.py --device cuda --dtype bfloat16 --sizes released
 
-Each row runs in its own process so that the peak memory is that row's alone. Baselines in the same run:
+Each row runs in its own process so that the peak memory is that row's alone. Every forward variant is timed
+interleaved with the baseline `cfg batch 2` (float32, uncached, one batched [cond; null] pass) in the same process,
+step for step, and its output is compared with the baseline's: `vs baseline` is the median over the interleaved
+pairs of variant / baseline time, `max rel err` = max |v - v_fp32| / max |v_fp32| on the same inputs. Variants:
 - `two passes`: cond and null as two batch-1 forwards (what batching the CFG pair saves);
 - `math attention`: diffusers' `_native_math` backend, the explicit softmax(QK^T)V path the released code takes on
   CPU, against the default `native` (torch SDPA);
 - `fused qkv`: after `fuse_qkv_projections()` (one Q/K/V matmul per self-attention, one K/V per cross-attention);
-- cache variants (`first block cache`, `mag cache`, `pyramid attention`, `taylorseer`, `sea cache`): the time per
-  forward over an 8-step guided loop (t 0.9 -> 0.2) with that `enable_cache` config, and the share of blocks whose
-  feed-forward ran, against `uncached loop` (the same loop without a cache). Random weights change little from step
-  to step, so they skip more than a trained model would; the settings are those of
-  `tests/test_transformer_conformance.py`.
+- `cached`: the conditions passed as `transformer.cache_conditions(batch)`, as the pipeline's loop does (context
+  projections, cross-attention K/V, adaLN once per call; the CFG null rows skip their cross-attention); the cache is
+  filled in the warm-up step, its fill time is printed apart;
+- `bf16`: the model and inputs in bfloat16 (native on CPUs with AMX / AVX512-BF16 and on GPUs);
+- `compiled`: `compile_repeated_blocks(fullgraph=True)` (inductor; the compile time is the warm-up, not timed);
+- combinations (`fused qkv cached`, `bf16 cached`, `compiled cached`, `bf16 compiled cached`).
+Cache variants (`first block cache`, `mag cache`, `pyramid attention`, `taylorseer`, `sea cache`): the time per
+forward over an 8-step guided loop (t 0.9 -> 0.2) with that `enable_cache` config, and the share of blocks whose
+feed-forward ran, against `uncached loop` (the same loop without a cache). Random weights change little from step
+to step, so they skip more than a trained model would; the settings are those of
+`tests/test_transformer_conformance.py`.
 """
 
 from __future__ import annotations
@@ -30,11 +39,24 @@ import time
 SIZES = {
     "released": dict(embed_dim=1536, num_layers=24, num_attention_heads=24),
     "medium": dict(embed_dim=768, num_layers=12, num_attention_heads=12),
+    "small": dict(embed_dim=512, num_layers=8, num_attention_heads=8),  # the size of the issue's authors' comparison
 }
 CACHE_VARIANTS = ("uncached loop", "first block cache", "mag cache", "pyramid attention", "taylorseer", "sea cache")
-FORWARD_VARIANTS = ("cfg batch 2", "two passes", "math attention", "fused qkv")
+FORWARD_VARIANTS = (
+    "cfg batch 2",
+    "two passes",
+    "math attention",
+    "fused qkv",
+    "cached",
+    "fused qkv cached",
+    "bf16",
+    "bf16 cached",
+    "compiled",
+    "compiled cached",
+    "bf16 compiled cached",
+)
+DEFAULT_VARIANTS = ("cfg batch 2", "two passes", "fused qkv", "cached", "fused qkv cached", "bf16", "bf16 cached")
 VARIANTS = (*FORWARD_VARIANTS, *CACHE_VARIANTS)
-BASELINES = ("cfg batch 2", "uncached loop")
 CACHE_STEPS = 8
 
 
@@ -69,42 +91,142 @@ def cache_config(variant: str, state: dict):
     return SeaCacheConfig(threshold=0.3)
 
 
-def run_one(size: str, variant: str, device: str, dtype: str, repeats: int, reference: bool) -> dict:
+def _random_model(size: str, device: str, torch_dtype):
+    """A model of `size` with seeded random weights (values do not change the timing) in eval mode."""
     import torch
 
-    from cinedub_diffusers import CineDubConditions, CineDubTransformer1DModel
+    from cinedub_diffusers import CineDubTransformer1DModel
 
-    torch_dtype = getattr(torch, dtype)
     with torch.device("meta"):
         model = CineDubTransformer1DModel(**SIZES[size])
     model = model.to_empty(device=device).to(torch_dtype).eval()
     generator = torch.Generator(device="cpu").manual_seed(0)
     with torch.no_grad():
-        for parameter in model.parameters():  # random, non-trivial weights (values do not change the timing)
+        for parameter in model.parameters():
             parameter.copy_(torch.randn(parameter.shape, generator=generator) * 0.02)
+    return model
+
+
+def _conditions(model, device: str, reference: bool):
+    """One V2SA row's conditions (every condition present) from random encoder outputs."""
+    import torch
+
+    cfg = model.config
+    return model.embed_conditions(
+        audio_prompt_embeds=torch.randn(1, cfg.audio_prompt_max_length, cfg.audio_prompt_embed_dim),
+        transcript_embeds=torch.randn(1, cfg.transcript_max_length, cfg.transcript_embed_dim),
+        clip_embeds=torch.randn(1, 80, cfg.clip_embed_dim),
+        sync_embeds=torch.randn(1, 240, cfg.sync_embed_dim),
+        seconds_total=10.0,
+        reference_latents=torch.randn(1, cfg.in_channels, 75) if reference else None,
+    ).to(device)
+
+
+def _peak_gib(device: str) -> float:
+    import torch
+
+    if device == "cuda":
+        return torch.cuda.max_memory_allocated() / 2**30
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # KiB on Linux
+
+
+def run_forward_variant(size: str, variant: str, device: str, dtype: str, repeats: int, reference: bool) -> dict:
+    """Time `variant` and the float32 uncached baseline interleaved; the variant's error against the baseline."""
+    import torch
+
+    from cinedub_diffusers import CineDubConditions
+
+    torch.manual_seed(0)
+    base = _random_model(size, device, torch.float32)
+    variant_dtype = torch.bfloat16 if "bf16" in variant else getattr(torch, dtype)
+    needs_copy = variant != "cfg batch 2" and (variant_dtype != torch.float32 or "compiled" in variant
+                                               or "fused" in variant or "math" in variant)  # fmt: skip
+    model = _random_model(size, device, variant_dtype) if needs_copy else base
     if variant == "math attention":
         model.set_attention_backend("_native_math")
-    if variant == "fused qkv":
+    if "fused" in variant:
         model.fuse_qkv_projections()
+
+    with torch.no_grad():
+        conditions = _conditions(base, device, reference)
+        x = torch.randn(1, base.config.in_channels, base.config.sample_frames, device=device)
+        t = torch.full((1,), 0.5, device=device)
+        batched = CineDubConditions.cat([conditions, conditions.null()])
+        x2, t2 = torch.cat([x, x]), torch.cat([t, t])
+        variant_batched = batched.to(dtype=variant_dtype)
+        cache = model.cache_conditions(variant_batched) if "cached" in variant else None
+
+        def sync():
+            if device == "cuda":
+                torch.cuda.synchronize()
+
+        def baseline_step():
+            out = base(x2, t2, batched).sample
+            sync()
+            return out
+
+        def variant_step():
+            if variant == "two passes":
+                out = torch.cat([model(x, t, conditions).sample, model(x, t, conditions.null()).sample])
+            else:
+                out = model(x2.to(variant_dtype), t2, cache if cache is not None else variant_batched).sample
+            sync()
+            return out
+
+        expected = baseline_step()  # warm-up of the baseline
+        if "compiled" in variant:
+            model.compile_repeated_blocks(fullgraph=True)
+        start = time.perf_counter()
+        output = variant_step()  # warm-up: compiles, fills the cache
+        warmup_s = time.perf_counter() - start
+        fill_s = None
+        if cache is not None:
+            start = time.perf_counter()
+            cache.clear()
+            model._cached_step_invariant(cache, variant_dtype, torch.device(device))
+            sync()
+            fill_s = time.perf_counter() - start
+        if device == "cuda":
+            torch.cuda.reset_peak_memory_stats()
+        times, base_times = [], []
+        for _ in range(repeats):
+            for fn, sink in ((baseline_step, base_times), (variant_step, times)):
+                start = time.perf_counter()
+                fn()
+                sink.append(time.perf_counter() - start)
+        error = ((output.double() - expected.double()).abs().max() / expected.double().abs().max()).item()
+    return {
+        "size": size,
+        "variant": variant,
+        "params_m": sum(p.numel() for p in base.parameters()) / 1e6,
+        "median_s": statistics.median(times),
+        "baseline_s": statistics.median(base_times),
+        "ratio": statistics.median(v / b for v, b in zip(times, base_times)),  # per interleaved pair
+        "max_rel_err": error,
+        "warmup_s": warmup_s,
+        "fill_s": fill_s,
+        "blocks_run": 1.0,
+        "peak_gib": _peak_gib(device),
+    }
+
+
+def run_cache_variant(size: str, variant: str, device: str, dtype: str, repeats: int, reference: bool) -> dict:
+    """Time per forward of an 8-step guided loop under a diffusers cache (or none: `uncached loop`)."""
+    import torch
+
+    from cinedub_diffusers import CineDubConditions
+
+    model = _random_model(size, device, getattr(torch, dtype))
     state = {"t": 0.5}
-    if variant in CACHE_VARIANTS[1:]:
+    if variant != "uncached loop":
         model.enable_cache(cache_config(variant, state))
     blocks_run = [0]
     for block in model.transformer_blocks:
         block.ff.register_forward_pre_hook(lambda *_: blocks_run.__setitem__(0, blocks_run[0] + 1))
 
-    cfg = model.config
     with torch.no_grad():
-        conditions = model.embed_conditions(
-            audio_prompt_embeds=torch.randn(1, cfg.audio_prompt_max_length, cfg.audio_prompt_embed_dim),
-            transcript_embeds=torch.randn(1, cfg.transcript_max_length, cfg.transcript_embed_dim),
-            clip_embeds=torch.randn(1, 80, cfg.clip_embed_dim),
-            sync_embeds=torch.randn(1, 240, cfg.sync_embed_dim),
-            seconds_total=10.0,
-            reference_latents=torch.randn(1, cfg.in_channels, 75) if reference else None,
-        ).to(device)
-        x = torch.randn(1, cfg.in_channels, cfg.sample_frames, device=device, dtype=torch_dtype)
-        t = torch.full((1,), 0.5, device=device)
+        conditions = _conditions(model, device, reference)
+        x = torch.randn(1, model.config.in_channels, model.config.sample_frames, device=device, dtype=model.dtype)
         batched = CineDubConditions.cat([conditions, conditions.null()])
 
         def guided_loop():
@@ -119,47 +241,42 @@ def run_one(size: str, variant: str, device: str, dtype: str, repeats: int, refe
                     v_cond, v_null = model(torch.cat([latents, latents]), time_batch, batched).sample.chunk(2)
                 latents = latents - 0.1 * (v_null + 3.0 * (v_cond - v_null))
             model._reset_stateful_cache()
-
-        def step():
-            if variant == "two passes":
-                model(x, t, conditions)
-                model(x, t, conditions.null())
-            elif variant in CACHE_VARIANTS:
-                guided_loop()
-            else:
-                model(torch.cat([x, x]), torch.cat([t, t]), batched)
             if device == "cuda":
                 torch.cuda.synchronize()
 
         if device == "cuda":
             torch.cuda.reset_peak_memory_stats()
-        step()  # warm-up
-        forwards_per_step = CACHE_STEPS if variant in CACHE_VARIANTS else 1
+        guided_loop()  # warm-up
         times, blocks_run[0] = [], 0
         for _ in range(repeats):
             start = time.perf_counter()
-            step()
-            times.append((time.perf_counter() - start) / forwards_per_step)
-        calls_per_step = 2 if variant == "two passes" else 1
-        blocks_share = blocks_run[0] / (repeats * forwards_per_step * calls_per_step * len(model.transformer_blocks))
-    if device == "cuda":
-        peak_gib = torch.cuda.max_memory_allocated() / 2**30
-    else:
-        peak_gib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # KiB on Linux
+            guided_loop()
+            times.append((time.perf_counter() - start) / CACHE_STEPS)
+        blocks_share = blocks_run[0] / (repeats * CACHE_STEPS * len(model.transformer_blocks))
     return {
         "size": size,
         "variant": variant,
         "params_m": sum(p.numel() for p in model.parameters()) / 1e6,
         "median_s": statistics.median(times),
+        "baseline_s": None,
+        "ratio": None,
+        "max_rel_err": None,
+        "warmup_s": None,
+        "fill_s": None,
         "blocks_run": blocks_share,
-        "peak_gib": peak_gib,
+        "peak_gib": _peak_gib(device),
     }
+
+
+def run_one(size: str, variant: str, device: str, dtype: str, repeats: int, reference: bool) -> dict:
+    run = run_cache_variant if variant in CACHE_VARIANTS else run_forward_variant
+    return run(size, variant, device, dtype, repeats, reference)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--sizes", nargs="+", default=["released", "medium"], choices=sorted(SIZES))
-    parser.add_argument("--variants", nargs="+", default=list(FORWARD_VARIANTS), choices=VARIANTS)
+    parser.add_argument("--variants", nargs="+", default=list(DEFAULT_VARIANTS), choices=VARIANTS)
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--dtype", default="float32", choices=["float32", "bfloat16", "float16"])
     parser.add_argument("--repeats", type=int, default=3, help="timed runs per row (median reported)")
@@ -189,7 +306,7 @@ def main() -> None:
             ] + (["--reference"] if args.reference else [])
             result = subprocess.run(cmd, capture_output=True, text=True, check=True)
             rows.append(json.loads(result.stdout.strip().splitlines()[-1]))
-            print(f"  measured {size} / {variant}", file=sys.stderr, flush=True)
+            print(f"  measured {size} / {variant}: {json.dumps(rows[-1])}", file=sys.stderr, flush=True)
 
     tokens = 250 + 1 + (75 if args.reference else 0)
     memory = "peak GPU GiB" if args.device == "cuda" else "peak RSS GiB"
@@ -197,16 +314,23 @@ def main() -> None:
         f"\nCineDubTransformer1DModel forward, 10 s (250 latent frames, {tokens} tokens), {args.device}, {args.dtype}, "
         f"median of {args.repeats}"
     )
-    print(f"| size | params (M) | variant | median s per forward | vs baseline | blocks run | {memory} |")
-    print("|---|---|---|---|---|---|---|")
-    # baseline: `cfg batch 2` for one forward, `uncached loop` for the cache variants
-    base = {(r["size"], r["variant"] in CACHE_VARIANTS): r["median_s"] for r in rows if r["variant"] in BASELINES}
+    print(f"| size | params (M) | variant | median s per forward | vs baseline | max rel err | blocks run | {memory} |")
+    print("|---|---|---|---|---|---|---|---|")
+    # forward variants: against the baseline timed interleaved in the same process; cache variants: `uncached loop`
+    loop_base = {r["size"]: r["median_s"] for r in rows if r["variant"] == "uncached loop"}
     for r in rows:
-        key = (r["size"], r["variant"] in CACHE_VARIANTS)
-        ratio = f"{r['median_s'] / base[key]:.2f}x" if key in base else "-"
-        cells = [r["size"], f"{r['params_m']:.0f}", r["variant"], f"{r['median_s']:.3f}", ratio]
+        if r["baseline_s"] is not None:
+            ratio = f"{r['ratio']:.2f}x (of {r['baseline_s']:.3f})"
+        else:
+            ratio = f"{r['median_s'] / loop_base[r['size']]:.2f}x" if r["size"] in loop_base else "-"
+        error = "-" if r["max_rel_err"] is None else f"{r['max_rel_err']:.1e}"
+        cells = [r["size"], f"{r['params_m']:.0f}", r["variant"], f"{r['median_s']:.3f}", ratio, error]
         cells += [f"{r['blocks_run']:.0%}", f"{r['peak_gib']:.2f}"]
         print("| " + " | ".join(cells) + " |")
+    extras = [r for r in rows if r["fill_s"] is not None or (r["warmup_s"] or 0) > 2 * r["median_s"]]
+    for r in extras:
+        fill = "" if r["fill_s"] is None else f", cache fill {r['fill_s']:.3f} s"
+        print(f"- {r['size']} / {r['variant']}: warm-up {r['warmup_s']:.1f} s{fill}")
 
 
 if __name__ == "__main__":
