@@ -92,3 +92,19 @@ def test_train_vae_refuses_missing_or_silent_data(tmp_path):
     write_wav(tmp_path / "quiet" / "a.wav", np.zeros(4000, np.float32), 16000)
     with pytest.raises(ValueError, match="every audio file .* is silent"):
         _main(["--train_data", str(tmp_path / "quiet"), "--output_dir", str(tmp_path / "o"), "--max_train_steps", "1"])
+
+
+def test_train_vae_resumes_bit_for_bit(clips, tmp_path):
+    config = tmp_path / "vae.json"
+    config.write_text(json.dumps(dict(tiny_pipeline().vae.config)))
+    common = ["--train_data", str(clips), "--vae_config", str(config), "--train_batch_size", "2", "--segment_seconds",
+              "0.25", "--holdout", "1", "--learning_rate", "1e-3", "--checkpointing_steps", "2"]  # fmt: skip
+    _main([*common, "--output_dir", str(tmp_path / "straight"), "--max_train_steps", "4"])
+    _main([*common, "--output_dir", str(tmp_path / "resumed"), "--max_train_steps", "2"])
+    _main([*common, "--output_dir", str(tmp_path / "resumed"), "--max_train_steps", "4", "--resume_from_checkpoint",
+           "latest"])  # fmt: skip
+    a = AutoencoderOobleck.from_pretrained(tmp_path / "straight").state_dict()
+    b = AutoencoderOobleck.from_pretrained(tmp_path / "resumed").state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    logs = [(tmp_path / name / "train_log.jsonl").read_text() for name in ("straight", "resumed")]
+    assert logs[0] == logs[1] and len(logs[0].splitlines()) == 4

@@ -42,6 +42,7 @@ from cinedub_diffusers.training_utils import (
     VAETrainingObjective,
     mel_distance,
     random_crop,
+    resume_training,
     row_generator,
     si_sdr,
     stft_magnitude,
@@ -249,20 +250,8 @@ def main(argv: list[str] | None = None) -> int:
     if accelerator.is_main_process:
         accelerator.init_trackers("cinedub-vae", config={k: v for k, v in vars(args).items() if v is not None})
 
-    global_step = 0
-    if args.resume_from_checkpoint:
-        found = sorted(output_dir.glob("checkpoint-*"), key=lambda p: int(p.name.split("-")[1]))
-        checkpoint = (found[-1] if found else None) if args.resume_from_checkpoint == "latest" else Path(
-            args.resume_from_checkpoint)  # fmt: skip
-        if checkpoint is not None:
-            accelerator.load_state(str(checkpoint))
-            global_step = int(checkpoint.name.split("-")[1])
+    global_step = resume_training(accelerator, args)  # the checkpoint, and train_log.jsonl cut to it
     log_path = output_dir / "train_log.jsonl"
-    if accelerator.is_main_process:
-        output_dir.mkdir(parents=True, exist_ok=True)
-        kept = [line for line in log_path.read_text().splitlines() if json.loads(line)["step"] <= global_step] \
-            if log_path.is_file() and global_step else []  # fmt: skip
-        log_path.write_text("".join(line + "\n" for line in kept))
 
     steps_per_epoch = math.ceil(len(dataloader) / args.gradient_accumulation_steps)
     epoch, skip = global_step // steps_per_epoch, (global_step % steps_per_epoch) * args.gradient_accumulation_steps
