@@ -9,8 +9,10 @@ Clips (1280x720, 25 fps, H.264 `ultrafast`, video only) are written once with Py
 has speech and the speakers' voices carry over. Each run is one
 `python -m cinedub_diffusers.cli dub CLIP --transcript-file CLIP.srt --model tiny-random --steps N` in its own process;
 its peak RSS is `ru_maxrss` from `os.wait4` on it, its time the wall clock around it (interpreter start and model
-build included). Medians over `--repeats`. The goals of issue 14: wall time per second of video constant within 15%
-from 20 s to 80 s, and the 80 s clip's peak RSS within 1.3x of the 20 s clip's.
+build included), and the time over the windows from its "Windows" progress bar's first line to its end (decoding,
+encoders, sampling, joining and muxing: what grows with the video). Medians over `--repeats`. The goals of issue 14:
+wall time per second of video constant within 15% from 20 s to 80 s, and the 80 s clip's peak RSS within 1.3x of
+the 20 s clip's.
 """
 
 from __future__ import annotations
@@ -41,8 +43,9 @@ def subtitles(seconds: float) -> str:
     return "\n".join(cues)
 
 
-def run(clip: Path, srt: Path, steps: int, window_batch: int) -> tuple[float, float]:
-    """One `cinedub dub` in a fresh process: (peak RSS MB, wall seconds)."""
+def run(clip: Path, srt: Path, steps: int, window_batch: int) -> tuple[float, float, float]:
+    """One `cinedub dub` in a fresh process: (peak RSS MB, wall seconds, seconds from its "Windows" progress bar's
+    first line, i.e. once the model is built, to its end)."""
     with tempfile.TemporaryDirectory(prefix="longform_out_") as out:
         command = [sys.executable, "-m", "cinedub_diffusers.cli", "dub", str(clip), "--transcript-file", str(srt),
                    "--model", "tiny-random", "--steps", str(steps), "--window-batch", str(window_batch),
@@ -50,12 +53,19 @@ def run(clip: Path, srt: Path, steps: int, window_batch: int) -> tuple[float, fl
         with open(Path(out) / "stderr.log", "w+b") as log:  # a file, not a pipe: progress bars cannot stall the run
             start = time.perf_counter()
             child = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=log)
-            _, status, usage = os.wait4(child.pid, 0)
-            wall = time.perf_counter() - start
-            if os.waitstatus_to_exitcode(status):
+            windows_from = None
+            while True:
+                pid, status, usage = os.wait4(child.pid, os.WNOHANG)
+                if pid:
+                    break
+                if windows_from is None and b"Windows" in Path(log.name).read_bytes():
+                    windows_from = time.perf_counter()
+                time.sleep(0.05)
+            end = time.perf_counter()
+            if os.waitstatus_to_exitcode(status) or windows_from is None:
                 log.seek(0)
                 raise RuntimeError(f"{' '.join(command)} failed:\n{log.read().decode(errors='replace')[-2000:]}")
-    return usage.ru_maxrss / 1024, wall  # Linux: KiB
+    return usage.ru_maxrss / 1024, end - start, end - windows_from  # Linux: KiB
 
 
 def main() -> None:
@@ -74,18 +84,22 @@ def main() -> None:
         srt = clip.with_suffix(".srt")
         srt.write_text(subtitles(seconds))
         runs = [run(clip, srt, args.steps, args.window_batch) for _ in range(args.repeats)]
-        peak, wall = statistics.median(r[0] for r in runs), statistics.median(r[1] for r in runs)
-        rows.append({"seconds": seconds, "peak_rss_mb": peak, "wall_s": wall, "wall_per_video_s": wall / seconds})
-        print(f"  {seconds:g} s: {wall:.1f} s wall, {peak:.0f} MB", file=sys.stderr, flush=True)
+        peak, wall, dubbing = (statistics.median(r[k] for r in runs) for k in range(3))
+        rows.append({"seconds": seconds, "peak_rss_mb": peak, "wall_s": wall, "wall_per_video_s": wall / seconds,
+                     "windows_s": dubbing, "windows_per_video_s": dubbing / seconds, "runs": runs})  # fmt: skip
+        print(f"  {seconds:g} s: {wall:.1f} s wall ({dubbing:.1f} s over the windows), {peak:.0f} MB", file=sys.stderr,
+              flush=True)  # fmt: skip
     ref = next((r for r in rows if r["seconds"] == 20), rows[0])
     machine = f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs"
     print(f"`cinedub dub --model tiny-random --steps {args.steps} --window-batch {args.window_batch}`, 720p25, "
           f"{machine}, median of {args.repeats}\n")  # fmt: skip
-    print(f"| clip s | wall s | wall s per video s | vs {ref['seconds']:g} s | peak RSS MB | vs {ref['seconds']:g} s |")
-    print("|---|---|---|---|---|---|")
+    vs = f"vs {ref['seconds']:g} s"
+    print(f"| clip s | wall s | wall s / video s | {vs} | windows s / video s | {vs} | peak RSS MB | {vs} |")
+    print("|---" * 8 + "|")
     for r in rows:
         print(f"| {r['seconds']:g} | {r['wall_s']:.1f} | {r['wall_per_video_s']:.2f} | "
-              f"{r['wall_per_video_s'] / ref['wall_per_video_s']:.2f}x | {r['peak_rss_mb']:.0f} | "
+              f"{r['wall_per_video_s'] / ref['wall_per_video_s']:.2f}x | {r['windows_per_video_s']:.2f} | "
+              f"{r['windows_per_video_s'] / ref['windows_per_video_s']:.2f}x | {r['peak_rss_mb']:.0f} | "
               f"{r['peak_rss_mb'] / ref['peak_rss_mb']:.2f}x |")  # fmt: skip
     if args.json:
         args.json.write_text(json.dumps(rows, indent=2))
