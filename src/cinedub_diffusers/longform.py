@@ -602,6 +602,8 @@ def run_long_form(
         raise ValueError("long videos are dubbed one at a time: give `video` as one path")
     if output_type not in ("np", "pt"):
         raise ValueError(f"`output_type` must be 'np' or 'pt' for a long video, got {output_type!r}")
+    if isinstance(generator, list):
+        raise ValueError("`generator`: give one generator for a long video (its windows draw from it in turn)")
     if isinstance(window_batch, bool) or not isinstance(window_batch, int) or window_batch < 1:
         raise ValueError(f"`window_batch` must be a positive integer, got {window_batch!r}")
     if pipe.image_encoder is None or pipe.video_encoder is None:
@@ -632,43 +634,47 @@ def run_long_form(
     sync_size, clip_size = pipe.video_encoder.config.image_size, pipe.image_encoder.config.image_size
     generated: dict[str, tuple[int, np.ndarray]] = {}
     results: list[WindowOutput] = []
-    with pipe._progress(len(windows), "Windows") as bar:
-        for first in range(0, len(windows), window_batch):
-            chunk = windows[first : first + window_batch]
-            rows, clips, syncs, references = [], [], [], []
-            for window in chunk:
-                picture = next(frames)
-                text = window.transcript(descriptions) if task != "v2a" else None
-                row_task = task if text is not None or task == "v2a" else "v2a" if has_prompt else None
-                voice, sources = window_references(window, given, generated) if text else (None, {})
-                results.append(WindowOutput(window, np.zeros(0, np.float32), transcript=text, task=row_task,
-                                            reference_sources=sources))  # fmt: skip
-                if row_task is None:  # speech only, and no one speaks here: silence
-                    continue
-                rows.append(results[-1])
-                syncs.append(pipe._encode_synchformer(synchformer_pixel_values(picture[25], sync_size, crop), device,
-                                                      feature_batch_size))  # fmt: skip
-                clips.append(pipe._encode_clip(clip_pixel_values(picture[8], clip_size), device, feature_batch_size))
-                references.append(voice)
-                del picture
-            if rows:
-                out = pipe(
-                    clip_embeds=clips, sync_embeds=syncs, duration=[r.window.duration for r in rows],
-                    transcript=[r.transcript for r in rows], task=[r.task for r in rows],
-                    audio_prompt=[audio_prompt if has_prompt else None for _ in rows],
-                    reference_audio=None if all(v is None for v in references) else references if len(rows) > 1
-                    else references[0],
-                    generator=generator, output_type="np", **call_kwargs,
-                )  # fmt: skip
-                for row, audio, length in zip(rows, out.audios, out.audio_lengths):
-                    row.audio = audio[0, :length].astype(np.float32)
-            for result in results[first:]:
-                if result.task is None:
-                    result.audio = np.zeros(round(result.window.duration * pipe.sample_rate), np.float32)
-                for key, wave in speaker_speech(result.audio, result.window, pipe.sample_rate).items():
-                    generated[key] = (result.window.index, wave)
-            bar.update(len(chunk))
-    frames.close()
+    try:
+        with pipe._progress(len(windows), "Windows") as bar:
+            for first in range(0, len(windows), window_batch):
+                chunk = windows[first : first + window_batch]
+                rows, clips, syncs, references = [], [], [], []
+                for window in chunk:
+                    picture = next(frames)
+                    text = window.transcript(descriptions) if task != "v2a" else None
+                    row_task = task if text is not None or task == "v2a" else "v2a" if has_prompt else None
+                    voice, sources = window_references(window, given, generated) if text else (None, {})
+                    results.append(WindowOutput(window, np.zeros(0, np.float32), transcript=text, task=row_task,
+                                                reference_sources=sources))  # fmt: skip
+                    if row_task is None:  # speech only, and no one speaks here: silence
+                        continue
+                    rows.append(results[-1])
+                    sync_pixels = synchformer_pixel_values(picture[25], sync_size, crop)
+                    syncs.append(pipe._encode_synchformer(sync_pixels, device, feature_batch_size))
+                    clips.append(
+                        pipe._encode_clip(clip_pixel_values(picture[8], clip_size), device, feature_batch_size)
+                    )
+                    references.append(voice)
+                    del picture
+                if rows:
+                    out = pipe(
+                        clip_embeds=clips, sync_embeds=syncs, duration=[r.window.duration for r in rows],
+                        transcript=[r.transcript for r in rows], task=[r.task for r in rows],
+                        audio_prompt=[audio_prompt if has_prompt else None for _ in rows],
+                        reference_audio=None if all(v is None for v in references) else references if len(rows) > 1
+                        else references[0],
+                        generator=generator, output_type="np", **call_kwargs,
+                    )  # fmt: skip
+                    for row, audio, length in zip(rows, out.audios, out.audio_lengths):
+                        row.audio = audio[0, :length].astype(np.float32)
+                for result in results[first:]:
+                    if result.task is None:
+                        result.audio = np.zeros(round(result.window.duration * pipe.sample_rate), np.float32)
+                    for key, wave in speaker_speech(result.audio, result.window, pipe.sample_rate).items():
+                        generated[key] = (result.window.index, wave)
+                bar.update(len(chunk))
+    finally:
+        frames.close()  # the video file, at once
     total_samples = int(total * pipe.sample_rate)
     gains = window_gains([r.audio for r in results])
     for result, gain in zip(results, gains):
