@@ -433,7 +433,7 @@ def read_frame_windows(
             if end is None:
                 raise ValueError(f"{argument}: {path} does not state its duration")
             if spans and begin < spans[-1][0]:
-                raise ValueError(f"{argument}: windows must come in order of their start, got {begin} after {spans[-1]}")
+                raise ValueError(f"{argument}: windows must come in order of their start: {begin} after {spans[-1][0]}")
             spans.append((float(begin), float(end)))
         pipe = _follows_pipe(timeline)
         wanted: list[dict[float, list[int]]] = []  # per window and rate, the pipe slot each tick reads (non-decreasing)
