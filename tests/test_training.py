@@ -347,7 +347,8 @@ def test_trained_folder_loads_dubs_and_has_a_model_card(curriculum, data):
     )
     assert out.audios.shape == (1, 1, 48000) and np.isfinite(out.audios).all()
     card = ModelCard.load(curriculum["stage2"] / "README.md")
-    assert card.data.library_name == "diffusers" and card.data.base_model == str(curriculum["stage1"])
+    assert card.data.library_name == "diffusers" and card.data.base_model is None  # a local path: text only
+    assert str(curriculum["stage1"]) in card.text
     assert "linguistic" in card.text and "max_train_steps" in card.text
 
 

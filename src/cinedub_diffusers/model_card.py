@@ -16,6 +16,8 @@ from typing import Any
 
 from huggingface_hub import ModelCard, ModelCardData
 
+from ._files import is_hub_repo_id
+
 SOURCE_REPO = "Dalision/cinedub"  # where the authors publish the checkpoint the converted folders come from
 RELEASE_LICENSE = f"the CineDub release's licence (as stated by {SOURCE_REPO})"
 
@@ -172,6 +174,8 @@ def _render(
 ) -> str:
     """The one card builder: YAML metadata (deduplicated tags, per-component licences) and the body."""
     extra = {"component_licenses": {name: spdx for name, (spdx, _) in licenses.items()}}
+    # the hub accepts only repo ids as `base_model`: a local path (a stage 1 folder) stays in the card's text
+    base_model = base_model if base_model and is_hub_repo_id(base_model) else None
     if base_model and base_model_relation:
         extra["base_model_relation"] = base_model_relation
     data = ModelCardData(
