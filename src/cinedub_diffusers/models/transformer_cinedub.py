@@ -462,7 +462,7 @@ class CineDubConditionCache:
 
     def __init__(self, conditions: CineDubConditions):
         self.conditions = conditions
-        self._key: tuple | None = None
+        self._key: tuple | None = None  # (structure, watched weights and tuner layers, their state) at the fill
         self._terms: _StepInvariant | None = None
         self.fills = 0  # how many times the terms were computed (1 for a call that never invalidated them)
 
@@ -880,26 +880,33 @@ class CineDubTransformer1DModel(ModelMixin, ConfigMixin, PeftAdapterMixin, Atten
         """A `CineDubConditionCache` of `conditions` for one call's timestep loop (filled by the first forward)."""
         return CineDubConditionCache(conditions)
 
-    def _condition_cache_key(self, conditions: CineDubConditions, dtype: torch.dtype, device: torch.device) -> tuple:
-        """What the cached terms depend on besides the module structure: call dtype and device, the condition
-        tensors, and every weight and adapter state of the modules that compute them."""
-        key: list = [dtype, device]
-        key += [(id(t), t._version) for t in (getattr(conditions, f.name) for f in fields(conditions)) if t is not None]
-        modules = [self.audio_context_proj, self.transcript_context_proj, self.global_proj, self.sync_proj]
-        modules += [self.reference_proj, self.adaln_proj]
-        for block in self.transformer_blocks:
-            for attn in (block.audio_cross_attn, block.transcript_cross_attn):
-                if attn is not None:
-                    key.append((attn.fused_projections, type(attn.processor)))
-                    modules += [m for m in (attn.to_k, attn.to_v, getattr(attn, "to_kv", None)) if m is not None]
-        for module in (m for root in modules for m in root.modules()):
-            key.append(id(module))
-            key += [(id(p), p._version, p.dtype) for p in module.parameters(recurse=False)]
-            if hasattr(module, "merged_adapters"):  # a peft tuner layer
-                scaling = getattr(module, "scaling", {})
-                key.append((tuple(module.active_adapters), tuple(module.merged_adapters), module.disable_adapters))
-                key.append(tuple(sorted(scaling.items())) if isinstance(scaling, dict) else scaling)
-        return tuple(key)
+    def _condition_cache_structure(self, conditions: CineDubConditions, dtype: torch.dtype, device) -> tuple:
+        """What the cached terms depend on, cheap to read at every step: the call's dtype and device, the condition
+        tensors (and in-place edits of them), the modules that compute the terms, fused projections, processors."""
+        attns = [a for b in self.transformer_blocks for a in (b.audio_cross_attn, b.transcript_cross_attn) if a]
+        roots = [self.audio_context_proj, self.transcript_context_proj, self.global_proj, self.sync_proj]
+        roots += [self.reference_proj, self.adaln_proj]
+        roots += [m for a in attns for m in map(a._modules.get, ("to_k", "to_v", "to_kv")) if m is not None]
+        tensors = [getattr(conditions, f.name) for f in fields(conditions)]
+        return (
+            dtype,
+            device,
+            tuple((id(t), t._version) for t in tensors if t is not None),
+            tuple(map(id, roots)),
+            tuple((a.fused_projections, type(a.processor)) for a in attns),
+        ), roots
+
+    @staticmethod
+    def _watched_state(watched: tuple[list[torch.Tensor], list[nn.Module]]) -> tuple:
+        """Versions of the watched weights (in-place edits, loading) and the state of their peft tuner layers (LoRA
+        scale, active / merged / disabled adapters)."""
+        params, tuners = watched
+        state = [tuple(p._version for p in params)]
+        for module in tuners:
+            scaling = getattr(module, "scaling", {})
+            state.append((tuple(module.active_adapters), tuple(module.merged_adapters), module.disable_adapters))
+            state.append(tuple(sorted(scaling.items())) if isinstance(scaling, dict) else scaling)
+        return tuple(state)
 
     def _step_invariant(self, conditions: CineDubConditions, dtype: torch.dtype, project_kv: bool) -> _StepInvariant:
         """The terms of the forward that depend on `conditions` only; with `project_kv` also every block's
@@ -930,8 +937,9 @@ class CineDubTransformer1DModel(ModelMixin, ConfigMixin, PeftAdapterMixin, Atten
 
     def _cached_step_invariant(self, cache: CineDubConditionCache, dtype: torch.dtype, device) -> _StepInvariant:
         """The cache's terms, computed again when what they depend on changed since they were filled."""
-        key = self._condition_cache_key(cache.conditions, dtype, device)
-        if cache._terms is None or cache._key != key:
+        structure, roots = self._condition_cache_structure(cache.conditions, dtype, device)
+        valid = cache._terms is not None and cache._key is not None and cache._key[0] == structure
+        if not valid or cache._key[2] != self._watched_state(cache._key[1]):
             # block-level group offloading places a block's weights only inside its forward: keep keys / values there
             project_kv = not _is_group_offload_enabled(self) and all(
                 isinstance(attn.processor, CineDubAttnProcessor)
@@ -940,7 +948,11 @@ class CineDubTransformer1DModel(ModelMixin, ConfigMixin, PeftAdapterMixin, Atten
                 if attn is not None
             )
             cache._terms, cache._key = None, None
-            cache._terms, cache._key = self._step_invariant(cache.conditions, dtype, project_kv), key
+            cache._terms = self._step_invariant(cache.conditions, dtype, project_kv)
+            modules = [m for root in roots for m in root.modules()]
+            watched = ([p for m in modules for p in m.parameters(recurse=False)],
+                       [m for m in modules if hasattr(m, "merged_adapters")])  # fmt: skip
+            cache._key = (structure, watched, self._watched_state(watched))
             cache.fills += 1
         return cache._terms
 
