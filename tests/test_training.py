@@ -299,6 +299,18 @@ def test_precompute_resumes_keeping_finished_shards(data, tmp_path):
 # ----------------------------------------------------------------------------------------------------------------------
 
 
+def _torchrun(argv: list[str], env: dict) -> None:
+    """Two local processes under torchrun on a free port (other runs of the suite may hold a fixed one)."""
+    import socket
+
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    command = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", str(port)]
+    done = subprocess.run([*command, *argv], env=env, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr[-3000:]
+
+
 def _log(folder: Path) -> list[dict]:
     return [json.loads(line) for line in (folder / "train_log.jsonl").read_text().splitlines()]
 
@@ -376,9 +388,7 @@ def test_two_processes_give_the_weights_of_one_with_the_same_global_batch(data, 
               "--stage", "linguistic", "--max_train_steps", "3", "--learning_rate", "1e-3", "--num_validation_rows",
               "0"]  # fmt: skip
     env = {**os.environ, "ACCELERATE_USE_CPU": "true", "OMP_NUM_THREADS": "1"}
-    subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29517",
-                    script, *common, "--output_dir", str(tmp_path / "two"), "--train_batch_size", "1"],
-                   check=True, env=env, capture_output=True)  # fmt: skip
+    _torchrun([script, *common, "--output_dir", str(tmp_path / "two"), "--train_batch_size", "1"], env)
     _train(data, tmp_path / "one", "--max_train_steps", "3")
     assert [r["loss"] for r in _log(tmp_path / "two")] == pytest.approx([r["loss"] for r in _log(tmp_path / "one")],
                                                                         rel=1e-5)  # fmt: skip
@@ -440,10 +450,9 @@ def test_precompute_in_two_processes_writes_what_one_process_writes(data, tmp_pa
     merges the index; the index equals the one-process run's, every tensor within float32 rounding (one thread per
     process here against two in this process: the encoders' sums run in another order)."""
     env = {**os.environ, "ACCELERATE_USE_CPU": "true", "OMP_NUM_THREADS": "1"}
-    subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29519",
-                    str(ROOT / "training" / "precompute_features.py"), "--manifest", str(data["manifest"]),
-                    "--pretrained_model_name_or_path", str(data["pipe"]), "--output_dir", str(tmp_path / "two"),
-                    "--rows_per_shard", "3"], check=True, env=env, capture_output=True)  # fmt: skip
+    _torchrun([str(ROOT / "training" / "precompute_features.py"), "--manifest", str(data["manifest"]),
+               "--pretrained_model_name_or_path", str(data["pipe"]), "--output_dir", str(tmp_path / "two"),
+               "--rows_per_shard", "3"], env)  # fmt: skip
     assert (tmp_path / "two" / "index.jsonl").read_text() == (data["features"] / "index.jsonl").read_text()
     for shard in sorted(data["features"].glob("shard-*.safetensors")):
         one, two = load_file(str(shard)), load_file(str(tmp_path / "two" / shard.name))
