@@ -10,9 +10,9 @@ has speech and the speakers' voices carry over. Each run is one
 `python -m cinedub_diffusers.cli dub CLIP --transcript-file CLIP.srt --model tiny-random --steps N` in its own process;
 its peak RSS is `ru_maxrss` from `os.wait4` on it, its time the wall clock around it (interpreter start and model
 build included), and the time over the windows from its "Windows" progress bar's first line to its end (decoding,
-encoders, sampling, joining and muxing: what grows with the video). Medians over `--repeats`. The goals of issue 14:
-wall time per second of video constant within 15% from 20 s to 80 s, and the 80 s clip's peak RSS within 1.3x of
-the 20 s clip's.
+encoders, sampling, joining and muxing: what grows with the video). Times are the fastest of `--repeats` runs (on a
+shared machine others only ever slow a run down), the peak RSS the largest. The goals of issue 14: wall time per
+second of video constant within 15% from 20 s to 80 s, and the 80 s clip's peak RSS within 1.3x of the 20 s clip's.
 """
 
 from __future__ import annotations
@@ -21,7 +21,6 @@ import argparse
 import json
 import os
 import platform
-import statistics
 import subprocess
 import sys
 import tempfile
@@ -84,7 +83,8 @@ def main() -> None:
         srt = clip.with_suffix(".srt")
         srt.write_text(subtitles(seconds))
         runs = [run(clip, srt, args.steps, args.window_batch) for _ in range(args.repeats)]
-        peak, wall, dubbing = (statistics.median(r[k] for r in runs) for k in range(3))
+        # the machine may be shared: a run is only ever slowed by others, so the fastest is the cost; memory, the most
+        peak, wall, dubbing = max(r[0] for r in runs), min(r[1] for r in runs), min(r[2] for r in runs)
         rows.append({"seconds": seconds, "peak_rss_mb": peak, "wall_s": wall, "wall_per_video_s": wall / seconds,
                      "windows_s": dubbing, "windows_per_video_s": dubbing / seconds, "runs": runs})  # fmt: skip
         print(f"  {seconds:g} s: {wall:.1f} s wall ({dubbing:.1f} s over the windows), {peak:.0f} MB", file=sys.stderr,
@@ -92,7 +92,7 @@ def main() -> None:
     ref = next((r for r in rows if r["seconds"] == 20), rows[0])
     machine = f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs"
     print(f"`cinedub dub --model tiny-random --steps {args.steps} --window-batch {args.window_batch}`, 720p25, "
-          f"{machine}, median of {args.repeats}\n")  # fmt: skip
+          f"{machine}, times the fastest of {args.repeats} runs, peak RSS the largest\n")  # fmt: skip
     vs = f"vs {ref['seconds']:g} s"
     print(f"| clip s | wall s | wall s / video s | {vs} | windows s / video s | {vs} | peak RSS MB | {vs} |")
     print("|---" * 8 + "|")
