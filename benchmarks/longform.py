@@ -21,6 +21,7 @@ import argparse
 import json
 import os
 import platform
+import re
 import subprocess
 import sys
 import tempfile
@@ -42,9 +43,9 @@ def subtitles(seconds: float) -> str:
     return "\n".join(cues)
 
 
-def run(clip: Path, srt: Path, steps: int, window_batch: int) -> tuple[float, float, float]:
+def run(clip: Path, srt: Path, steps: int, window_batch: int) -> tuple[float, float, float, int]:
     """One `cinedub dub` in a fresh process: (peak RSS MB, wall seconds, seconds from its "Windows" progress bar's
-    first line, i.e. once the model is built, to its end)."""
+    first line, i.e. once the model is built, to its end, and the number of windows)."""
     with tempfile.TemporaryDirectory(prefix="longform_out_") as out:
         command = [sys.executable, "-m", "cinedub_diffusers.cli", "dub", str(clip), "--transcript-file", str(srt),
                    "--model", "tiny-random", "--steps", str(steps), "--window-batch", str(window_batch),
@@ -61,10 +62,12 @@ def run(clip: Path, srt: Path, steps: int, window_batch: int) -> tuple[float, fl
                     windows_from = time.perf_counter()
                 time.sleep(0.05)
             end = time.perf_counter()
-            if os.waitstatus_to_exitcode(status) or windows_from is None:
-                log.seek(0)
-                raise RuntimeError(f"{' '.join(command)} failed:\n{log.read().decode(errors='replace')[-2000:]}")
-    return usage.ru_maxrss / 1024, end - start, end - windows_from  # Linux: KiB
+            log.seek(0)
+            text = log.read().decode(errors="replace")
+            bars = re.findall(r"Windows: 100%[^\n\r]*?\| (\d+)/\1", text)
+            if os.waitstatus_to_exitcode(status) or windows_from is None or not bars:
+                raise RuntimeError(f"{' '.join(command)} failed:\n{text[-2000:]}")
+    return usage.ru_maxrss / 1024, end - start, end - windows_from, int(bars[-1])  # Linux: KiB
 
 
 def main() -> None:
@@ -85,8 +88,9 @@ def main() -> None:
         runs = [run(clip, srt, args.steps, args.window_batch) for _ in range(args.repeats)]
         # the machine may be shared: a run is only ever slowed by others, so the fastest is the cost; memory, the most
         peak, wall, dubbing = max(r[0] for r in runs), min(r[1] for r in runs), min(r[2] for r in runs)
-        rows.append({"seconds": seconds, "peak_rss_mb": peak, "wall_s": wall, "wall_per_video_s": wall / seconds,
-                     "windows_s": dubbing, "windows_per_video_s": dubbing / seconds, "runs": runs})  # fmt: skip
+        rows.append({"seconds": seconds, "windows": runs[0][3], "peak_rss_mb": peak, "wall_s": wall,
+                     "wall_per_video_s": wall / seconds, "windows_s": dubbing, "windows_per_video_s": dubbing / seconds,
+                     "runs": runs})  # fmt: skip
         print(f"  {seconds:g} s: {wall:.1f} s wall ({dubbing:.1f} s over the windows), {peak:.0f} MB", file=sys.stderr,
               flush=True)  # fmt: skip
     ref = next((r for r in rows if r["seconds"] == 20), rows[0])
@@ -94,10 +98,10 @@ def main() -> None:
     print(f"`cinedub dub --model tiny-random --steps {args.steps} --window-batch {args.window_batch}`, 720p25, "
           f"{machine}, times the fastest of {args.repeats} runs, peak RSS the largest\n")  # fmt: skip
     vs = f"vs {ref['seconds']:g} s"
-    print(f"| clip s | wall s | wall s / video s | {vs} | windows s / video s | {vs} | peak RSS MB | {vs} |")
-    print("|---" * 8 + "|")
+    print(f"| clip s | windows | wall s | wall s / video s | {vs} | windows s / video s | {vs} | peak RSS MB | {vs} |")
+    print("|---" * 9 + "|")
     for r in rows:
-        print(f"| {r['seconds']:g} | {r['wall_s']:.1f} | {r['wall_per_video_s']:.2f} | "
+        print(f"| {r['seconds']:g} | {r['windows']} | {r['wall_s']:.1f} | {r['wall_per_video_s']:.2f} | "
               f"{r['wall_per_video_s'] / ref['wall_per_video_s']:.2f}x | {r['windows_per_video_s']:.2f} | "
               f"{r['windows_per_video_s'] / ref['windows_per_video_s']:.2f}x | {r['peak_rss_mb']:.0f} | "
               f"{r['peak_rss_mb'] / ref['peak_rss_mb']:.2f}x |")  # fmt: skip
