@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import av
+import numpy as np
 import pytest
 import soundfile as sf
 
@@ -70,3 +71,13 @@ def test_long_video_errors_come_before_the_model(scene, tmp_path, capsys, extra,
     assert main(argv) == 1
     err = capsys.readouterr().err
     assert "random weights" not in err and len(err.splitlines()) == 1 and message in err, err
+
+
+def test_subtitles_with_precomputed_features_are_refused(scene, tmp_path, capsys):
+    make_test_video(tmp_path / "short.mp4", seconds=4.0, size=(64, 36))
+    np.save(tmp_path / "clip.npy", np.zeros((32, 32), np.float32))
+    np.save(tmp_path / "sync.npy", np.zeros((96, 24), np.float32))
+    argv = ["dub", str(tmp_path / "short.mp4"), "--transcript-file", str(scene / "scene.srt"), "--out", str(tmp_path),
+            "--clip-features", str(tmp_path / "clip.npy"), "--sync-features", str(tmp_path / "sync.npy")]  # fmt: skip
+    assert main(argv) == 1
+    assert "--transcript-file: long-video options need the video's frames" in capsys.readouterr().err

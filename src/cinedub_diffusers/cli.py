@@ -578,6 +578,7 @@ def _plan_long_form(args, clip_info, window: float, transcript, task: str, windo
         descriptions[name.strip()] = text.strip()
     chosen = [f"--{k.replace('_', '-')}" for k, v in options.items() if v not in (None, 1)]
     chosen += ["--speaker-descriptions"] if descriptions else []
+    chosen += [] if isinstance(transcript, str | None) else ["--transcript-file"]
     long = clip_info.duration > window + 1 / clip_info.fps + 1e-6 or not isinstance(transcript, str | None)
     if not windowed:
         if chosen:
