@@ -296,7 +296,11 @@ def pipe():
     return pipe
 
 
-def test_a_long_video_through_the_pipeline(pipe, tmp_path):
+def test_a_long_video_through_the_pipeline(pipe, tmp_path, monkeypatch):
+    starts = []  # what each window's conditions are embedded with (the real method runs)
+    embed = pipe.transformer.embed_conditions
+    monkeypatch.setattr(pipe.transformer, "embed_conditions",
+                        lambda **kw: starts.extend(kw["seconds_start"].tolist()) or embed(**kw))  # fmt: skip
     video = str(make_test_video(tmp_path / "long.mp4", seconds=21.0, size=(64, 36), audio=False))
     segments = [
         {"text": "Hello there.", "start": 1.0, "end": 3.0, "speaker": "A"},
@@ -310,6 +314,7 @@ def test_a_long_video_through_the_pipeline(pipe, tmp_path):
     total = int(probed_duration(video) * 16000)
     assert out.audios.shape == (1, 1, total) and out.audio_lengths == [total]
     assert [(w.window.start, w.window.end) for w in out.windows] == [(0.0, 8.25), (7.25, 15.5), (14.5, 21.0)]
+    assert starts == [0.0, 7.25, 14.5]  # each window's own seconds_start
     assert out.windows[0].transcript == "A man says: <S>Hello there.<E> B says: <S>Hi.<E>"
     assert out.windows[0].reference_sources == {}  # A speaks first and has no voice yet
     assert out.windows[1].reference_sources == {"A": 0}  # A's own speech from window 0
@@ -323,3 +328,12 @@ def test_a_long_video_through_the_pipeline(pipe, tmp_path):
         pipe(video=video, transcript=segments, speaker_descriptions={"Z": "a cat"})
     with pytest.raises(ValueError, match="max_window_seconds"):
         pipe(video=video, transcript=segments, max_window_seconds=12)
+
+
+def test_seconds_start_is_a_condition_and_zero_by_default(pipe):
+    features = {"clip_embeds": [torch.ones(16, 32)], "sync_embeds": [torch.ones(48, 24)], "audio_prompt": "a drum",
+                "duration": 2.0, "num_inference_steps": 2, "output_type": "latent"}  # fmt: skip
+    run = [pipe(**features, seconds_start=s, generator=torch.Generator().manual_seed(0)).audios for s in (None, 0, 30)]
+    assert torch.equal(run[0], run[1]) and not torch.allclose(run[0], run[2])
+    with pytest.raises(ValueError, match="`seconds_start` must be seconds >= 0"):
+        pipe(**features, seconds_start=-1)

@@ -551,7 +551,7 @@ def needs_long_form(pipe, video, transcript, duration, clip_embeds, sync_embeds,
 _UNSUPPORTED = {
     "latents": None, "sync_embeds": None, "clip_embeds": None, "transcript_embeds": None,
     "transcript_attention_mask": None, "audio_prompt_embeds": None, "audio_prompt_attention_mask": None,
-    "feature_cache": None, "num_waveforms_per_prompt": 1,
+    "feature_cache": None, "num_waveforms_per_prompt": 1, "seconds_start": None,
 }  # fmt: skip
 
 
@@ -659,6 +659,7 @@ def run_long_form(
                 if rows:
                     out = pipe(
                         clip_embeds=clips, sync_embeds=syncs, duration=[r.window.duration for r in rows],
+                        seconds_start=[r.window.start for r in rows],
                         transcript=[r.transcript for r in rows], task=[r.task for r in rows],
                         audio_prompt=[audio_prompt if has_prompt else None for _ in rows],
                         reference_audio=None if all(v is None for v in references) else references if len(rows) > 1

@@ -464,6 +464,7 @@ class CineDubPipeline(DiffusionPipeline, CineDubLoraLoaderMixin):
         reference_audio=None,
         task: str | list[str] | None = None,
         duration: float | list[float] | None = None,
+        seconds_start: float | list[float] | None = None,
         num_inference_steps: int = 100,
         guidance_scale: float | list[float] | None = None,
         num_waveforms_per_prompt: int = 1,
@@ -503,6 +504,8 @@ class CineDubPipeline(DiffusionPipeline, CineDubLoraLoaderMixin):
             duration: seconds of each clip (default: the video's, else the model's window). The model always
                 generates its whole window with `seconds_total = min(duration, window)`; the output is trimmed. A clip
                 may last the window plus one source frame.
+            seconds_start: where each clip starts in its source, in seconds (the `seconds_start` condition; default
+                0, as the released scripts always pass). A long video's windows each get their own start.
             num_inference_steps: denoising steps (the released demo uses 100).
             guidance_scale: classifier-free guidance; `None` is the released default per task (2.5 for v2a, 7.0 for
                 speech). Rows at or below 1 take the conditional prediction alone.
@@ -558,6 +561,9 @@ class CineDubPipeline(DiffusionPipeline, CineDubLoraLoaderMixin):
         if duration is None and videos is not None:
             duration = [probed_duration(v) for v in videos]  # what the released CLI fills in
         durations = [self.window_seconds if d is None else float(d) for d in _rows(duration, batch_size, "duration")]
+        starts = [0.0 if s is None else float(s) for s in _rows(seconds_start, batch_size, "seconds_start")]
+        if any(not (math.isfinite(s) and s >= 0) for s in starts):
+            raise ValueError(f"`seconds_start` must be seconds >= 0, got {seconds_start!r}")
         frame_seconds = [1 / video_frame_rate(v) for v in videos] if videos is not None else [0.0] * batch_size
         guidance = _rows(guidance_scale, batch_size, "guidance_scale")
 
@@ -597,7 +603,7 @@ class CineDubPipeline(DiffusionPipeline, CineDubLoraLoaderMixin):
                 transcript_attention_mask=_select(transcript_attention_mask, rows),
                 clip_embeds=_select(clip_embeds, rows),
                 sync_embeds=_select(sync_embeds, rows),
-                seconds_start=torch.zeros(len(rows)),
+                seconds_start=torch.tensor([starts[i] for i in rows]),
                 seconds_total=torch.tensor([min(durations[i], self.window_seconds) for i in rows]),
                 audio_prompt_is_null=torch.tensor([not has_prompt[i] for i in rows]),
                 transcript_is_null=torch.tensor([not has_transcript[i] for i in rows]),
