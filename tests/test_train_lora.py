@@ -114,7 +114,8 @@ def test_only_the_adapter_trains_and_the_folder_reloads_into_the_same_transforme
     assert [r["step"] for r in _log(output)] == [1, 2, 3] and all("loss_v2s" in r for r in _log(output))
     assert [p.name for p in (output / "validation").glob("*.wav")] == ["step-000003_" + _first_id(data) + "_v2s.wav"]
     card = ModelCard.load(output / "README.md")
-    assert card.data.library_name == "diffusers" and card.data.base_model == str(data["pipe"])
+    assert card.data.library_name == "diffusers" and card.data.base_model is None  # a local base: in the text only
+    assert str(data["pipe"]) in card.text
     assert "lora" in card.data.tags and "| rank | 4 |" in card.text and "`to_out.0`" in card.text
 
 
