@@ -53,3 +53,24 @@ def converted(raw_checkpoint, model_config):
     return convert_state_dict(
         raw_checkpoint, model_config, audio_prompt_embed_dim=TINY_T5_WIDTH, transcript_embed_dim=TINY_T5GEMMA_WIDTH
     )
+
+
+@pytest.fixture(scope="module")
+def pipe():
+    """The tiny random pipeline (seed 0, the released 10 s window), one per test module, without progress bars.
+    Modules that need another pipeline define their own `pipe`."""
+    from cinedub_diffusers.testing import tiny_pipeline
+
+    pipe = tiny_pipeline(seed=0)
+    pipe.set_progress_bar_config(disable=True)
+    return pipe
+
+
+@pytest.fixture(scope="module")
+def one_thread():
+    """Tiny tensor ops on one thread (on a busy machine, thread wake-ups cost more than the work); a module opts in
+    with `pytestmark = pytest.mark.usefixtures("one_thread")`."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)

@@ -14,13 +14,6 @@ TRANSCRIPT = "A man says: <S>Hi there.<E>"
 
 
 @pytest.fixture(scope="module")
-def pipe():
-    pipe = tiny_pipeline(seed=0)
-    pipe.set_progress_bar_config(disable=True)
-    return pipe
-
-
-@pytest.fixture(scope="module")
 def video(tmp_path_factory):
     return make_test_video(tmp_path_factory.mktemp("media") / "scene.mp4", seconds=2.0, size=(96, 64))
 

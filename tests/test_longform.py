@@ -20,7 +20,7 @@ from cinedub_diffusers.longform import (
     window_references,
 )
 from cinedub_diffusers.media import probed_duration, read_frame_windows, read_frames
-from cinedub_diffusers.testing import bright_column, make_test_video, tiny_pipeline
+from cinedub_diffusers.testing import bright_column, make_test_video
 from cinedub_diffusers.transcript import BundledTranscript, TranscriptSegment
 
 SRT = """1
@@ -287,13 +287,6 @@ def test_read_frame_windows_take_the_whole_video_readers_frames(tmp_path):
 # ----------------------------------------------------------------------------------------------------------------------
 # The run
 # ----------------------------------------------------------------------------------------------------------------------
-
-
-@pytest.fixture(scope="module")
-def pipe():
-    pipe = tiny_pipeline()
-    pipe.set_progress_bar_config(disable=True)
-    return pipe
 
 
 def test_a_long_video_through_the_pipeline(pipe, tmp_path, monkeypatch):

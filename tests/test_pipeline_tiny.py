@@ -10,16 +10,9 @@ import torch
 
 from cinedub_diffusers import CineDubPipeline
 from cinedub_diffusers.media import load_audio, probed_duration, video_duration, write_wav
-from cinedub_diffusers.testing import make_test_video, tiny_pipeline
+from cinedub_diffusers.testing import make_test_video
 
 TRANSCRIPT = "A woman says angrily: <S>You're late!<E> A man replies: <S>Traffic.<E>"
-
-
-@pytest.fixture(scope="module")
-def pipe():
-    pipe = tiny_pipeline(seed=0)
-    pipe.set_progress_bar_config(disable=True)
-    return pipe
 
 
 @pytest.fixture(scope="module")

@@ -33,7 +33,7 @@ from cinedub_diffusers.reference_audio import (
     resampled_length,
 )
 from cinedub_diffusers.requests import snap_mask_ranges
-from cinedub_diffusers.testing import make_test_video, tiny_pipeline
+from cinedub_diffusers.testing import make_test_video
 from cinedub_diffusers.video_processor import synchformer_pixel_values
 
 SAMPLE_RATE = 16000  # model_config.json sample_rate
@@ -177,13 +177,7 @@ def released_eval_length(duration: float, window_samples: int) -> int:
 # ----------------------------------------------------------------------------------------------------------------------
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _one_thread():
-    """Thousands of tiny tensor ops: one thread each (on a busy machine, thread wake-ups cost more than the work)."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture(scope="module")
@@ -199,13 +193,6 @@ def model() -> CineDubTransformer1DModel:
         model.condition_embedder.clip_mask_token.normal_()
         model.condition_embedder.sync_mask_token.normal_()
     return model
-
-
-@pytest.fixture(scope="module")
-def pipe():
-    pipe = tiny_pipeline(seed=0)  # the released 10 s window: 250 latent frames, 640-sample hop, 160000 samples
-    pipe.set_progress_bar_config(disable=True)
-    return pipe
 
 
 @pytest.fixture

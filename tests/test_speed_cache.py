@@ -16,12 +16,7 @@ from cinedub_diffusers.models.transformer_cinedub import CineDubConditionCache
 LORA_TARGETS = ["to_q", "to_k", "to_v", "to_out.0"]
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _model(**overrides) -> CineDubTransformer1DModel:
