@@ -459,3 +459,29 @@ def test_precompute_in_two_processes_writes_what_one_process_writes(data, tmp_pa
         assert one.keys() == two.keys()
         for key in one:
             torch.testing.assert_close(two[key], one[key], rtol=1e-4, atol=1e-5)
+
+
+def test_gradient_accumulation_gives_the_weights_of_the_whole_batch(data, tmp_path):
+    """2 micro-batches of 1 row accumulated = 1 batch of 2 rows (the same rows, draws and AdamW steps)."""
+    _train(data, tmp_path / "whole", "--max_train_steps", "3")
+    _train(data, tmp_path / "accumulated", "--max_train_steps", "3", "--train_batch_size", "1",
+           "--gradient_accumulation_steps", "2")  # fmt: skip
+    assert [r["loss"] for r in _log(tmp_path / "accumulated")] == pytest.approx(
+        [r["loss"] for r in _log(tmp_path / "whole")], rel=1e-5
+    )
+    a, b = _weights(tmp_path / "whole"), _weights(tmp_path / "accumulated")
+    assert max(float((a[k] - b[k]).abs().max()) for k in a) < 1e-4
+
+
+def test_the_other_flags_run_together(data, tmp_path):
+    """The shared-branch ablation (random weights), gradient checkpointing, bf16 autocast, a worker process, the
+    learned tokens' own learning rate and a checkpoint limit in one short run."""
+    out = _train(data, tmp_path / "out", "--max_train_steps", "3", "--shared_cross_attention",
+                 "--gradient_checkpointing", "--mixed_precision", "bf16", "--num_workers", "1",
+                 "--meta_token_learning_rate", "1e-2", "--checkpointing_steps", "1", "--checkpoints_total_limit", "2",
+                 "--condition_dropout_prob", "audio=0.5,transcript=0.5,sync=0.5,reference=0.5",
+                 "--timestep_sampling", "logit_normal")  # fmt: skip
+    assert sorted(p.name for p in out.glob("checkpoint-*")) == ["checkpoint-2", "checkpoint-3"]
+    assert json.loads((out / "transformer" / "config.json").read_text())["shared_cross_attention"] is True
+    assert all(np.isfinite(r["loss"]) for r in _log(out)) and len(_log(out)) == 3
+    assert CineDubPipeline.from_pretrained(out).transformer.config.shared_cross_attention
