@@ -64,6 +64,10 @@ def test_a_25_s_video_end_to_end(scene, tmp_path, capsys):
         (["--transcript-file", "{scene}/scene.srt", "--overlap-seconds", "4"], "VIDEO: --overlap-seconds must be"),
         (["--transcript", "A man says: <S>" + "word " * 40 + "<E>", "--max-window-seconds", "6"],
          "a window holds segments of at most"),
+        (["--transcript", "A man says: <S>Hello.<E>", "--words-per-second", "0"],
+         "--words-per-second must be positive"),
+        (["--transcript", "A man says: <S>" + "word " * 15 + "<E>", "--words-per-second", "1"],
+         "a window holds segments of at most"),  # 15 s of speech at 1 word/s: the rate reaches the planner
     ],
 )  # fmt: skip
 def test_long_video_errors_come_before_the_model(scene, tmp_path, capsys, extra, message):

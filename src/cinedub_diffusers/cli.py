@@ -126,6 +126,10 @@ def _main(argv: list[str]) -> int:
     dub.add_argument(
         "--overlap-seconds", type=float, metavar="S", help="long videos: the crossfade between windows (default 1)"
     )
+    dub.add_argument(
+        "--words-per-second", type=float, metavar="R",
+        help="long videos: the speaking rate that places transcript lines without times (default 2.5)",
+    )  # fmt: skip
     dub.add_argument("--sound-prompt", help="caption of the sound effects, or @FILE")
     dub.add_argument(
         "--reference-audio", help="voice(s) to clone: A.wav or A.wav,B.wav (packed into 3 s; at most two are used)"
@@ -446,7 +450,7 @@ def _dub(args: argparse.Namespace) -> int:
     from .transcript import BundledTranscript, is_no_sound_prompt, is_no_transcript
 
     long_form = {"window_batch": args.window_batch, "max_window_seconds": args.max_window_seconds,
-                 "overlap_seconds": args.overlap_seconds}  # fmt: skip
+                 "overlap_seconds": args.overlap_seconds, "words_per_second": args.words_per_second}  # fmt: skip
     # 1. Everything the request points at, before the model loads
     notes = []
     try:
@@ -568,7 +572,14 @@ def _fits_windows(window: float) -> bool:
 def _plan_long_form(args, clip_info, window: float, transcript, task: str, windowed: bool, options: dict) -> dict:
     """Check a long video's plan before the model loads (the windows fit the segments, the described speakers
     speak); return --speaker-descriptions as a dict."""
-    from .longform import DEFAULT_OVERLAP_SECONDS, place_segments, plan_windows, speaker_key, to_segments
+    from .longform import (
+        DEFAULT_OVERLAP_SECONDS,
+        WORDS_PER_SECOND,
+        place_segments,
+        plan_windows,
+        speaker_key,
+        to_segments,
+    )
 
     descriptions = {}
     for item in args.speaker_descriptions:
@@ -592,7 +603,10 @@ def _plan_long_form(args, clip_info, window: float, transcript, task: str, windo
     if max_window > window:
         raise ValueError(f"--max-window-seconds {max_window:g}: the model generates {window:g} s at a time")
     overlap = DEFAULT_OVERLAP_SECONDS if args.overlap_seconds is None else args.overlap_seconds
-    segments = [] if task == "v2a" else place_segments(to_segments(transcript), clip_info.duration)
+    rate = WORDS_PER_SECOND if args.words_per_second is None else args.words_per_second
+    if not rate > 0:
+        raise ValueError(f"--words-per-second must be positive, got {args.words_per_second:g}")
+    segments = [] if task == "v2a" else place_segments(to_segments(transcript), clip_info.duration, rate)
     try:
         plan_windows(clip_info.duration, segments, max_window, overlap)
     except ValueError as error:

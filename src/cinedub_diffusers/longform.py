@@ -523,7 +523,8 @@ class WindowOutput:
     reference_sources: dict[str, str | int] = field(default_factory=dict)
 
 
-LONG_FORM_OPTIONS = ("max_window_seconds", "overlap_seconds", "window_batch", "speaker_descriptions", "return_windows")
+LONG_FORM_OPTIONS = ("max_window_seconds", "overlap_seconds", "window_batch", "speaker_descriptions",
+                     "return_windows", "words_per_second")  # fmt: skip
 
 
 def needs_long_form(pipe, video, transcript, duration, clip_embeds, sync_embeds, options: Mapping) -> bool:
@@ -575,7 +576,7 @@ def run_long_form(
     window_batch: int = 1,
     speaker_descriptions: Mapping[str, str] | None = None,
     return_windows: bool = False,
-    words_per_second: float = WORDS_PER_SECOND,
+    words_per_second: float | None = None,
     generator=None,
     output_type: str = "np",
     return_dict: bool = True,
@@ -614,7 +615,8 @@ def run_long_form(
         raise ValueError(f"`max_window_seconds` ({max_window}) exceeds the model's window ({pipe.window_seconds:g} s)")
     overlap = DEFAULT_OVERLAP_SECONDS if overlap_seconds is None else overlap_seconds
     total = probed_duration(video) if duration is None else float(duration)
-    segments = place_segments(to_segments(transcript), total, words_per_second)
+    rate = WORDS_PER_SECOND if words_per_second is None else words_per_second
+    segments = place_segments(to_segments(transcript), total, rate)
     has_prompt = not is_no_sound_prompt(audio_prompt)
     try:
         task = resolve_task(bool(segments), has_prompt, task, "`transcript`", "`audio_prompt`")

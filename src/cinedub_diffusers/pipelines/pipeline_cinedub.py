@@ -489,6 +489,7 @@ class CineDubPipeline(DiffusionPipeline, CineDubLoraLoaderMixin):
         window_batch: int = 1,
         speaker_descriptions: dict[str, str] | None = None,
         return_windows: bool = False,
+        words_per_second: float | None = None,
     ) -> CineDubPipelineOutput | tuple:
         r"""Generate the audio of one clip or a batch.
 
@@ -527,6 +528,7 @@ class CineDubPipeline(DiffusionPipeline, CineDubLoraLoaderMixin):
             max_window_seconds / overlap_seconds / window_batch / speaker_descriptions / return_windows: long videos.
                 A single video longer than the window (or with timed segments, or any of these set) is dubbed window by
                 window and joined into one waveform of its length (`cinedub_diffusers.longform.run_long_form`).
+            words_per_second: long videos: the speaking rate that places segments without times (default 2.5).
 
         Returns:
             `CineDubPipelineOutput`: `audios` `[B * takes, 1, samples]`, zero past each row's `audio_lengths` (a row is
