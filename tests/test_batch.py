@@ -3,8 +3,6 @@ errors that name the line and the id, the released example rows unchanged, and c
 
 import _thread
 import json
-import threading
-import time
 from pathlib import Path
 
 import numpy as np
@@ -154,26 +152,28 @@ def test_precomputed_features_run_without_the_video_frames(capsys, tmp_path):
     assert not np.array_equal(load_audio(out / video["wav"]), load_audio(out / masked["wav"]))  # same seed
 
 
-def test_ctrl_c_keeps_the_rows_done_and_resume_finishes(capsys, tmp_path):
-    """A real SIGINT-style interrupt (KeyboardInterrupt in the main thread) once the first row is in results.jsonl:
-    no traceback, no half-written output, exit 130; --resume then skips the row done and dubs the rest."""
+def test_ctrl_c_keeps_the_rows_done_and_resume_finishes(capsys, tmp_path, monkeypatch):
+    """A real SIGINT-style interrupt (`_thread.interrupt_main`, a KeyboardInterrupt raised in the main thread by the
+    signal machinery) as the second row starts, once the first is in results.jsonl: no traceback, no half-written
+    output, exit 130; --resume then skips the row done and dubs the rest. The interrupt is sent from the main thread
+    at the row's start (a watcher thread raced the row on a loaded machine)."""
+    import cinedub_diffusers.cli as cli
+
     make_test_video(tmp_path / "scene.mp4", seconds=1.0, size=(64, 48))
     rows = [{"id": f"row{i}", "video_path": "scene.mp4", "trans_cap": SPEECH} for i in range(2)]
     requests, out = _rows(tmp_path / "requests.jsonl", rows), tmp_path / "out"
+    run_row, calls = cli._run_row, []
 
-    def interrupt_after_the_first_row():
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline:
-            results = out / "results.jsonl"
-            if results.is_file() and results.read_text().count("\n") >= 1:
-                _thread.interrupt_main()
-                return
-            time.sleep(0.005)
+    def interrupted_second_row(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 2:
+            assert (out / "results.jsonl").read_text().count("\n") == 1  # the first row is on disk
+            _thread.interrupt_main()  # delivered at the next bytecode of the real row below
+        return run_row(*args, **kwargs)
 
-    watcher = threading.Thread(target=interrupt_after_the_first_row, daemon=True)
-    watcher.start()
+    monkeypatch.setattr(cli, "_run_row", interrupted_second_row)
     assert _batch(requests, out) == 130
-    watcher.join()
+    monkeypatch.undo()
     err = capsys.readouterr().err
     assert "interrupted: 1 of 2 rows dubbed this run" in err and "rerun with --resume" in err, err
     assert "Traceback" not in err

@@ -83,8 +83,9 @@ def staged_folder(output: Path):
 
 
 def write_atomic(path: Path, write: Callable[[Path], None]) -> None:
-    """Call `write(tmp)` for a temporary name beside `path`, then rename it to `path`."""
-    tmp = path.with_name(f".{path.name}.tmp")
+    """Call `write(tmp)` for a temporary name beside `path` (unique to this call, so concurrent writers of one path
+    never share it), then rename it to `path`."""
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}-{os.urandom(4).hex()}")
     try:
         write(tmp)
         os.replace(tmp, path)
