@@ -221,6 +221,9 @@ class CineDubConditions:
 
 
 torch.export.register_dataclass(CineDubConditions, serialized_type_name="cinedub_diffusers.CineDubConditions")
+# `torch.export.load` reads a program's example inputs with `torch.load(weights_only=True)`: allow this plain
+# dataclass of tensors there (without it, loading a saved program failed in a fresh environment).
+torch.serialization.add_safe_globals([CineDubConditions])
 
 
 class CineDubNumberEmbedder(nn.Module):
