@@ -108,3 +108,14 @@ def test_train_vae_resumes_bit_for_bit(clips, tmp_path):
     assert all(torch.equal(a[k], b[k]) for k in a)
     logs = [(tmp_path / name / "train_log.jsonl").read_text() for name in ("straight", "resumed")]
     assert logs[0] == logs[1] and len(logs[0].splitlines()) == 4
+
+
+def test_the_optional_adversarial_term_trains_a_discriminator(clips, tmp_path):
+    config = tmp_path / "vae.json"
+    config.write_text(json.dumps(dict(tiny_pipeline().vae.config)))
+    out = tmp_path / "adv"
+    _main(["--train_data", str(clips), "--output_dir", str(out), "--vae_config", str(config), "--max_train_steps", "2",
+           "--train_batch_size", "2", "--segment_seconds", "0.25", "--holdout", "1",
+           "--adversarial_weight", "0.1"])  # fmt: skip
+    log = [json.loads(line) for line in (out / "train_log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in log] == [1, 2] and all(np.isfinite(r["adversarial"]) for r in log)

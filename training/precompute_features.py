@@ -59,7 +59,6 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         default="-5,0,5,10",
         help="speech-to-effects ratios (dB) of the synthetic mixtures stored per row with both stems; '' for none",
     )
-    parser.add_argument("--seed", type=int, default=0, help="seed of the VAE noise (only the posteriors are stored)")
     args = parser.parse_args(argv)
     if args.rows_per_shard < 1:
         parser.error("--rows_per_shard must be at least 1")
@@ -233,7 +232,6 @@ def main(argv: list[str] | None = None) -> int:
     accelerator = Accelerator()
     pipe = load_pipeline(args.pretrained_model_name_or_path, device=str(accelerator.device))
     pipe.set_progress_bar_config(disable=True)
-    torch.manual_seed(args.seed)
 
     chunks = [rows[i : i + args.rows_per_shard] for i in range(0, len(rows), args.rows_per_shard)]
     names = [f"shard-{k:05d}.safetensors" for k in range(len(chunks))]

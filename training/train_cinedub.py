@@ -23,7 +23,6 @@ import argparse
 import json
 from pathlib import Path
 
-from accelerate.logging import get_logger
 from accelerate.utils import set_seed
 from diffusers.training_utils import EMAModel
 
@@ -43,8 +42,6 @@ from cinedub_diffusers.training_utils import (
     usable_rows,
     validation_wavs,
 )
-
-logger = get_logger(__name__)
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:

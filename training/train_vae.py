@@ -268,13 +268,8 @@ def main(argv: list[str] | None = None) -> int:
                                              generator=row_generator(args.seed + 1, epoch, int(i)))
                                  for i in batch["index"]]).to(waves)  # fmt: skip
             with accelerator.accumulate(objective):
-                loss, parts = objective(waves, noise)
+                loss, parts, decoded = objective(waves, noise)
                 if discriminator is not None:
-                    decoded = (
-                        accelerator.unwrap_model(objective)
-                        .vae.decode(accelerator.unwrap_model(objective).vae.encode(waves).latent_dist.mean)
-                        .sample[..., : waves.shape[-1]]
-                    )
                     fake, real = discriminator(decoded[:, 0]), discriminator(waves[:, 0])
                     adversarial = sum(F.relu(1 - f[-1]).mean() for f in fake) / len(fake)
                     matching = sum(F.l1_loss(a, b.detach()) for fr, rr in zip(fake, real) for a, b in zip(fr, rr))
@@ -287,6 +282,7 @@ def main(argv: list[str] | None = None) -> int:
                 lr_scheduler.step()
                 optimizer.zero_grad()
                 if discriminator is not None:
+                    disc_optimizer.zero_grad()  # drop what the generator's adversarial term left on it
                     fake, real = discriminator(decoded[:, 0].detach()), discriminator(waves[:, 0])
                     disc_loss = sum(F.relu(1 + f[-1]).mean() + F.relu(1 - r[-1]).mean() for f, r in zip(fake, real))
                     accelerator.backward(disc_loss / len(fake))

@@ -513,8 +513,11 @@ class VAETrainingObjective(torch.nn.Module):
         self.vae = vae
         self.stft_weight, self.l1_weight, self.kl_weight = stft_weight, l1_weight, kl_weight
 
-    def forward(self, waves: torch.Tensor, noise: torch.Tensor | None = None) -> tuple[torch.Tensor, dict]:
-        """`waves` `[B, 1, N]`; `noise` (posterior noise, the latents' shape) makes the draw reproducible."""
+    def forward(
+        self, waves: torch.Tensor, noise: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, dict, torch.Tensor]:
+        """`(loss, detached parts, reconstruction [B, 1, N])` of `waves` `[B, 1, N]`; `noise` (posterior noise, the
+        latents' shape) makes the draw reproducible. The reconstruction keeps its graph (an adversarial term)."""
         posterior = self.vae.encode(waves).latent_dist
         latents = posterior.mean + posterior.std * (noise if noise is not None else torch.randn_like(posterior.mean))
         decoded = self.vae.decode(latents).sample[..., : waves.shape[-1]]
@@ -524,7 +527,7 @@ class VAETrainingObjective(torch.nn.Module):
             "kl": posterior.kl(),
         }
         loss = self.stft_weight * parts["stft"] + self.l1_weight * parts["l1"] + self.kl_weight * parts["kl"]
-        return loss, {k: v.detach() for k, v in parts.items()}
+        return loss, {k: v.detach() for k, v in parts.items()}, decoded
 
 
 def random_crop(audio: np.ndarray, samples: int, generator: torch.Generator) -> np.ndarray:
