@@ -7,6 +7,8 @@ import contextlib
 import math
 import sys
 
+from .requests import BUNDLED_MODELS, DEFAULT_MODEL, resolve_model
+
 DUB_EXIT_CODES = (
     "exit status: 0 written; 1 bad input or a failed run (an `error:` line says which argument and what to do); "
     "2 bad command line (usage); 130 interrupted (nothing half-written is left)"
@@ -146,8 +148,9 @@ def _main(argv: list[str]) -> int:
     dub.add_argument("--task", choices=["v2a", "v2s", "v2sa"], help="default: inferred from what is given")
     dub.add_argument(
         "--model",
-        default="tiny-random",
-        help="converted folder, hub repo id, or 'tiny-random' (random weights: noise, for smoke tests)",
+        default=DEFAULT_MODEL,
+        help="converted folder, hub repo id, 'synth-tiny' (the default: bundled, trained on CineDub-Synth only, "
+        "for trying the pipeline on `cinedub synth` clips) or 'tiny-random' (random weights: noise, for smoke tests)",
     )
     dub.add_argument(
         "--steps", type=_at_least(1), default=100, help="denoising steps (default 100, as the released demo)"
@@ -158,7 +161,9 @@ def _main(argv: list[str]) -> int:
     dub.add_argument("--dtype", default="float32", choices=["float32", "bfloat16", "float16"],
                      help="dtype of the transformer and the visual encoders (the VAE stays float32); bfloat16 is fast "
                      "on GPUs and on CPUs with AMX / AVX512-BF16, its error is in the README")  # fmt: skip
-    dub.add_argument("--crop", default="center_crop", choices=["center_crop", "pad"], help="Synchformer framing")
+    dub.add_argument("--crop", choices=["center_crop", "pad"],
+                     help="Synchformer framing: center_crop (released) or pad (letterbox); default: the model's "
+                     "own")  # fmt: skip
     dub.add_argument("--feature-batch-size", type=_at_least(1), metavar="N",
                      help="Synchformer segments / CLIP frames per encoder pass (default 8 / 16); more is faster where "
                      "memory allows")  # fmt: skip
@@ -212,7 +217,8 @@ def _main(argv: list[str]) -> int:
         description="Load BASE, load each LORA with its weight, fuse them into the transformer, unload the adapters "
         "and save the plain pipeline (with a model card) to OUT, renamed into place whole.",
     )  # fmt: skip
-    fuse.add_argument("base", metavar="BASE", help="the pipeline: converted folder, hub repo id or 'tiny-random'")
+    fuse.add_argument("base", metavar="BASE",
+                      help="the pipeline: converted folder, hub repo id, 'synth-tiny' or 'tiny-random'")  # fmt: skip
     fuse.add_argument("loras", nargs="+", metavar="LORA", help="PATH[:WEIGHT] of an adapter (default weight 1)")
     fuse.add_argument("out", metavar="OUT", help="output folder (must be empty unless --overwrite)")
     fuse.add_argument("--dtype", default="float32", choices=["float32", "bfloat16", "float16"],
@@ -324,6 +330,9 @@ def load_pipeline(model: str, device: str = "cpu", dtype: str = "float32", loras
                     torch.nn.Module.to(getattr(pipe, name), getattr(torch, dtype))
     else:
         model_info(model)  # a folder that is not a converted model, or neither a folder nor a hub repo id, fails here
+        if model in BUNDLED_MODELS:
+            print(f"note: using --model {model}: {BUNDLED_MODELS[model]}", file=sys.stderr)
+        model = resolve_model(model)
         dtypes = {**dict.fromkeys(DTYPE_COMPONENTS, getattr(torch, dtype)), "default": torch.float32}
         if device.startswith("cuda"):
             dtypes.update(text_encoder=torch.bfloat16, audio_text_encoder=torch.float16)

@@ -580,7 +580,7 @@ def run_long_form(
     generator=None,
     output_type: str = "np",
     return_dict: bool = True,
-    crop: str = "center_crop",
+    crop: str | None = None,
     feature_batch_size: int | None = None,
     **call_kwargs,
 ) -> CineDubPipelineOutput | tuple:
@@ -603,6 +603,7 @@ def run_long_form(
         raise ValueError("long videos are dubbed one at a time: give `video` as one path")
     if output_type not in ("np", "pt"):
         raise ValueError(f"`output_type` must be 'np' or 'pt' for a long video, got {output_type!r}")
+    crop = pipe.default_crop(crop)
     if isinstance(generator, list):
         raise ValueError("`generator`: give one generator for a long video (its windows draw from it in turn)")
     if isinstance(window_batch, bool) or not isinstance(window_batch, int) or window_batch < 1:

@@ -385,3 +385,45 @@ def vae_model_card(
         hyperparameters=hyperparameters,
         results=results,
     )
+
+
+SYNTH_TINY_LICENSE = ("apache-2.0", "randomly initialised or trained from scratch by cinedub-diffusers on "
+                      "CineDub-Synth: Apache-2.0 (no released weights inside)")  # fmt: skip
+
+
+def synth_tiny_model_card(results: dict) -> str:
+    """The README.md of `synth-tiny`: the learning benchmark's A->L model (`benchmarks/learning_synth.py`), with
+    its data, stages, steps and measured figures (`results` is the benchmark's results.json)."""
+    settings, main = results["settings"], results["curricula"]["A->L"]
+    figures = {**main["main"], "onset_f1 (videos shuffled between clips)": main.get("shuffled_video", {}).get(
+        "onset_f1"), "held-out v-loss": main["v_loss"], "held-out v-loss, random init": results[
+        "held_out_v_loss_random"]}  # fmt: skip
+    components = ["transformer", "vae", "scheduler", "text_encoder", "tokenizer", "audio_text_encoder",
+                  "audio_tokenizer", "image_encoder", "video_encoder"]  # fmt: skip
+    return _render(
+        title="synth-tiny: CineDub trained from scratch on CineDub-Synth",
+        summary="A complete, tiny CineDub pipeline trained on CPU with this package's own scripts "
+        "(`benchmarks/learning_synth.py`): it knows only the CineDub-Synth world (espeak-ng voices saying "
+        "GRID commands and short conversational lines, three sounding props: a bouncing ball, a clicking lamp and "
+        "a drum) and makes noise-like audio on anything else. It is the default model of `cinedub dub`, so that a "
+        "new user hears the pipeline work end to end; for real video, convert the released checkpoint.",
+        facts=[
+            ("data", f"CineDub-Synth, seed {settings['seed']}: {results['corpus']['train_clips']} training clips "
+                     f"(held-out test: {results['corpus']['test_clips']} clips, no shared sentence)"),
+            ("stages", f"VAE {settings['vae_steps']} steps; Stage 1 ambient {settings['stage1_steps']} steps, "
+                       f"Stage 2 linguistic {settings['stage2_steps']} steps, batch {settings['batch']}"),
+            ("encoders", results["encoders"]),
+            ("tokenizer", f"BPE, {results['tokenizer']['vocab_size']} pieces (longest transcript "
+                          f"{results['tokenizer']['longest_transcript_tokens']} of 196 tokens)"),
+            ("Synchformer framing", "`crop=\"pad\"` (letterbox, the pipeline's saved default)"),
+            ("parameters", ", ".join(f"{k} {v:,}" for k, v in results["tokenizer"]["parameters"].items())),
+        ],  # fmt: skip
+        snippet=_pipeline_snippet(),
+        licenses=dict.fromkeys(components, SYNTH_TINY_LICENSE),
+        tags=["cinedub-synth", "synthetic-data", "from-scratch"],
+        datasets=["cinedub-synth"],
+        training=[("command", "`python benchmarks/learning_synth.py --ship DIR`"),
+                  ("total time", f"{results['total_seconds'] / 60:.0f} min on {results['torch_threads']} CPU "
+                                 "threads")],  # fmt: skip
+        results={k: v for k, v in figures.items() if v is not None},
+    )

@@ -165,11 +165,28 @@ class ModelInfo:
 TINY_RANDOM = ModelInfo("tiny-random", 10.0, 32, 24, frozenset(COMPONENTS))
 
 
+BUNDLED_MODELS = {
+    "synth-tiny": "trained from scratch on CineDub-Synth (benchmarks/learning_synth.py): dubs that world only",
+}
+DEFAULT_MODEL = "synth-tiny"
+
+
+def resolve_model(model: str) -> str:
+    """The folder of a model bundled with the package (`BUNDLED_MODELS`), else `model` unchanged."""
+    if model not in BUNDLED_MODELS:
+        return model
+    folder = Path(__file__).resolve().parent / "pretrained" / model
+    if not (folder / "model_index.json").is_file():
+        raise FileNotFoundError(f"--model {model}: the bundled folder {folder} is missing; reinstall "
+                                "cinedub-diffusers, or give a converted folder")  # fmt: skip
+    return str(folder)
+
+
 def model_info(model: str) -> ModelInfo:
     """Read `model_index.json` and `transformer/config.json` of a converted folder (or of a cached hub repo)."""
     if model == "tiny-random":
         return TINY_RANDOM
-    folder = Path(model)
+    folder = Path(resolve_model(model))
     if not folder.is_dir():
         if not is_hub_repo_id(model):
             raise FileNotFoundError(f"--model: no such folder: {model} (nor a hub repo id like org/name)")

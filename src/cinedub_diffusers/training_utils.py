@@ -896,19 +896,28 @@ def dub_feature_row(
     snr_range: tuple[float, float] = (-5.0, 10.0),
     num_inference_steps: int = 25,
     seed: int = 0,
+    visual_from: dict | None = None,
+    transcript: str | None = None,
 ) -> tuple[str, torch.Tensor]:
     """`(task, wav [N])`: `pipe` dubbing one shard row from its stored features (CLIP, Synchformer, transcript and
     sound-prompt states, packed reference voice), as the richest task the row supports in `stage` by `task_probs`
-    (default: every task)."""
+    (default: every task). `visual_from`: another row whose video features to use instead (a shuffled-video
+    control); `transcript`: a text for the pipeline to encode instead of the stored transcript states."""
     meta = row["meta"]
     options = stage_tasks(meta, stage, task_probs or dict.fromkeys(TASKS, 1.0), snr_range)
     task = "v2sa" if "v2sa" in options else "v2s" if "v2s" in options else "v2a"
     speech, effects = task != "v2a", task != "v2s"
+    visual = row if visual_from is None else visual_from
+    if not speech:
+        transcript_kwargs = {"transcript": "none_speech"}
+    elif transcript is not None:
+        transcript_kwargs = {"transcript": transcript}
+    else:
+        transcript_kwargs = {"transcript_embeds": row["transcript_embeds"][None]}
     audio = pipe(
-        clip_embeds=[row["clip_embeds"]],
-        sync_embeds=[row["sync_embeds"]],
-        transcript=None if speech else "none_speech",
-        transcript_embeds=row["transcript_embeds"][None] if speech else None,
+        clip_embeds=[visual["clip_embeds"]],
+        sync_embeds=[visual["sync_embeds"]],
+        **transcript_kwargs,
         audio_prompt=None if effects else "clean speech",
         audio_prompt_embeds=row["audio_prompt_embeds"][None] if effects else None,
         reference_audio=row["reference_wave"][None, None] if speech and "reference_wave" in row else None,

@@ -67,10 +67,16 @@ def center_crop(x: torch.Tensor, size: int) -> torch.Tensor:
     return x[..., top : top + size, left : left + size]
 
 
-def resize_for_synchformer(frames: Frames, size: int = 224, crop: str = "center_crop") -> np.ndarray:
-    """uint8 frames `[T, H, W, 3]` (or one frame) -> the Synchformer's uint8 `[T, size, size, 3]` view."""
+def check_crop(crop: str) -> str:
+    """`crop` if it is one of `CROPS`, else a ValueError naming the choices."""
     if crop not in CROPS:
         raise ValueError(f"crop must be 'center_crop' (released) or 'pad', got {crop!r}")
+    return crop
+
+
+def resize_for_synchformer(frames: Frames, size: int = 224, crop: str = "center_crop") -> np.ndarray:
+    """uint8 frames `[T, H, W, 3]` (or one frame) -> the Synchformer's uint8 `[T, size, size, 3]` view."""
+    check_crop(crop)
     x, single = _as_uint8_nchw(frames)
     height, width = x.shape[-2:]
     if crop == "pad":

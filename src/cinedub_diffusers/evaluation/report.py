@@ -165,6 +165,8 @@ def evaluate(generated: str | os.PathLike, manifest: str | os.PathLike, metrics=
         "lip_lag_search_s": sync.MAX_LAG,
         "sync": "proxies, not Desync / LSE (see not_computed)",
         "sim": "cosine of speaker embeddings, generated (trimmed) vs the truth wav (not trimmed), as released",
+        "turn_accuracy": "share of true segments (>= 0.3 s) whose generated audio is closest to their own speaker's "
+        "reference voice (clips with two or more voices)",
         "sim_ref": "per speaker: the generated audio at their true segment times vs their reference voice, averaged "
         "(without true segments: the whole clip vs each reference)",
     }
@@ -211,6 +213,8 @@ def _score_clip(row: _Row, path: Path, metrics, recogniser, encoder, audio_model
             clip["sim"] = similarity(embedding, encoder.embed(truth))  # the truth is not trimmed, as released
         if voices:
             clip["sim_ref"] = _similarity_to_references(row, audio, embedding, encoder, voices)
+        if len(voices) >= 2:
+            clip["turn_accuracy"] = _turn_accuracy(row, audio, encoder, voices)
     if speech and truth is not None and "mcd" in metrics:
         try:
             gen22 = load_audio(path, mcd_lib.MCD_SAMPLE_RATE, seconds=seconds)
@@ -248,6 +252,20 @@ def _similarity_to_references(row: _Row, audio: np.ndarray, embedding, encoder, 
     return float(np.mean([similarity(encoder.embed(np.concatenate(p)), voices[s]) for s, p in spans.items()]))
 
 
+def _turn_accuracy(row: _Row, audio: np.ndarray, encoder, voices: dict, min_seconds: float = 0.3) -> float | None:
+    """The share of true segments (of at least `min_seconds`) whose generated audio at the segment's times is closer
+    to the segment's speaker's reference voice than to every other speaker's: who speaks when (turn-taking)."""
+    hits = []
+    for segment in row.row.get("segments") or []:
+        piece = audio[int(segment["start"] * SAMPLE_RATE) : int(segment["end"] * SAMPLE_RATE)]
+        if segment.get("speaker") not in voices or len(piece) < min_seconds * SAMPLE_RATE:
+            continue
+        embedding = encoder.embed(piece)
+        closest = max(voices, key=lambda speaker: similarity(embedding, voices[speaker]))
+        hits.append(closest == segment["speaker"])
+    return float(np.mean(hits)) if hits else None
+
+
 def _sync(row: _Row, audio: np.ndarray, truth, clip: dict, errors: dict) -> None:
     active = speech_activity(audio)
     if truth is not None:
@@ -276,7 +294,7 @@ def _corpus(clips: list[dict], dist, metrics, audio_model, not_computed: dict) -
         scored = [c for c in clips if name in c]
         if scored:
             corpus[name] = sum(c[errors] for c in scored) / max(sum(c[words] for c in scored), 1)
-    means = ("sim", "sim_ref", "mcd_dtw", "mcd_dtw_sl", "speech_iou", "speech_iou_words", "onset_f1", "lip_lag_ms",
+    means = ("sim", "sim_ref", "turn_accuracy", "mcd_dtw", "mcd_dtw_sl", "speech_iou", "speech_iou_words", "onset_f1", "lip_lag_ms",
              "lip_corr", "kl")  # fmt: skip
     for name in means:
         values = [c[name] for c in clips if c.get(name) is not None]
@@ -304,7 +322,19 @@ def _corpus(clips: list[dict], dist, metrics, audio_model, not_computed: dict) -
 # ----------------------------------------------------------------------------------------------------------------------
 
 TABLE_ORDER = (
-    *("wer", "cer", "cpwer", "sa_wer", "sim", "sim_ref", "mcd_dtw", "mcd_dtw_sl", "speech_iou", "speech_iou_words"),
+    *(
+        "wer",
+        "cer",
+        "cpwer",
+        "sa_wer",
+        "sim",
+        "sim_ref",
+        "turn_accuracy",
+        "mcd_dtw",
+        "mcd_dtw_sl",
+        "speech_iou",
+        "speech_iou_words",
+    ),
     *("onset_f1", "lip_lag_ms", "lip_lag_abs_ms", "lip_corr", "kl", "fd", "is"),
 )
 

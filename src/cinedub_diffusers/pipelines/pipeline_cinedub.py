@@ -28,7 +28,13 @@ from ..models.transformer_cinedub import CineDubConditions, CineDubTransformer1D
 from ..reference_audio import pack_multi, pack_single
 from ..requests import resolve_task
 from ..transcript import BundledTranscript, is_no_sound_prompt, is_no_transcript
-from ..video_processor import clip_pixel_values, resize_for_clip, resize_for_synchformer, synchformer_pixel_values
+from ..video_processor import (
+    check_crop,
+    clip_pixel_values,
+    resize_for_clip,
+    resize_for_synchformer,
+    synchformer_pixel_values,
+)
 from .pipeline_output import CineDubPipelineOutput
 
 logger = logging.get_logger(__name__)
@@ -134,6 +140,8 @@ class CineDubPipeline(DiffusionPipeline, CineDubLoraLoaderMixin):
         text_encoder / tokenizer: T5Gemma encoder for the transcript.
         audio_text_encoder / audio_tokenizer: flan-T5 encoder for the sound prompt.
         image_encoder / video_encoder: CLIP and Synchformer towers (optional when features are passed).
+        crop (`str`): how video frames reach the Synchformer unless a call says otherwise: "center_crop" (released)
+            or "pad" (letterbox; for models trained on it, such as `synth-tiny`). Saved in `model_index.json`.
     """
 
     model_cpu_offload_seq = "video_encoder->image_encoder->text_encoder->audio_text_encoder->transformer->vae"
@@ -158,8 +166,10 @@ class CineDubPipeline(DiffusionPipeline, CineDubLoraLoaderMixin):
         audio_tokenizer=None,
         image_encoder=None,
         video_encoder: SynchformerVisionModel | None = None,
+        crop: str = "center_crop",
     ):
         super().__init__()
+        check_crop(crop)
         self.register_modules(
             vae=vae,
             transformer=transformer,
@@ -171,10 +181,15 @@ class CineDubPipeline(DiffusionPipeline, CineDubLoraLoaderMixin):
             image_encoder=image_encoder,
             video_encoder=video_encoder,
         )
+        self.register_to_config(crop=crop)
 
     @property
     def sample_rate(self) -> int:
         return self.vae.config.sampling_rate
+
+    def default_crop(self, crop: str | None) -> str:
+        """`crop`, checked, or the pipeline's own framing (`config.crop`, "center_crop" in older folders)."""
+        return check_crop(getattr(self.config, "crop", "center_crop") if crop is None else crop)
 
     @property
     def window_seconds(self) -> float:
@@ -326,7 +341,7 @@ class CineDubPipeline(DiffusionPipeline, CineDubLoraLoaderMixin):
         self,
         videos: list,
         device,
-        crop: str = "center_crop",
+        crop: str | None = None,
         batch_size: int | None = None,
         feature_cache: FeatureCache | str | os.PathLike | None = None,
     ) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
@@ -336,6 +351,7 @@ class CineDubPipeline(DiffusionPipeline, CineDubLoraLoaderMixin):
         are resized as they are decoded (uint8, as released), so memory is bounded by the model inputs.
 
         Args:
+            crop: "center_crop" or "pad" (default: the pipeline's `config.crop`).
             batch_size: Synchformer segments and CLIP frames per encoder pass (default
                 `SYNCHFORMER_SEGMENTS_PER_PASS` / `CLIP_FRAMES_PER_PASS`); more is faster where memory allows.
             feature_cache: a folder (or `FeatureCache`) of features keyed by the video's content, crop and encoders:
@@ -349,6 +365,7 @@ class CineDubPipeline(DiffusionPipeline, CineDubLoraLoaderMixin):
             isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1
         ):
             raise ValueError(f"`batch_size` must be a positive integer, got {batch_size!r}")
+        crop = self.default_crop(crop)
         cache = FeatureCache(feature_cache) if isinstance(feature_cache, str | os.PathLike) else feature_cache
         encoders = None
         if cache is not None:
@@ -481,7 +498,7 @@ class CineDubPipeline(DiffusionPipeline, CineDubLoraLoaderMixin):
         attention_kwargs: dict | None = None,
         callback_on_step_end: Callable | PipelineCallback | MultiPipelineCallbacks | None = None,
         callback_on_step_end_tensor_inputs: list[str] = ["latents"],  # noqa: B006 (diffusers convention)
-        crop: str = "center_crop",
+        crop: str | None = None,
         feature_batch_size: int | None = None,
         feature_cache: str | os.PathLike | FeatureCache | None = None,
         max_window_seconds: float | None = None,
@@ -522,7 +539,8 @@ class CineDubPipeline(DiffusionPipeline, CineDubLoraLoaderMixin):
             callback_on_step_end: `fn(pipe, step, timestep, callback_kwargs) -> dict` after each step, or a
                 diffusers `PipelineCallback` / `MultiPipelineCallbacks`. `callback_kwargs` holds the tensors named in
                 `callback_on_step_end_tensor_inputs` (`latents` and the condition tensors, full batch).
-            crop: how video frames reach the Synchformer: "center_crop" (released) or "pad" (letterbox).
+            crop: how video frames reach the Synchformer: "center_crop" (released) or "pad" (letterbox); default: the
+                pipeline's `config.crop`.
             feature_batch_size: Synchformer segments / CLIP frames per encoder pass (see `encode_video`).
             feature_cache: a folder of visual features keyed by the video's content (see `encode_video`).
             max_window_seconds / overlap_seconds / window_batch / speaker_descriptions / return_windows: long videos.

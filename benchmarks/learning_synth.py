@@ -1,0 +1,396 @@
+#!/usr/bin/env python
+"""Does CineDub learn? Train the `synth-tiny` pipeline from scratch on CineDub-Synth with our own scripts and score
+it with `cinedub evaluate` on held-out clips (issue 12's learning benchmark).
+
+    python benchmarks/learning_synth.py                                 # the full run (< 1 h on 2 CPU cores)
+    python benchmarks/learning_synth.py --quick                         # CI: a few minutes, asserts it learns
+    python benchmarks/learning_synth.py --work runs/synth --ship src/cinedub_diffusers/pretrained/synth-tiny
+
+1. `cinedub synth`: one corpus, split by clip into train and test; the splits share no sentence (checked).
+2. A BPE tokenizer (`tokenizers`) trained on the grammar, the descriptions and the training captions, for both text
+   encoders: a whole 3-speaker transcript fits the 196-token window (the longest count is reported).
+3. The synth-tiny pipeline (`synth_tiny_pipeline`): every component random; the four encoders (T5Gemma, flan-T5,
+   CLIP, Synchformer) stay random and frozen: their features are fixed random projections that the DiT learns to
+   read. The Synchformer sees letterboxed frames (`crop="pad"`, saved as the pipeline's default), so the props at the
+   frame's sides are in view.
+4. `training/train_vae.py` on the training audio (mixtures, speech and effects stems), put into the pipeline.
+5. `training/precompute_features.py` on both splits.
+6. Curricula, each with the same total steps: A->L (`--stage ambient`, then `--stage linguistic`: the paper's),
+   joint (linguistic from the start) and L->A (linguistic, then ambient); each from the same random transformer.
+7. Every test clip dubbed from its features (its own task, transcript and reference voices), and scored by
+   `cinedub evaluate` (pocketsphinx with the corpus grammar, Resemblyzer): effect-onset F1 (+-40 ms), speech IoU
+   against the true word spans, WER, cpWER, similarity and turn accuracy (the share of true segments whose dub is
+   closer to the right speaker's reference). Controls: the videos shuffled between clips (onset F1), and 2-speaker
+   clips dubbed from the flat transcript (no descriptions; turn accuracy, cpWER).
+8. The held-out v-objective loss (fixed draws) of the random and the trained transformer.
+
+Writes `WORK/results.json` and `WORK/results.md` (the tables). `--ship DIR` writes the A->L model there as a
+pipeline folder (float32, shards under 5 MB) with its model card. `--quick` exits non-zero unless the held-out loss falls by
+`LOSS_MARGIN` and the onset F1 beats the shuffled control.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from lora_speaker import script, v_loss  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+LOSS_MARGIN = 0.2  # --quick: the held-out loss must fall by at least this fraction of the random model's
+PRESETS = {
+    "full": dict(clips=360, test_clips=32, size="384x216", vae_steps=1200, stage1_steps=900, stage2_steps=1800,
+                 batch=6, inference_steps=25, curricula="A->L,joint,L->A"),
+    "quick": dict(clips=40, test_clips=8, size="192x108", vae_steps=80, stage1_steps=120, stage2_steps=60,
+                  batch=4, inference_steps=10, curricula="A->L"),
+}  # fmt: skip
+METRICS = "wer,cpwer,sim,sync,onset"
+STAGES = {"A->L": ("ambient", "linguistic"), "joint": ("linguistic",), "L->A": ("linguistic", "ambient")}
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--quick", action="store_true", help=f"the CI-sized run: {PRESETS['quick']}")
+    parser.add_argument("--work", default=None, help="working folder (default: a temporary one)")
+    parser.add_argument("--ship", default=None, metavar="DIR", help="write the A->L model there as synth-tiny")
+    parser.add_argument("--seed", type=int, default=0)
+    for key, value in PRESETS["full"].items():
+        parser.add_argument(f"--{key}", type=type(value), default=None, help=f"default {value} (--quick: "
+                            f"{PRESETS['quick'][key]})")  # fmt: skip
+    args = parser.parse_args(argv)
+    preset = PRESETS["quick" if args.quick else "full"]
+    for key, value in preset.items():
+        if getattr(args, key) is None:
+            setattr(args, key, value)
+    args.curricula = [c.strip() for c in args.curricula.split(",") if c.strip()]
+    unknown = [c for c in args.curricula if c not in STAGES]
+    if unknown or "A->L" not in args.curricula:
+        parser.error(f"--curricula: A->L and any of {', '.join(STAGES)}; got {', '.join(args.curricula)}")
+    return args
+
+
+def synth_tiny_pipeline(tokenizer, seed: int = 0):
+    """The synth-tiny pipeline with random weights: a 1.9 M-parameter DiT (128 wide, 4 blocks), a 0.27 M VAE (8 latent
+    channels, the released 640-sample hop) and one-layer random encoders reading `tokenizer`'s pieces."""
+    from diffusers import AutoencoderOobleck, CosineDPMSolverMultistepScheduler
+    from transformers import (
+        CLIPVisionConfig,
+        CLIPVisionModelWithProjection,
+        T5Config,
+        T5EncoderModel,
+        T5GemmaConfig,
+        T5GemmaEncoderModel,
+    )
+    from transformers.models.t5gemma.configuration_t5gemma import T5GemmaModuleConfig
+
+    from cinedub_diffusers import CineDubPipeline, CineDubTransformer1DModel
+    from cinedub_diffusers.models.synchformer import SynchformerVisionModel
+    from cinedub_diffusers.pipelines.pipeline_cinedub import released_scheduler_config
+
+    torch.manual_seed(seed)
+    vocab = len(tokenizer)
+    gemma = T5GemmaModuleConfig(hidden_size=64, intermediate_size=128, num_hidden_layers=1, num_attention_heads=2,
+                                num_key_value_heads=1, head_dim=32, vocab_size=vocab)  # fmt: skip
+    text_encoder = T5GemmaEncoderModel(
+        T5GemmaConfig(encoder=gemma, decoder=gemma.to_dict(), is_encoder_decoder=False, vocab_size=vocab)
+    )
+    audio_text_encoder = T5EncoderModel(T5Config(d_model=32, d_kv=16, d_ff=64, num_layers=1, num_heads=2,
+                                                 vocab_size=vocab, feed_forward_proj="gated-gelu"))  # fmt: skip
+    image_encoder = CLIPVisionModelWithProjection(CLIPVisionConfig(
+        hidden_size=64, intermediate_size=128, num_hidden_layers=1, num_attention_heads=2, image_size=64,
+        patch_size=16, projection_dim=64, hidden_act="quick_gelu"))  # fmt: skip
+    video_encoder = SynchformerVisionModel(image_size=96, patch_size=16, embed_dim=48, num_layers=1,
+                                           num_attention_heads=2)  # fmt: skip
+    transformer = CineDubTransformer1DModel(
+        in_channels=8, embed_dim=128, num_layers=4, num_attention_heads=2, cond_dim=64, audio_prompt_embed_dim=32,
+        transcript_embed_dim=64, clip_embed_dim=64, sync_embed_dim=48)  # fmt: skip
+    vae = AutoencoderOobleck(encoder_hidden_size=16, downsampling_ratios=[4, 8, 20], channel_multiples=[1, 2, 4],
+                             decoder_channels=16, decoder_input_channels=8, audio_channels=1,
+                             sampling_rate=16000)  # fmt: skip
+    return CineDubPipeline(
+        vae=vae.eval(), transformer=transformer.eval(),
+        scheduler=CosineDPMSolverMultistepScheduler(**released_scheduler_config()),
+        text_encoder=text_encoder.eval(), tokenizer=tokenizer, audio_text_encoder=audio_text_encoder.eval(),
+        audio_tokenizer=tokenizer, image_encoder=image_encoder.eval(), video_encoder=video_encoder.eval(),
+        crop="pad",
+    )  # fmt: skip
+
+
+def sentences(row: dict) -> set[str]:
+    """Every sentence a clip says or its reference voices say."""
+    said = {s["text"] for s in row.get("segments") or []}
+    for speaker in row.get("speakers") or []:
+        said |= {t.strip() + ("" if t.strip()[-1:] in ".?!" else ".") for t in speaker.get("ref_text", "").split(". ")}
+    return said
+
+
+def make_corpus(args: argparse.Namespace, work: Path) -> tuple[Path, Path, dict]:
+    """(train manifest, test manifest, facts): one corpus split by clip; test rows: `--test_clips` of them."""
+    from cinedub_diffusers.synthetic import SynthOptions, generate_corpus
+
+    width, height = (int(x) for x in args.size.split("x"))
+    options = SynthOptions(size=(width, height), test_fraction=0.25)
+    manifest = generate_corpus(work / "synth", clips=args.clips, seed=args.seed, options=options, workers=2,
+                               overwrite=True)  # fmt: skip
+    rows = [json.loads(line) for line in manifest.read_text().splitlines() if line.strip()]
+    train = [r for r in rows if r["split"] == "train"]
+    test = [r for r in rows if r["split"] == "test"][: args.test_clips]
+    shared = set().union(*map(sentences, train)) & set().union(*map(sentences, test))
+    if shared:
+        raise RuntimeError(f"the train and test splits share sentences: {sorted(shared)[:5]}")
+    paths = []
+    for name, part in (("train", train), ("test", test)):
+        paths.append(manifest.parent / f"{name}.jsonl")
+        paths[-1].write_text("".join(json.dumps(r) + "\n" for r in part))
+    facts = {"train_clips": len(train), "test_clips": len(test), "shared_sentences": 0,
+             "test_tasks": {t: sum(r["task"] == t for r in test) for t in ("v2a", "v2s", "v2sa")}}  # fmt: skip
+    return paths[0], paths[1], facts
+
+
+def make_pipeline(args: argparse.Namespace, work: Path, train_manifest: Path) -> tuple[Path, dict]:
+    """The random synth-tiny pipeline folder with its trained tokenizer; facts on the tokenizer."""
+    from cinedub_diffusers.synthetic.tokenizer import train_synth_tokenizer
+
+    train = [json.loads(line) for line in train_manifest.read_text().splitlines() if line.strip()]
+    tokenizer = train_synth_tokenizer([r["trans_cap"] for r in train] + [r["text_prompt"] for r in train])
+    rows = train + [json.loads(line) for line in (train_manifest.parent / "test.jsonl").read_text().splitlines()]
+    counts = {r["id"]: len(tokenizer(r["trans_cap"]).input_ids) for r in rows}
+    longest = max(counts, key=counts.get)
+    three = [counts[r["id"]] for r in rows if len(r.get("speakers") or []) == 3]
+    pipe = synth_tiny_pipeline(tokenizer, args.seed)
+    folder = work / "random"
+    pipe.save_pretrained(folder)
+    return folder, {
+        "vocab_size": len(tokenizer),
+        "longest_transcript_tokens": counts[longest],
+        "longest_transcript_id": longest,
+        "longest_3_speaker_tokens": max(three) if three else None,
+        "transcript_window": pipe.transformer.config.transcript_max_length,
+        "byte_level_tokens_of_longest": len(next(r for r in rows if r["id"] == longest)["trans_cap"].encode()) + 1,
+        "parameters": {name: sum(p.numel() for p in getattr(pipe, name).parameters())
+                       for name in ("transformer", "vae", "text_encoder", "audio_text_encoder", "image_encoder",
+                                    "video_encoder")},  # fmt: skip
+    }
+
+
+def train_curriculum(args: argparse.Namespace, work: Path, name: str, start: Path) -> tuple[Path, float]:
+    """Train `name`'s stages in order from `start`; returns (the final pipeline folder, seconds)."""
+    steps = {"ambient": args.stage1_steps, "linguistic": args.stage2_steps}
+    if name == "joint":
+        steps = {"linguistic": args.stage1_steps + args.stage2_steps}
+    seconds, model = 0.0, start
+    for k, stage in enumerate(STAGES[name]):
+        out = work / f"{name.replace('->', '_')}_{k + 1}_{stage}"
+        seconds += script("train_cinedub", "--pretrained_model_name_or_path", str(model), "--train_data_dir",
+                          str(work / "features_train"), "--output_dir", str(out), "--stage", stage,
+                          "--max_train_steps", str(steps[stage]), "--train_batch_size", str(args.batch),
+                          "--learning_rate", "1e-3", "--lr_scheduler", "cosine", "--lr_warmup_steps", "50",
+                          "--condition_dropout_prob", "0.1", "--checkpointing_steps", str(steps[stage]),
+                          "--num_validation_rows", "0", "--seed", str(args.seed))  # fmt: skip
+        model = out
+    return model, seconds
+
+
+def dub_test(pipe, rows: list[dict], out: Path, steps: int, seed: int, *, shuffle: bool = False,
+             flat: dict[str, str] | None = None) -> Path:  # fmt: skip
+    """`<id>.wav` for each feature row in `out`: its own features, or another clip's video (`shuffle`), or a flat
+    transcript (`flat`: id -> text)."""
+    from cinedub_diffusers.media import write_wav
+    from cinedub_diffusers.training_utils import dub_feature_row
+
+    out.mkdir(parents=True, exist_ok=True)
+    for i, row in enumerate(rows):
+        visual = rows[(i + 1) % len(rows)] if shuffle else None
+        transcript = (flat or {}).get(row["meta"]["id"])
+        if flat is not None and transcript is None:
+            continue
+        _, audio = dub_feature_row(pipe, row, num_inference_steps=steps, seed=seed, visual_from=visual,
+                                   transcript=transcript)  # fmt: skip
+        write_wav(out / f"{row['meta']['id']}.wav", audio.numpy(), pipe.sample_rate)
+    return out
+
+
+def evaluate(generated: Path, manifest: Path, metrics: str = METRICS) -> dict:
+    """`cinedub evaluate` on `generated`; its report.json."""
+    done = subprocess.run(["cinedub", "evaluate", "--generated", str(generated), "--manifest", str(manifest),
+                           "--metrics", metrics, "--asr", "pocketsphinx:cinedub-synth"],
+                          capture_output=True, text=True)  # fmt: skip
+    if done.returncode:
+        raise RuntimeError(f"cinedub evaluate failed:\n{done.stdout[-2000:]}\n{done.stderr[-2000:]}")
+    return json.loads((generated / "report.json").read_text())
+
+
+def figures(report: dict) -> dict:
+    corpus = report["corpus"]
+    keys = ("onset_f1", "speech_iou_words", "wer", "cpwer", "sim", "sim_ref", "turn_accuracy", "lip_lag_abs_ms")
+    return {k: corpus.get(k) for k in keys}
+
+
+def score_model(args, work: Path, name: str, model: Path, test_manifest: Path, test_rows: list[dict]) -> dict:
+    from cinedub_diffusers import CineDubPipeline
+    from cinedub_diffusers.training_utils import supported_tasks
+
+    pipe = CineDubPipeline.from_pretrained(model)
+    pipe.set_progress_bar_config(disable=True)
+    folder = work / "dubs" / name.replace("->", "_")
+    result = {"model": str(model), "v_loss": v_loss(pipe.transformer, test_rows, pipe.window_seconds)}
+    result["main"] = figures(evaluate(dub_test(pipe, test_rows, folder / "own", args.inference_steps, args.seed),
+                                      test_manifest))  # fmt: skip
+    effects = [r for r in test_rows if {"v2a", "v2sa"} & set(supported_tasks(r["meta"]))]
+    if len(effects) >= 2:
+        result["shuffled_video"] = figures(evaluate(
+            dub_test(pipe, effects, folder / "shuffled", args.inference_steps, args.seed, shuffle=True),
+            test_manifest, "onset"))  # fmt: skip
+    rows = {r["id"]: r for r in map(json.loads, test_manifest.read_text().splitlines())}
+    flat = {i: r["flat_transcript"] for i, r in rows.items() if len(r.get("speakers") or []) >= 2}
+    if flat:
+        result["flat_transcript"] = figures(evaluate(
+            dub_test(pipe, test_rows, folder / "flat", args.inference_steps, args.seed, flat=flat), test_manifest,
+            "wer,cpwer,sim"))  # fmt: skip
+    return result
+
+
+def loss_curve(folder: Path, last: int = 50) -> dict:
+    """Mean training loss of the first and the last `last` steps of every stage under `folder`'s curriculum."""
+    losses = [json.loads(line)["loss"] for line in (folder / "train_log.jsonl").read_text().splitlines()]
+    return {"first": float(np.mean(losses[:last])), "last": float(np.mean(losses[-last:])), "steps": len(losses)}
+
+
+def ship(model: Path, dest: Path, results: dict) -> None:
+    """The model as a pipeline folder at `dest`: float32 (the figures' precision), safetensors shards under 5 MB,
+    with the model card."""
+    from cinedub_diffusers import CineDubPipeline
+    from cinedub_diffusers.model_card import synth_tiny_model_card
+
+    pipe = CineDubPipeline.from_pretrained(model)
+    if dest.exists():
+        shutil.rmtree(dest)
+    pipe.save_pretrained(dest, max_shard_size="4MB")
+    (dest / "README.md").write_text(synth_tiny_model_card(results))
+    for path in (dest / "transformer").glob("*"):  # the training card's, replaced by the folder's card above
+        if path.name == "README.md":
+            path.unlink()
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    work = Path(args.work or tempfile.mkdtemp(prefix="learning_synth_"))
+    work.mkdir(parents=True, exist_ok=True)
+    started, seconds = time.perf_counter(), {}
+
+    def timed(name: str, fn, *a):
+        t = time.perf_counter()
+        out = fn(*a)
+        seconds[name] = round(time.perf_counter() - t, 1)
+        print(f"[{time.perf_counter() - started:6.0f} s] {name} done ({seconds[name]:.0f} s)", flush=True)
+        return out
+
+    train_manifest, test_manifest, corpus = timed("corpus", make_corpus, args, work)
+    random_pipe, tokenizer = timed("tokenizer", make_pipeline, args, work, train_manifest)
+    vae_args = ["--train_data", str(train_manifest), "--manifest_keys", "mix_wav,speech_wav,sfx_wav",
+                "--pretrained_model_name_or_path", str(random_pipe), "--output_dir", str(work / "vae"),
+                "--into_pipeline", str(random_pipe), "--overwrite", "--max_train_steps", str(args.vae_steps), "--train_batch_size",
+                "8", "--segment_seconds", "0.5", "--holdout", "4", "--learning_rate", "1e-3",
+                "--seed", str(args.seed)]  # fmt: skip
+    timed("vae", script, "train_vae", *vae_args)
+    vae = json.loads((work / "vae" / "metrics.json").read_text())
+    for split, manifest in (("train", train_manifest), ("test", test_manifest)):
+        timed(f"features_{split}", script, "precompute_features", "--manifest", str(manifest),
+              "--pretrained_model_name_or_path", str(random_pipe), "--output_dir", str(work / f"features_{split}"))
+
+    from cinedub_diffusers import CineDubPipeline
+    from cinedub_diffusers.training_utils import FeatureDataset
+
+    test_set = FeatureDataset(work / "features_test")
+    test_rows = [test_set[i] for i in range(len(test_set))]
+    random_loss = v_loss(CineDubPipeline.from_pretrained(random_pipe).transformer, test_rows, 10.0)
+    curricula, models = {}, {}
+    for name in args.curricula:
+        models[name], train_seconds = timed(f"train {name}", train_curriculum, args, work, name, random_pipe)
+        curricula[name] = timed(f"score {name}", score_model, args, work, name, models[name], test_manifest,
+                                test_rows)  # fmt: skip
+        curricula[name]["train_seconds"] = round(train_seconds, 1)
+        curricula[name]["train_loss"] = loss_curve(models[name])
+    results = {
+        "settings": {k: v for k, v in vars(args).items() if k not in ("work", "ship")},
+        "corpus": corpus,
+        "tokenizer": tokenizer,
+        "vae": vae,
+        "held_out_v_loss_random": random_loss,
+        "curricula": curricula,
+        "encoders": "T5Gemma, flan-T5, CLIP and Synchformer: random, frozen (one layer each)",
+        "seconds": seconds,
+        "total_seconds": round(time.perf_counter() - started, 1),
+        "torch_threads": torch.get_num_threads(),
+    }
+    (work / "results.json").write_text(json.dumps(results, indent=2))
+    table = report(results)
+    (work / "results.md").write_text(table + "\n")
+    print(table)
+    print(f"\n(results in {work / 'results.json'})")
+    if args.ship:
+        ship(models["A->L"], Path(args.ship), results)
+        print(f"wrote {args.ship}")
+    if args.quick:
+        return check_learned(results)
+    return 0
+
+
+def check_learned(results: dict) -> int:
+    main = results["curricula"]["A->L"]
+    failures = []
+    if not main["v_loss"] <= (1 - LOSS_MARGIN) * results["held_out_v_loss_random"]:
+        failures.append(f"held-out loss {main['v_loss']:.4f} did not fall {LOSS_MARGIN:.0%} below the random "
+                        f"model's {results['held_out_v_loss_random']:.4f}")  # fmt: skip
+    f1, control = main["main"]["onset_f1"], main.get("shuffled_video", {}).get("onset_f1")
+    if f1 is None or control is None or not f1 > control:
+        failures.append(f"onset F1 {f1} does not beat the shuffled-video control {control}")
+    for failure in failures:
+        print(f"FAILED: {failure}", file=sys.stderr)
+    return 1 if failures else 0
+
+
+def _f(value, digits: int = 3) -> str:
+    return "" if value is None else f"{value:.{digits}f}"
+
+
+def report(results: dict) -> str:
+    goals = {"onset_f1": ">= 0.8", "speech_iou_words": ">= 0.7", "turn_accuracy": ">= 0.8"}
+    lines = ["| curriculum | held-out loss | onset F1 | onset F1, shuffled video | speech IoU (words) | WER | cpWER | "
+             "turn accuracy | turn accuracy, flat transcript | cpWER, flat | train s |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+             f"| random init | {_f(results['held_out_v_loss_random'], 4)} | | | | | | | | | |"]  # fmt: skip
+    for name, c in results["curricula"].items():
+        m, s, fl = c["main"], c.get("shuffled_video", {}), c.get("flat_transcript", {})
+        lines.append(f"| {name} | {_f(c['v_loss'], 4)} | {_f(m['onset_f1'])} | {_f(s.get('onset_f1'))} | "
+                     f"{_f(m['speech_iou_words'])} | {_f(m['wer'])} | {_f(m['cpwer'])} | {_f(m['turn_accuracy'])} | "
+                     f"{_f(fl.get('turn_accuracy'))} | {_f(fl.get('cpwer'))} | {c['train_seconds']:.0f} |")  # fmt: skip
+    t, v = results["tokenizer"], results["vae"]
+    lines += [
+        "",
+        f"Goals: onset F1 {goals['onset_f1']} (shuffled <= 0.3), speech IoU {goals['speech_iou_words']}, turn "
+        f"accuracy {goals['turn_accuracy']}. Corpus: {results['corpus']['train_clips']} training and "
+        f"{results['corpus']['test_clips']} test clips {results['corpus']['test_tasks']}, no shared sentence.",
+        f"Tokenizer: BPE, {t['vocab_size']} pieces; longest transcript {t['longest_transcript_tokens']} tokens "
+        f"(3-speaker: {t['longest_3_speaker_tokens']}; window {t['transcript_window']}; the byte-level tokenizer: "
+        f"{t['byte_level_tokens_of_longest']}).",
+        f"VAE: {json.dumps({k: v[k] for k in v if not isinstance(v[k], dict | list)})}.",
+        f"Parameters: {t['parameters']}. Encoders: {results['encoders']}.",
+        f"Stage seconds: {results['seconds']}; total {results['total_seconds']:.0f} s on "
+        f"{results['torch_threads']} torch threads.",
+    ]
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

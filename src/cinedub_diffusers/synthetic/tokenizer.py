@@ -1,0 +1,44 @@
+"""A small BPE tokenizer for CineDub-Synth transcripts and sound prompts, trained offline with `tokenizers`.
+
+The tiny pipeline's byte-level tokenizer spends one token per byte, so a 3-speaker CineDub-Synth transcript (about
+300 characters) outgrows the encoder's 196 tokens. Trained on the corpus grammar (every GRID word and conversation
+line), the speaker descriptions and the effect captions, a BPE of a few hundred pieces keeps whole words and phrases
+as single tokens. `<S>` and `<E>` are special tokens, so a speech span's edges are one token each, never merged.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+
+SPECIAL_TOKENS = ["<pad>", "</s>", "<unk>", "<S>", "<E>"]
+
+
+def grammar_texts() -> list[str]:
+    """Every sentence piece the CineDub-Synth grammar can say (both splits: the grammar is the vocabulary)."""
+    from .speech import CONVERSATION, GRID, VOICES
+
+    return [*CONVERSATION, " ".join(w for words in GRID.values() for w in words),
+            *(v.description for v in VOICES.values())]  # fmt: skip
+
+
+def train_synth_tokenizer(texts: Iterable[str], vocab_size: int = 1024):
+    """A `PreTrainedTokenizerFast` (BPE, whitespace and punctuation pre-splitting, `</s>` appended as T5 does) trained
+    on `texts` plus the grammar; pad `<pad>`, unknown `<unk>`."""
+    from tokenizers import Tokenizer, decoders, models, pre_tokenizers, processors, trainers
+    from transformers import PreTrainedTokenizerFast
+
+    tokenizer = Tokenizer(models.BPE(unk_token="<unk>"))
+    tokenizer.pre_tokenizer = pre_tokenizers.Metaspace()
+    tokenizer.decoder = decoders.Metaspace()
+    trainer = trainers.BpeTrainer(vocab_size=vocab_size, special_tokens=SPECIAL_TOKENS, show_progress=False)
+    tokenizer.train_from_iterator([*grammar_texts(), *texts], trainer=trainer)
+    eos = tokenizer.token_to_id("</s>")
+    tokenizer.post_processor = processors.TemplateProcessing(single="$A </s>", special_tokens=[("</s>", eos)])
+    return PreTrainedTokenizerFast(
+        tokenizer_object=tokenizer,
+        pad_token="<pad>",
+        eos_token="</s>",
+        unk_token="<unk>",
+        additional_special_tokens=["<S>", "<E>"],
+        model_max_length=512,
+    )
