@@ -24,9 +24,9 @@ it with `cinedub evaluate` on held-out clips (issue 12's learning benchmark).
    clips dubbed from the flat transcript (no descriptions; turn accuracy, cpWER).
 8. The held-out v-objective loss (fixed draws) of the random and the trained transformer.
 
-Writes `WORK/results.json` and `WORK/results.md` (the tables). `--ship DIR` writes the A->L model there as a
-pipeline folder (float32, shards under 5 MB) with its model card. `--quick` exits non-zero unless the held-out loss falls by
-`LOSS_MARGIN` and the onset F1 beats the shuffled control.
+Writes `WORK/results.json` (after every curriculum) and `WORK/results.md` (the tables). `--ship DIR` writes the A->L
+model there, once it is scored, as a pipeline folder (float32, shards under 5 MB) with its model card. `--quick`
+exits non-zero unless the held-out loss falls by `LOSS_MARGIN` and the onset F1 beats the shuffled control.
 """
 
 from __future__ import annotations
@@ -49,9 +49,11 @@ from lora_speaker import script, v_loss  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 LOSS_MARGIN = 0.2  # --quick: the held-out loss must fall by at least this fraction of the random model's
 PRESETS = {
-    "full": dict(clips=360, test_clips=32, size="384x216", vae_steps=1200, stage1_steps=900, stage2_steps=1800,
+    "full": dict(clips=360, test_clips=32, size="384x216", vae_steps=1200,
+                 stage1_steps=900, stage2_steps=1800,
                  batch=6, inference_steps=25, curricula="A->L,joint,L->A"),
-    "quick": dict(clips=40, test_clips=8, size="192x108", vae_steps=80, stage1_steps=120, stage2_steps=60,
+    "quick": dict(clips=40, test_clips=8, size="192x108", vae_steps=80,
+                  stage1_steps=120, stage2_steps=60,
                   batch=4, inference_steps=10, curricula="A->L"),
 }  # fmt: skip
 METRICS = "wer,cpwer,sim,sync,onset"
@@ -64,6 +66,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--work", default=None, help="working folder (default: a temporary one)")
     parser.add_argument("--ship", default=None, metavar="DIR", help="write the A->L model there as synth-tiny")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--resume", action="store_true", help="keep the steps already done in --work (same settings)")
     for key, value in PRESETS["full"].items():
         parser.add_argument(f"--{key}", type=type(value), default=None, help=f"default {value} (--quick: "
                             f"{PRESETS['quick'][key]})")  # fmt: skip
@@ -140,8 +143,10 @@ def make_corpus(args: argparse.Namespace, work: Path) -> tuple[Path, Path, dict]
 
     width, height = (int(x) for x in args.size.split("x"))
     options = SynthOptions(size=(width, height), test_fraction=0.25)
-    manifest = generate_corpus(work / "synth", clips=args.clips, seed=args.seed, options=options, workers=2,
-                               overwrite=True)  # fmt: skip
+    manifest = work / "synth" / "manifest.jsonl"
+    if not (args.resume and manifest.is_file()):
+        manifest = generate_corpus(work / "synth", clips=args.clips, seed=args.seed, options=options, workers=2,
+                                   overwrite=True)  # fmt: skip
     rows = [json.loads(line) for line in manifest.read_text().splitlines() if line.strip()]
     train = [r for r in rows if r["split"] == "train"]
     test = [r for r in rows if r["split"] == "test"][: args.test_clips]
@@ -169,7 +174,8 @@ def make_pipeline(args: argparse.Namespace, work: Path, train_manifest: Path) ->
     three = [counts[r["id"]] for r in rows if len(r.get("speakers") or []) == 3]
     pipe = synth_tiny_pipeline(tokenizer, args.seed)
     folder = work / "random"
-    pipe.save_pretrained(folder)
+    if not (args.resume and (folder / "model_index.json").is_file()):  # (a resumed run keeps its trained VAE)
+        pipe.save_pretrained(folder)
     return folder, {
         "vocab_size": len(tokenizer),
         "longest_transcript_tokens": counts[longest],
@@ -177,10 +183,31 @@ def make_pipeline(args: argparse.Namespace, work: Path, train_manifest: Path) ->
         "longest_3_speaker_tokens": max(three) if three else None,
         "transcript_window": pipe.transformer.config.transcript_max_length,
         "byte_level_tokens_of_longest": len(next(r for r in rows if r["id"] == longest)["trans_cap"].encode()) + 1,
-        "parameters": {name: sum(p.numel() for p in getattr(pipe, name).parameters())
-                       for name in ("transformer", "vae", "text_encoder", "audio_text_encoder", "image_encoder",
-                                    "video_encoder")},  # fmt: skip
+        "parameters": {
+            name: sum(p.numel() for p in getattr(pipe, name).parameters())
+            for name in ("transformer", "vae", "text_encoder", "audio_text_encoder", "image_encoder", "video_encoder")
+        },
     }
+
+
+def sync_event_contrast(rows: list[dict], manifest: Path) -> dict:
+    """How much the (random, frozen) Synchformer features move at the true effect onsets: the mean frame-to-frame
+    change of the tokens within 0.1 s of an onset and elsewhere, relative to the tokens' mean norm (test clips)."""
+    truth = {r["id"]: r for r in map(json.loads, manifest.read_text().splitlines())}
+    near, far, norms = [], [], []
+    for row in rows:
+        onsets = np.array([e["onset"] for e in truth[row["meta"]["id"]]["effects"]])
+        if not len(onsets):
+            continue
+        tokens = row["sync_embeds"].numpy()
+        change = np.linalg.norm(np.diff(tokens, axis=0), axis=1)
+        close = (np.abs(np.arange(1, len(tokens))[:, None] / 24.0 - onsets[None]) < 0.1).any(axis=1)
+        near += change[close].tolist()
+        far += change[~close].tolist()
+        norms.append(float(np.linalg.norm(tokens, axis=1).mean()))
+    scale = float(np.mean(norms)) if norms else 1.0
+    return {"change_near_onsets": float(np.mean(near)) / scale if near else None,
+            "change_elsewhere": float(np.mean(far)) / scale if far else None}  # fmt: skip
 
 
 def train_curriculum(args: argparse.Namespace, work: Path, name: str, start: Path) -> tuple[Path, float]:
@@ -191,12 +218,15 @@ def train_curriculum(args: argparse.Namespace, work: Path, name: str, start: Pat
     seconds, model = 0.0, start
     for k, stage in enumerate(STAGES[name]):
         out = work / f"{name.replace('->', '_')}_{k + 1}_{stage}"
-        seconds += script("train_cinedub", "--pretrained_model_name_or_path", str(model), "--train_data_dir",
+        if not (args.resume and (out / "benchmark_seconds.json").is_file()):
+            took = script("train_cinedub", "--pretrained_model_name_or_path", str(model), "--train_data_dir",
                           str(work / "features_train"), "--output_dir", str(out), "--stage", stage,
                           "--max_train_steps", str(steps[stage]), "--train_batch_size", str(args.batch),
                           "--learning_rate", "1e-3", "--lr_scheduler", "cosine", "--lr_warmup_steps", "50",
                           "--condition_dropout_prob", "0.1", "--checkpointing_steps", str(steps[stage]),
                           "--num_validation_rows", "0", "--seed", str(args.seed))  # fmt: skip
+            (out / "benchmark_seconds.json").write_text(json.dumps(took))
+        seconds += json.loads((out / "benchmark_seconds.json").read_text())
         model = out
     return model, seconds
 
@@ -216,7 +246,20 @@ def dub_test(pipe, rows: list[dict], out: Path, steps: int, seed: int, *, shuffl
             continue
         _, audio = dub_feature_row(pipe, row, num_inference_steps=steps, seed=seed, visual_from=visual,
                                    transcript=transcript)  # fmt: skip
-        write_wav(out / f"{row['meta']['id']}.wav", audio.numpy(), pipe.sample_rate)
+        write_wav(out / f"{row['meta']['id']}.wav", np.asarray(audio), pipe.sample_rate)
+    return out
+
+
+def reconstruct_test(pipe, rows: list[dict], out: Path) -> Path:
+    """`<id>.wav`: each test clip's own audio through the VAE (posterior mean, decoded): what a dub can reach."""
+    from cinedub_diffusers.media import write_wav
+
+    out.mkdir(parents=True, exist_ok=True)
+    for row in rows:
+        with torch.no_grad():
+            audio = pipe.vae.decode(row["wav_mean"][None]).sample[0, 0]
+        seconds = min(float(row["meta"]["dur"]), pipe.window_seconds)
+        write_wav(out / f"{row['meta']['id']}.wav", audio[: int(seconds * pipe.sample_rate)].numpy(), pipe.sample_rate)
     return out
 
 
@@ -252,12 +295,43 @@ def score_model(args, work: Path, name: str, model: Path, test_manifest: Path, t
             dub_test(pipe, effects, folder / "shuffled", args.inference_steps, args.seed, shuffle=True),
             test_manifest, "onset"))  # fmt: skip
     rows = {r["id"]: r for r in map(json.loads, test_manifest.read_text().splitlines())}
-    flat = {i: r["flat_transcript"] for i, r in rows.items() if len(r.get("speakers") or []) >= 2}
+    # the paper's flat-transcript ablation: every line in one utterance, no speaker descriptions or turns
+    flat = {i: f"<S>{r['flat_transcript']}<E>" for i, r in rows.items() if len(r.get("speakers") or []) >= 2}
     if flat:
         result["flat_transcript"] = figures(evaluate(
             dub_test(pipe, test_rows, folder / "flat", args.inference_steps, args.seed, flat=flat), test_manifest,
             "wer,cpwer,sim"))  # fmt: skip
     return result
+
+
+def plot_truth_vs_generated(corpus: Path, row: dict, generated: Path, path: Path) -> None:
+    """Spectrograms of a test clip's true audio and of its dub, with the true speech segments (speaker ids) and
+    effect onsets marked on both."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from cinedub_diffusers.evaluation.audio import SAMPLE_RATE, load_audio
+
+    truth = load_audio(corpus / row["mix_wav"])
+    fig, axes = plt.subplots(2, 1, figsize=(11, 5.2), sharex=True)
+    for ax, audio, title in ((axes[0], truth, "truth"), (axes[1], load_audio(generated, seconds=row["dur"]),
+                                                              "synth-tiny (held-out clip)")):  # fmt: skip
+        audio = audio + 1e-6 * np.random.default_rng(0).standard_normal(len(audio)).astype(np.float32)  # silence: dark
+        ax.specgram(audio, NFFT=512, Fs=SAMPLE_RATE, noverlap=384, cmap="magma", vmin=-120)
+        for segment in row["segments"]:
+            ax.axvspan(segment["start"], segment["end"], ymin=0.94, ymax=1.0, color="tab:green", alpha=0.9)
+            ax.text(segment["start"], 7600, segment["speaker"], color="white", fontsize=7, va="top")
+        for effect in row["effects"]:
+            ax.axvline(effect["onset"], ymax=0.06, color="tab:cyan", lw=1.5)
+        ax.set_ylabel("Hz")
+        ax.set_title(f"{title}: speech segments (green, top), effect onsets (cyan, bottom)", fontsize=9)
+    axes[1].set_xlabel("seconds")
+    axes[1].set_xlim(0, row["dur"])
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
 
 
 def loss_curve(folder: Path, last: int = 50) -> dict:
@@ -284,6 +358,11 @@ def ship(model: Path, dest: Path, results: dict) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
+    from diffusers.utils import logging as diffusers_logging
+    from transformers.utils import logging as transformers_logging
+
+    diffusers_logging.disable_progress_bar()
+    transformers_logging.disable_progress_bar()
     work = Path(args.work or tempfile.mkdtemp(prefix="learning_synth_"))
     work.mkdir(parents=True, exist_ok=True)
     started, seconds = time.perf_counter(), {}
@@ -299,48 +378,72 @@ def main(argv: list[str] | None = None) -> int:
     random_pipe, tokenizer = timed("tokenizer", make_pipeline, args, work, train_manifest)
     vae_args = ["--train_data", str(train_manifest), "--manifest_keys", "mix_wav,speech_wav,sfx_wav",
                 "--pretrained_model_name_or_path", str(random_pipe), "--output_dir", str(work / "vae"),
-                "--into_pipeline", str(random_pipe), "--overwrite", "--max_train_steps", str(args.vae_steps), "--train_batch_size",
-                "8", "--segment_seconds", "0.5", "--holdout", "4", "--learning_rate", "1e-3",
+                "--into_pipeline", str(random_pipe), "--overwrite", "--max_train_steps", str(args.vae_steps),
+                "--train_batch_size", "8", "--segment_seconds", "0.5", "--holdout", "4", "--learning_rate", "1e-3",
                 "--seed", str(args.seed)]  # fmt: skip
-    timed("vae", script, "train_vae", *vae_args)
+    if not (args.resume and (work / "vae" / "metrics.json").is_file()):
+        timed("vae", script, "train_vae", *vae_args)
     vae = json.loads((work / "vae" / "metrics.json").read_text())
+
     for split, manifest in (("train", train_manifest), ("test", test_manifest)):
-        timed(f"features_{split}", script, "precompute_features", "--manifest", str(manifest),
-              "--pretrained_model_name_or_path", str(random_pipe), "--output_dir", str(work / f"features_{split}"))
+        if args.resume and (work / f"features_{split}" / "index.jsonl").is_file():
+            continue
+        timed(
+            f"features_{split}",
+            script,
+            "precompute_features",
+            "--manifest",
+            str(manifest),
+            "--pretrained_model_name_or_path",
+            str(random_pipe),
+            "--output_dir",
+            str(work / f"features_{split}"),
+        )
 
     from cinedub_diffusers import CineDubPipeline
     from cinedub_diffusers.training_utils import FeatureDataset
 
     test_set = FeatureDataset(work / "features_test")
     test_rows = [test_set[i] for i in range(len(test_set))]
-    random_loss = v_loss(CineDubPipeline.from_pretrained(random_pipe).transformer, test_rows, 10.0)
+    trained_vae = CineDubPipeline.from_pretrained(random_pipe)
+    random_loss = v_loss(trained_vae.transformer, test_rows, trained_vae.window_seconds)
+    reconstructions = reconstruct_test(trained_vae, test_rows, work / "dubs" / "vae")
+    ceiling = timed("score VAE", lambda: figures(evaluate(reconstructions, test_manifest)))
     curricula, models = {}, {}
+    results: dict = {}
     for name in args.curricula:
         models[name], train_seconds = timed(f"train {name}", train_curriculum, args, work, name, random_pipe)
         curricula[name] = timed(f"score {name}", score_model, args, work, name, models[name], test_manifest,
                                 test_rows)  # fmt: skip
         curricula[name]["train_seconds"] = round(train_seconds, 1)
         curricula[name]["train_loss"] = loss_curve(models[name])
-    results = {
-        "settings": {k: v for k, v in vars(args).items() if k not in ("work", "ship")},
-        "corpus": corpus,
-        "tokenizer": tokenizer,
-        "vae": vae,
-        "held_out_v_loss_random": random_loss,
-        "curricula": curricula,
-        "encoders": "T5Gemma, flan-T5, CLIP and Synchformer: random, frozen (one layer each)",
-        "seconds": seconds,
-        "total_seconds": round(time.perf_counter() - started, 1),
-        "torch_threads": torch.get_num_threads(),
-    }
-    (work / "results.json").write_text(json.dumps(results, indent=2))
+        results = {
+            "settings": {k: v for k, v in vars(args).items() if k not in ("work", "ship")},
+            "corpus": corpus,
+            "tokenizer": tokenizer,
+            "vae": vae,
+            "vae_reconstruction": ceiling,
+            "sync_event_contrast": sync_event_contrast(test_rows, test_manifest),
+            "held_out_v_loss_random": random_loss,
+            "curricula": curricula,
+            "encoders": "T5Gemma, flan-T5, CLIP and Synchformer: random, frozen (one layer each)",
+            "seconds": seconds,
+            "total_seconds": round(time.perf_counter() - started, 1),
+            "torch_threads": torch.get_num_threads(),
+        }
+        (work / "results.json").write_text(json.dumps(results, indent=2))  # kept after every curriculum
+        if name == "A->L":
+            rows = [json.loads(line) for line in test_manifest.read_text().splitlines()]
+            pick = max(rows, key=lambda r: (r["task"] == "v2sa", len(r.get("speakers") or []), r["dur"]))
+            own = work / "dubs" / "A_L" / "own" / f"{pick['id']}.wav"
+            plot_truth_vs_generated(test_manifest.parent, pick, own, work / "truth_vs_generated.png")
+        if args.ship and name == "A->L":  # the shipped model's card states its own figures, not the variants'
+            ship(models[name], Path(args.ship), results)
+            print(f"wrote {args.ship}", flush=True)
     table = report(results)
     (work / "results.md").write_text(table + "\n")
     print(table)
     print(f"\n(results in {work / 'results.json'})")
-    if args.ship:
-        ship(models["A->L"], Path(args.ship), results)
-        print(f"wrote {args.ship}")
     if args.quick:
         return check_learned(results)
     return 0
@@ -370,6 +473,11 @@ def report(results: dict) -> str:
              "turn accuracy | turn accuracy, flat transcript | cpWER, flat | train s |",
              "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
              f"| random init | {_f(results['held_out_v_loss_random'], 4)} | | | | | | | | | |"]  # fmt: skip
+    r = results["vae_reconstruction"]
+    lines.append(
+        f"| (the test audio through the VAE: the ceiling) | | {_f(r['onset_f1'])} | | "
+        f"{_f(r['speech_iou_words'])} | {_f(r['wer'])} | {_f(r['cpwer'])} | {_f(r['turn_accuracy'])} | | | |"
+    )
     for name, c in results["curricula"].items():
         m, s, fl = c["main"], c.get("shuffled_video", {}), c.get("flat_transcript", {})
         lines.append(f"| {name} | {_f(c['v_loss'], 4)} | {_f(m['onset_f1'])} | {_f(s.get('onset_f1'))} | "
@@ -384,7 +492,8 @@ def report(results: dict) -> str:
         f"Tokenizer: BPE, {t['vocab_size']} pieces; longest transcript {t['longest_transcript_tokens']} tokens "
         f"(3-speaker: {t['longest_3_speaker_tokens']}; window {t['transcript_window']}; the byte-level tokenizer: "
         f"{t['byte_level_tokens_of_longest']}).",
-        f"VAE: {json.dumps({k: v[k] for k in v if not isinstance(v[k], dict | list)})}.",
+        f"VAE on {v['holdout']['clips']} held-out training-split clips: SI-SDR {v['holdout']['si_sdr_db']:.1f} dB, "
+        f"log-mel distance {v['holdout']['mel_distance']:.3f}.",
         f"Parameters: {t['parameters']}. Encoders: {results['encoders']}.",
         f"Stage seconds: {results['seconds']}; total {results['total_seconds']:.0f} s on "
         f"{results['torch_threads']} torch threads.",

@@ -435,3 +435,15 @@ def test_released_gt_schema_rows(corpus, backends, tmp_path):
     assert clip["id"] == row["id"] and report["missing"] == []
     assert clip["reference"] == normalise_grid(row["flat_transcript"])  # GRID digits spelt out, not "2"
     assert clip["sim"] == pytest.approx(1.0, abs=1e-4) and 0 < clip["sim_ref"] < 1
+
+
+def test_turn_accuracy_follows_who_speaks(corpus, backends, truth_report, tmp_path):
+    """Turn accuracy: each true segment's audio closest to its own speaker's reference. The truth gets the turns
+    right; the same lines re-spoken each in the other speaker's voice get them wrong."""
+    swapped = _respeak(corpus, lambda row, speaker: _voice(row, _other_speaker(row, speaker)))
+    generated = _generated(tmp_path / "swapped", corpus, swapped)
+    report = evaluate(generated, corpus[0] / "manifest.jsonl", ("sim",), None, backends[1])
+    _record("turn accuracy, voices swapped", report, ("turn_accuracy",))
+    assert truth_report["corpus"]["turn_accuracy"] >= 0.8
+    assert report["corpus"]["turn_accuracy"] <= 0.3
+    assert all(0 <= c["turn_accuracy"] <= 1 for c in report["clips"])

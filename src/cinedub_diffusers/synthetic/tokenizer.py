@@ -14,11 +14,20 @@ SPECIAL_TOKENS = ["<pad>", "</s>", "<unk>", "<S>", "<E>"]
 
 
 def grammar_texts() -> list[str]:
-    """Every sentence piece the CineDub-Synth grammar can say (both splits: the grammar is the vocabulary)."""
+    """Every sentence piece the CineDub-Synth grammar can say (both splits: the grammar is the vocabulary), and every
+    speaker description it writes (each appearance, voice and manner)."""
+    from .corpus import POSITIONS, Character, _describe
+    from .render import COLORS, SHAPES
     from .speech import CONVERSATION, GRID, VOICES
 
-    return [*CONVERSATION, " ".join(w for words in GRID.values() for w in words),
-            *(v.description for v in VOICES.values())]  # fmt: skip
+    positions = sorted({p for group in POSITIONS.values() for p in group})
+    manners = [(rate, pitch) for rate in (140, 170, 190) for pitch in (30, 50, 70)]
+    descriptions = [
+        _describe(Character(0, color, shape, voice, position), *manners[(i + j) % len(manners)])
+        for i, (color, shape) in enumerate((c, s) for c in COLORS for s in SHAPES)
+        for j, (voice, position) in enumerate((v, p) for v in VOICES for p in positions)
+    ]
+    return [*CONVERSATION, " ".join(w for words in GRID.values() for w in words), *descriptions]
 
 
 def train_synth_tokenizer(texts: Iterable[str], vocab_size: int = 1024):

@@ -1,0 +1,66 @@
+"""The bundled default model, synth-tiny: a complete, small pipeline folder that `cinedub dub` uses by default."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+from pathlib import Path
+
+import pytest
+from huggingface_hub import ModelCard
+
+from cinedub_diffusers.evaluation.audio import load_audio
+from cinedub_diffusers.requests import DEFAULT_MODEL, resolve_model
+from cinedub_diffusers.synthetic import SynthOptions, generate_corpus
+
+FOLDER = Path(resolve_model("synth-tiny"))
+COMPONENTS = {"vae", "transformer", "scheduler", "text_encoder", "tokenizer", "audio_text_encoder", "audio_tokenizer",
+              "image_encoder", "video_encoder"}  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def held_out_clip(tmp_path_factory) -> tuple[Path, dict]:
+    """A 5 s two-speaker clip with effects whose sentences come from the test split."""
+    options = SynthOptions(speakers=(2, 2), duration=(5.0, 5.0), tasks=("v2sa",), size=(128, 72), test_fraction=1.0)
+    manifest = generate_corpus(tmp_path_factory.mktemp("held") / "synth", 1, seed=2027, options=options, workers=1)
+    return manifest.parent, json.loads(manifest.read_text().splitlines()[0])
+
+
+def test_synth_tiny_is_a_small_complete_pipeline_folder():
+    assert DEFAULT_MODEL == "synth-tiny"
+    index = json.loads((FOLDER / "model_index.json").read_text())
+    assert COMPONENTS <= set(index) and index["crop"] == "pad"
+    files = [p for p in FOLDER.rglob("*") if p.is_file()]
+    assert all(p.stat().st_size < 5 * 2**20 for p in files), [p for p in files if p.stat().st_size >= 5 * 2**20]
+    assert sum(p.stat().st_size for p in files) < 20 * 2**20
+    card = ModelCard.load(FOLDER / "README.md")
+    assert card.data.library_name == "diffusers" and "cinedub-synth" in card.data.tags
+    assert set(card.data.component_licenses) == COMPONENTS
+    assert "only the CineDub-Synth world" in card.text and "onset_f1" in card.text and "Stage 1 ambient" in card.text
+
+
+def test_from_pretrained_on_the_folder_dubs_a_held_out_clip(held_out_clip):
+    import torch
+
+    from cinedub_diffusers import CineDubPipeline
+
+    corpus, row = held_out_clip
+    pipe = CineDubPipeline.from_pretrained(FOLDER)
+    pipe.set_progress_bar_config(disable=True)
+    assert pipe.config.crop == "pad" and len(pipe.tokenizer(row["trans_cap"]).input_ids) <= 196
+    out = pipe(video=str(corpus / row["video_path"]), transcript=row["trans_cap"], audio_prompt=row["text_prompt"],
+               reference_audio=[str(corpus / s["ref_wav"]) for s in row["speakers"]], num_inference_steps=4,
+               generator=torch.Generator().manual_seed(0))  # fmt: skip
+    assert out.audios.shape == (1, 1, 80000)  # trimmed to the clip
+    assert torch.isfinite(torch.as_tensor(out.audios)).all() and float(abs(out.audios).max()) > 1e-3
+
+
+def test_cinedub_dub_uses_synth_tiny_without_model(held_out_clip, tmp_path):
+    corpus, row = held_out_clip
+    args = [shutil.which("cinedub"), "dub", str(corpus / row["video_path"]), "--transcript", row["trans_cap"],
+            "--steps", "2", "--out", str(tmp_path)]  # fmt: skip
+    done = subprocess.run(args, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    assert "using --model synth-tiny" in done.stderr
+    assert len(load_audio(tmp_path / "clip.wav")) == 80000 and (tmp_path / "clip.dubbed.mp4").is_file()
