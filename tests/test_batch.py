@@ -29,7 +29,8 @@ def _results(out: Path) -> list[dict]:
 
 def _batch(requests: Path, out: Path, *extra: str) -> int:
     """One step without CFG (guidance 1): the cheapest run; what is tested is the batch, not the audio."""
-    return main(["batch", str(requests), "--out", str(out), "--steps", "1", "--guidance", "1", *extra])
+    return main(["batch", "--model", "tiny-random",
+                 str(requests), "--out", str(out), "--steps", "1", "--guidance", "1", *extra])  # fmt: skip
 
 
 @pytest.fixture(scope="module")

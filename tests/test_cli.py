@@ -90,7 +90,8 @@ def test_dub_takes_features_an_output_file_name_and_says_what_it_drops(tmp_path,
     np.save(tmp_path / "sync.npy", np.zeros((10, 24), np.float32))
     sf.write(tmp_path / "tiny.wav", 0.1 * np.sin(np.arange(3200) / 7), 16000)
     voices = ",".join(str(tmp_path / "tiny.wav") for _ in range(3))
-    argv = ["dub", str(video), "--transcript", DEMO_TRANSCRIPT, "--steps", "1", "--guidance", "1", "--dtype",
+    argv = ["dub", "--model", "tiny-random",
+            str(video), "--transcript", DEMO_TRANSCRIPT, "--steps", "1", "--guidance", "1", "--dtype",
             "bfloat16", "--reference-audio", voices, "--out", str(tmp_path / "my_dub.mp4"),
             "--clip-features", str(tmp_path / "clip.npy"), "--sync-features", str(tmp_path / "sync.npy")]  # fmt: skip
     with warnings.catch_warnings(record=True) as caught:
@@ -116,7 +117,8 @@ def test_dub_loads_a_saved_model_without_deprecation_noise(tmp_path, capfd):
 
     tiny_pipeline().save_pretrained(tmp_path / "model")
     video = make_test_video(tmp_path / "scene.mp4", seconds=1.0, size=(64, 48))
-    argv = ["dub", str(video), "--transcript", "A man says: <S>Hi.<E>", "--steps", "1", "--guidance", "1",
+    argv = ["dub", "--model", "tiny-random",
+            str(video), "--transcript", "A man says: <S>Hi.<E>", "--steps", "1", "--guidance", "1",
             "--model", str(tmp_path / "model"), "--out", str(tmp_path / "out")]  # fmt: skip
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")

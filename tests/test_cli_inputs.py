@@ -39,7 +39,8 @@ def media(tmp_path_factory) -> Path:
 
 
 def _dub(media: Path, *extra: str, transcript: str = TRANSCRIPT) -> list[str]:
-    return ["dub", str(media / "clip.mp4"), "--transcript", transcript, "--steps", "1", *extra]
+    return ["dub", "--model", "tiny-random",
+            str(media / "clip.mp4"), "--transcript", transcript, "--steps", "1", *extra]  # fmt: skip
 
 
 def _error(capsys, argv: list[str], code: int = 1) -> str:
@@ -102,7 +103,8 @@ def test_dub_input_errors_come_before_the_model(capsys, media, extra, transcript
     ],
 )
 def test_dub_refuses_a_video_it_cannot_use_before_the_model(capsys, media, video, message):
-    argv = ["dub", str(media / video), "--transcript", TRANSCRIPT, "--out", str(media / "out")]
+    argv = ["dub", "--model", "tiny-random",
+            str(media / video), "--transcript", TRANSCRIPT, "--out", str(media / "out")]  # fmt: skip
     assert message in _error(capsys, argv)
     assert not (media / "out").exists()
 
@@ -263,10 +265,11 @@ def test_converting_without_the_text_encoders_names_the_missing_flag(raw_checkpo
 def test_batch_refuses_an_unusable_run_before_any_row(capsys, media, tmp_path):
     requests = tmp_path / "requests.jsonl"
     requests.write_text(json.dumps({"video_path": str(media / "clip.mp4"), "trans_cap": TRANSCRIPT}) + "\n")
-    batch = ["batch", str(requests), "--steps", "1"]
+    batch = ["batch", "--model", "tiny-random", str(requests), "--steps", "1"]
     assert "--out: cannot create" in _error(capsys, [*batch, "--out", str(media / "file.txt" / "out")])
     assert "--out: cannot write in" in _error(capsys, [*batch, "--out", str(_unwritable(tmp_path) / "out")])
-    assert "REQUESTS: no such file" in _error(capsys, ["batch", str(tmp_path / "nope.jsonl"), "--out", "x"])
+    assert "REQUESTS: no such file" in _error(capsys, ["batch", "--model", "tiny-random",
+                                                       str(tmp_path / "nope.jsonl"), "--out", "x"])  # fmt: skip
     line = _error(capsys, [*batch, "--out", str(tmp_path / "out"), "--resume", "--overwrite"], code=2)
     assert "--resume keeps the rows done, --overwrite redoes them" in line
     assert not (tmp_path / "out").exists()

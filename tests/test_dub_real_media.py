@@ -271,7 +271,8 @@ def test_cinedub_batch_writes_each_row_in_a_container_that_holds_its_video(tmp_p
             {"id": "b", "video_path": h264.name, "trans_cap": TRANSCRIPT, "text_prompt": "clean speech"}]  # fmt: skip
     requests = tmp_path / "requests.jsonl"
     requests.write_text("".join(json.dumps(r) + "\n" for r in rows))
-    code = main(["batch", str(requests), "--out", str(tmp_path / "out"), "--steps", "1", "--guidance", "1"])
+    code = main(["batch", "--model", "tiny-random",
+                 str(requests), "--out", str(tmp_path / "out"), "--steps", "1", "--guidance", "1"])  # fmt: skip
     assert code == 0, capsys.readouterr().err
     results = [json.loads(line) for line in (tmp_path / "out" / "results.jsonl").read_text().splitlines()]
     assert [r.get("mp4") for r in results] == ["a.dubbed.webm", "b.dubbed.mp4"]

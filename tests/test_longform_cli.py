@@ -71,7 +71,8 @@ def test_a_25_s_video_end_to_end(scene, tmp_path, capsys):
     ],
 )  # fmt: skip
 def test_long_video_errors_come_before_the_model(scene, tmp_path, capsys, extra, message):
-    argv = ["dub", str(scene / "scene.mp4"), "--out", str(tmp_path), *[e.replace("{scene}", str(scene)) for e in extra]]
+    argv = ["dub", "--model", "tiny-random", str(scene / "scene.mp4"), "--out", str(tmp_path),
+            *[e.replace("{scene}", str(scene)) for e in extra]]  # fmt: skip
     assert main(argv) == 1
     err = capsys.readouterr().err
     assert "random weights" not in err and len(err.splitlines()) == 1 and message in err, err
@@ -81,7 +82,8 @@ def test_subtitles_with_precomputed_features_are_refused(scene, tmp_path, capsys
     make_test_video(tmp_path / "short.mp4", seconds=4.0, size=(64, 36))
     np.save(tmp_path / "clip.npy", np.zeros((32, 32), np.float32))
     np.save(tmp_path / "sync.npy", np.zeros((96, 24), np.float32))
-    argv = ["dub", str(tmp_path / "short.mp4"), "--transcript-file", str(scene / "scene.srt"), "--out", str(tmp_path),
+    argv = ["dub", "--model", "tiny-random",
+            str(tmp_path / "short.mp4"), "--transcript-file", str(scene / "scene.srt"), "--out", str(tmp_path),
             "--clip-features", str(tmp_path / "clip.npy"), "--sync-features", str(tmp_path / "sync.npy")]  # fmt: skip
     assert main(argv) == 1
     assert "--transcript-file: long-video options need the video's frames" in capsys.readouterr().err

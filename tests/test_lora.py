@@ -293,18 +293,21 @@ def test_cli_lora_changes_the_output_and_weight_zero_does_not(tmp_path, saved_lo
     outputs = {}
     for name, extra in (("base", []), ("lora", ["--lora", str(folder)]), ("zero", ["--lora", f"{folder}:0"]),
                         ("two", ["--lora", f"{folder}:0.5", "--lora", f"{folder}:0.5"])):  # fmt: skip
-        argv = ["dub", str(video), "--transcript", TRANSCRIPT, "--steps", "2", "--out", str(tmp_path / name), *extra]
+        argv = ["dub", "--model", "tiny-random", str(video), "--transcript", TRANSCRIPT, "--steps", "2",
+                "--out", str(tmp_path / name), *extra]  # fmt: skip
         assert main(argv) == 0, capfd.readouterr().err
         outputs[name] = sf.read(tmp_path / name / "clip.wav")[0]
     assert np.array_equal(outputs["zero"], outputs["base"])
     assert np.abs(outputs["lora"] - outputs["base"]).max() > 1e-2
     assert np.abs(outputs["two"] - outputs["lora"]).max() < 1e-3  # two halves of one adapter make the whole
-    argv = ["dub", str(video), "--transcript", TRANSCRIPT, "--out", str(tmp_path / "x"), "--lora", str(tmp_path)]
+    argv = ["dub", "--model", "tiny-random",
+            str(video), "--transcript", TRANSCRIPT, "--out", str(tmp_path / "x"), "--lora", str(tmp_path)]  # fmt: skip
     assert main(argv) == 1 and "no pytorch_lora_weights.safetensors" in capfd.readouterr().err
     requests = tmp_path / "requests.jsonl"  # batch takes --lora too
     requests.write_text(json.dumps({"video_path": str(video), "trans_cap": TRANSCRIPT, "text_prompt": "clean speech",
                                     "id": "row"}) + "\n")  # fmt: skip
-    argv = ["batch", str(requests), "--out", str(tmp_path / "batch"), "--steps", "2", "--lora", str(folder)]
+    argv = ["batch", "--model", "tiny-random",
+            str(requests), "--out", str(tmp_path / "batch"), "--steps", "2", "--lora", str(folder)]  # fmt: skip
     assert main(argv) == 0, capfd.readouterr().err
     assert np.array_equal(sf.read(tmp_path / "batch" / "row.wav")[0], outputs["lora"])
 

@@ -116,7 +116,8 @@ def test_cinedub_batch_runs_released_rows_and_reports_bad_ones(tmp_path):
     rows.append({"video_path": rows[1]["video_path"], "trans_cap": "A man says: <S>Hi.", "text_prompt": "clean speech"})
     requests = manifest.parent / "requests.jsonl"
     requests.write_text("".join(json.dumps(r) + "\n" for r in rows))
-    args = [shutil.which("cinedub"), "batch", str(requests), "--out", str(tmp_path / "out"), "--steps", "2"]
+    args = [shutil.which("cinedub"), "batch", "--model", "tiny-random",
+            str(requests), "--out", str(tmp_path / "out"), "--steps", "2"]  # fmt: skip
     done = subprocess.run(args, capture_output=True, text=True)
     assert done.returncode == 2, done.stderr  # some rows failed
     results = [json.loads(line) for line in (tmp_path / "out" / "results.jsonl").read_text().splitlines()]
@@ -136,7 +137,8 @@ def test_released_mask_range_snapping_matches_the_fixture(golden_meta):
 
 def test_a_failed_dub_writes_nothing(tmp_path):
     video = make_test_video(tmp_path / "scene.mp4", seconds=1.0)
-    bad = subprocess.run([shutil.which("cinedub"), "dub", str(video), "--transcript", "A man: <S>unclosed",
+    bad = subprocess.run([shutil.which("cinedub"), "dub", "--model", "tiny-random",
+                          str(video), "--transcript", "A man: <S>unclosed",
                           "--steps", "1", "--out", str(tmp_path / "out")], capture_output=True, text=True)  # fmt: skip
     assert bad.returncode == 1 and "without a closing <E>" in bad.stderr
     assert not (tmp_path / "out").exists() and sorted(p.name for p in tmp_path.iterdir()) == ["scene.mp4"]

@@ -111,7 +111,8 @@ only){% endif %}.
 - Voice cloning: at most two reference speakers per clip (3 s packed). Clone only voices whose owners have consented,
   and disclose that the speech is synthetic.
 - Generated audio can be wrong in words, timing or speaker; check it before publishing.
-"""
+{% for line in limitations %}- {{ line }}
+{% endfor %}"""
 
 
 def _unique(items: Iterable[str] | None) -> list[str]:
@@ -171,8 +172,10 @@ def _render(
     training: list[tuple[str, str]] | None = None,
     hyperparameters: dict | None = None,
     results: dict | None = None,
+    limitations: Iterable[str] = (),
 ) -> str:
-    """The one card builder: YAML metadata (deduplicated tags, per-component licences) and the body."""
+    """The one card builder: YAML metadata (deduplicated tags, per-component licences) and the body; `limitations`
+    are added to the standard ones."""
     extra = {"component_licenses": {name: spdx for name, (spdx, _) in licenses.items()}}
     # the hub accepts only repo ids as `base_model`: a local path (a stage 1 folder) stays in the card's text
     base_model = base_model if base_model and is_hub_repo_id(base_model) else None
@@ -201,6 +204,7 @@ def _render(
         results=[(key, _value(value)) for key, value in (results or {}).items()],
         licenses=[(name, text) for name, (_, text) in licenses.items()],
         non_commercial=any(spdx.endswith("-nc-4.0") for spdx, _ in licenses.values()),
+        limitations=list(limitations),
     )
     return str(card)
 
@@ -393,25 +397,31 @@ SYNTH_TINY_LICENSE = ("apache-2.0", "randomly initialised or trained from scratc
 
 def synth_tiny_model_card(results: dict) -> str:
     """The README.md of `synth-tiny`: the learning benchmark's A->L model (`benchmarks/learning_synth.py`), with
-    its data, stages, steps and measured figures (`results` is the benchmark's results.json)."""
+    its data, stages, steps, time and measured figures (`results` is the benchmark's results.json)."""
     settings, main = results["settings"], results["curricula"]["A->L"]
-    figures = {**main["main"], "onset_f1 (videos shuffled between clips)": main.get("shuffled_video", {}).get(
-        "onset_f1"), "held-out v-loss": main["v_loss"], "held-out v-loss, random init": results[
-        "held_out_v_loss_random"]}  # fmt: skip
+    ceiling, seconds = results.get("vae_reconstruction") or {}, results["seconds"]
+    figures = {
+        **{k: v for k, v in main["main"].items() if v is not None},
+        "onset_f1 (videos shuffled between clips)": main.get("shuffled_video", {}).get("onset_f1"),
+        "held-out v-loss": main["v_loss"],
+        "held-out v-loss, random init": results["held_out_v_loss_random"],
+    }
     components = ["transformer", "vae", "scheduler", "text_encoder", "tokenizer", "audio_text_encoder",
                   "audio_tokenizer", "image_encoder", "video_encoder"]  # fmt: skip
+    minutes = {k: seconds.get(k, 0) / 60 for k in ("vae", "features_train", "train A->L")}
     return _render(
         title="synth-tiny: CineDub trained from scratch on CineDub-Synth",
         summary="A complete, tiny CineDub pipeline trained on CPU with this package's own scripts "
         "(`benchmarks/learning_synth.py`): it knows only the CineDub-Synth world (espeak-ng voices saying "
-        "GRID commands and short conversational lines, three sounding props: a bouncing ball, a clicking lamp and "
-        "a drum) and makes noise-like audio on anything else. It is the default model of `cinedub dub`, so that a "
-        "new user hears the pipeline work end to end; for real video, convert the released checkpoint.",
+        "GRID commands and short conversational lines, and three sounding props: a bouncing ball, a beeping lamp "
+        "and a drum) and makes noise-like audio on anything else. It is the default model of `cinedub dub`, so "
+        "that a new user hears the whole pipeline run; for real video, convert the released checkpoint.",
         facts=[
             ("data", f"CineDub-Synth, seed {settings['seed']}: {results['corpus']['train_clips']} training clips "
                      f"(held-out test: {results['corpus']['test_clips']} clips, no shared sentence)"),
-            ("stages", f"VAE {settings['vae_steps']} steps; Stage 1 ambient {settings['stage1_steps']} steps, "
-                       f"Stage 2 linguistic {settings['stage2_steps']} steps, batch {settings['batch']}"),
+            ("stages", f"VAE {settings['vae_steps']} steps (batch 8 x 0.5 s); Stage 1 ambient "
+                       f"{settings['stage1_steps']} steps, then Stage 2 linguistic {settings['stage2_steps']} steps "
+                       f"(batch {settings['batch']}), the DiT from random weights"),
             ("encoders", results["encoders"]),
             ("tokenizer", f"BPE, {results['tokenizer']['vocab_size']} pieces (longest transcript "
                           f"{results['tokenizer']['longest_transcript_tokens']} of 196 tokens)"),
@@ -423,7 +433,17 @@ def synth_tiny_model_card(results: dict) -> str:
         tags=["cinedub-synth", "synthetic-data", "from-scratch"],
         datasets=["cinedub-synth"],
         training=[("command", "`python benchmarks/learning_synth.py --ship DIR`"),
-                  ("total time", f"{results['total_seconds'] / 60:.0f} min on {results['torch_threads']} CPU "
-                                 "threads")],  # fmt: skip
+                  ("time on 2 CPU cores", f"VAE {minutes['vae']:.0f} min, features {minutes['features_train']:.0f} "
+                                          f"min, DiT (both stages) {minutes['train A->L']:.0f} min")],  # fmt: skip
         results={k: v for k, v in figures.items() if v is not None},
+        limitations=[
+            "synth-tiny knows only CineDub-Synth; on other video it makes noise-like audio.",
+            f"Measured on held-out clips: it does not time effects to the picture (onset F1 "
+            f"{main['main']['onset_f1']:.2f}, the same as with the videos shuffled between clips); speech comes at "
+            f"about the right times (speech IoU against the true words {main['main']['speech_iou_words']:.2f}) but "
+            f"is not intelligible (WER {main['main']['wer']:.2f}) and its voices are not told apart (turn accuracy "
+            f"{main['main']['turn_accuracy']:.2f}). The small VAE is the ceiling for speech: the test audio through "
+            f"it alone scores WER {ceiling.get('wer', float('nan')):.2f} and turn accuracy "
+            f"{ceiling.get('turn_accuracy', float('nan')):.2f}.",
+        ],
     )

@@ -898,11 +898,13 @@ def dub_feature_row(
     seed: int = 0,
     visual_from: dict | None = None,
     transcript: str | None = None,
+    **pipe_kwargs,
 ) -> tuple[str, torch.Tensor]:
     """`(task, wav [N])`: `pipe` dubbing one shard row from its stored features (CLIP, Synchformer, transcript and
     sound-prompt states, packed reference voice), as the richest task the row supports in `stage` by `task_probs`
     (default: every task). `visual_from`: another row whose video features to use instead (a shuffled-video
-    control); `transcript`: a text for the pipeline to encode instead of the stored transcript states."""
+    control); `transcript`: a text for the pipeline to encode instead of the stored transcript states; `pipe_kwargs`
+    go to the pipeline call (with `output_type="latent"` the result is the row's latents `[C, T]`)."""
     meta = row["meta"]
     options = stage_tasks(meta, stage, task_probs or dict.fromkeys(TASKS, 1.0), snr_range)
     task = "v2sa" if "v2sa" in options else "v2s" if "v2s" in options else "v2a"
@@ -925,8 +927,9 @@ def dub_feature_row(
         duration=min(float(meta["dur"]), pipe.window_seconds),
         num_inference_steps=num_inference_steps,
         generator=torch.Generator().manual_seed(seed),
-    ).audios[0, 0]
-    return task, audio
+        **pipe_kwargs,
+    ).audios[0]
+    return task, audio if pipe_kwargs.get("output_type") == "latent" else audio[0]
 
 
 def validation_wavs(args: argparse.Namespace, accelerator, transformer, vae, scheduler, rows: list[dict], step: int):
