@@ -298,7 +298,7 @@ def score_model(args, work: Path, name: str, model: Path, test_manifest: Path, t
     rows = {r["id"]: r for r in map(json.loads, test_manifest.read_text().splitlines())}
     # the paper's flat-transcript ablation: every line in one utterance, no speaker descriptions or turns
     flat = {i: f"<S>{r['flat_transcript']}<E>" for i, r in rows.items() if len(r.get("speakers") or []) >= 2}
-    if flat:
+    if flat and name == "A->L":  # the ablation is of the main model (it costs a recognised pass)
         result["flat_transcript"] = figures(evaluate(
             dub_test(pipe, test_rows, folder / "flat", args.inference_steps, args.seed, flat=flat), test_manifest,
             "wer,cpwer,sim"))  # fmt: skip

@@ -96,5 +96,5 @@ def test_dub_command_reuses_its_feature_cache(video, tmp_path, capfd):
     assert main([*argv[:-1], str(tmp_path / "file"), "--out", str(tmp_path / "c")]) == 1
     assert "--feature-cache: cannot create" in capfd.readouterr().err
     with pytest.raises(SystemExit) as exit:
-        main([*argv[:7], "0", "--out", str(tmp_path / "d")])
+        main([*argv[:9], "0", "--out", str(tmp_path / "d")])
     assert exit.value.code == 2 and "--feature-batch-size: must be at least 1" in capfd.readouterr().err

@@ -294,8 +294,8 @@ def _corpus(clips: list[dict], dist, metrics, audio_model, not_computed: dict) -
         scored = [c for c in clips if name in c]
         if scored:
             corpus[name] = sum(c[errors] for c in scored) / max(sum(c[words] for c in scored), 1)
-    means = ("sim", "sim_ref", "turn_accuracy", "mcd_dtw", "mcd_dtw_sl", "speech_iou", "speech_iou_words", "onset_f1", "lip_lag_ms",
-             "lip_corr", "kl")  # fmt: skip
+    means = ("sim", "sim_ref", "turn_accuracy", "mcd_dtw", "mcd_dtw_sl", "speech_iou", "speech_iou_words",
+             "onset_f1", "lip_lag_ms", "lip_corr", "kl")  # fmt: skip
     for name in means:
         values = [c[name] for c in clips if c.get(name) is not None]
         if values:
@@ -322,20 +322,8 @@ def _corpus(clips: list[dict], dist, metrics, audio_model, not_computed: dict) -
 # ----------------------------------------------------------------------------------------------------------------------
 
 TABLE_ORDER = (
-    *(
-        "wer",
-        "cer",
-        "cpwer",
-        "sa_wer",
-        "sim",
-        "sim_ref",
-        "turn_accuracy",
-        "mcd_dtw",
-        "mcd_dtw_sl",
-        "speech_iou",
-        "speech_iou_words",
-    ),
-    *("onset_f1", "lip_lag_ms", "lip_lag_abs_ms", "lip_corr", "kl", "fd", "is"),
+    *("wer", "cer", "cpwer", "sa_wer", "sim", "sim_ref", "turn_accuracy", "mcd_dtw", "mcd_dtw_sl", "speech_iou"),
+    *("speech_iou_words", "onset_f1", "lip_lag_ms", "lip_lag_abs_ms", "lip_corr", "kl", "fd", "is"),
 )
 
 
