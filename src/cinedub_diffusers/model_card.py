@@ -417,24 +417,38 @@ def synth_tiny_model_card(results: dict) -> str:
         "and a drum) and makes noise-like audio on anything else. It is the default model of `cinedub dub`, so "
         "that a new user hears the whole pipeline run; for real video, convert the released checkpoint.",
         facts=[
-            ("data", f"CineDub-Synth, seed {settings['seed']}: {results['corpus']['train_clips']} training clips "
-                     f"(held-out test: {results['corpus']['test_clips']} clips, no shared sentence)"),
-            ("stages", f"VAE {settings['vae_steps']} steps (batch 8 x 0.5 s); Stage 1 ambient "
-                       f"{settings['stage1_steps']} steps, then Stage 2 linguistic {settings['stage2_steps']} steps "
-                       f"(batch {settings['batch']}), the DiT from random weights"),
+            (
+                "data",
+                f"CineDub-Synth, seed {settings['seed']}: {results['corpus']['train_clips']} training clips "
+                f"(held-out test: {results['corpus']['test_clips']} clips, no shared sentence)",
+            ),
+            (
+                "stages",
+                f"VAE {settings['vae_steps']} steps (batch 8 x 0.5 s); Stage 1 ambient "
+                f"{settings['stage1_steps']} steps, then Stage 2 linguistic {settings['stage2_steps']} steps "
+                f"(batch {settings['batch']}), the DiT from random weights",
+            ),
             ("encoders", results["encoders"]),
-            ("tokenizer", f"BPE, {results['tokenizer']['vocab_size']} pieces (longest transcript "
-                          f"{results['tokenizer']['longest_transcript_tokens']} of 196 tokens)"),
-            ("Synchformer framing", "`crop=\"pad\"` (letterbox, the pipeline's saved default)"),
+            (
+                "tokenizer",
+                f"BPE, {results['tokenizer']['vocab_size']} pieces (longest transcript "
+                f"{results['tokenizer']['longest_transcript_tokens']} of 196 tokens)",
+            ),
+            ("Synchformer framing", '`crop="pad"` (letterbox, the pipeline\'s saved default)'),
             ("parameters", ", ".join(f"{k} {v:,}" for k, v in results["tokenizer"]["parameters"].items())),
         ],  # fmt: skip
         snippet=_pipeline_snippet(),
         licenses=dict.fromkeys(components, SYNTH_TINY_LICENSE),
         tags=["cinedub-synth", "synthetic-data", "from-scratch"],
         datasets=["cinedub-synth"],
-        training=[("command", "`python benchmarks/learning_synth.py --ship DIR`"),
-                  ("time on 2 CPU cores", f"VAE {minutes['vae']:.0f} min, features {minutes['features_train']:.0f} "
-                                          f"min, DiT (both stages) {minutes['train A->L']:.0f} min")],  # fmt: skip
+        training=[
+            ("command", "`python benchmarks/learning_synth.py --ship DIR`"),
+            (
+                "time on 2 CPU cores",
+                f"VAE {minutes['vae']:.0f} min, features {minutes['features_train']:.0f} "
+                f"min, DiT (both stages) {minutes['train A->L']:.0f} min",
+            ),
+        ],  # fmt: skip
         results={k: v for k, v in figures.items() if v is not None},
         limitations=[
             "synth-tiny knows only CineDub-Synth; on other video it makes noise-like audio.",
