@@ -83,51 +83,19 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     return args
 
 
+SYNTH_TINY_SIZES = dict(
+    text_width=64, audio_text_width=32, clip_width=64, clip_image_size=64, sync_width=48, sync_image_size=96,
+    dit_width=128, dit_layers=4, dit_heads=2, cond_dim=64, latent_channels=8, vae_width=16, vae_multiples=(1, 2, 4),
+)  # fmt: skip
+
+
 def synth_tiny_pipeline(tokenizer, seed: int = 0):
-    """The synth-tiny pipeline with random weights: a 1.9 M-parameter DiT (128 wide, 4 blocks), a 0.27 M VAE (8 latent
-    channels, the released 640-sample hop) and one-layer random encoders reading `tokenizer`'s pieces."""
-    from diffusers import AutoencoderOobleck, CosineDPMSolverMultistepScheduler
-    from transformers import (
-        CLIPVisionConfig,
-        CLIPVisionModelWithProjection,
-        T5Config,
-        T5EncoderModel,
-        T5GemmaConfig,
-        T5GemmaEncoderModel,
-    )
-    from transformers.models.t5gemma.configuration_t5gemma import T5GemmaModuleConfig
+    """The synth-tiny pipeline with random weights (`testing.tiny_pipeline` at `SYNTH_TINY_SIZES`): a 1.9 M-parameter
+    DiT (128 wide, 4 blocks), a 0.27 M VAE (8 latent channels, the released 640-sample hop) and one-layer random
+    encoders reading `tokenizer`'s pieces; the Synchformer sees letterboxed frames."""
+    from cinedub_diffusers.testing import tiny_pipeline
 
-    from cinedub_diffusers import CineDubPipeline, CineDubTransformer1DModel
-    from cinedub_diffusers.models.synchformer import SynchformerVisionModel
-    from cinedub_diffusers.pipelines.pipeline_cinedub import released_scheduler_config
-
-    torch.manual_seed(seed)
-    vocab = len(tokenizer)
-    gemma = T5GemmaModuleConfig(hidden_size=64, intermediate_size=128, num_hidden_layers=1, num_attention_heads=2,
-                                num_key_value_heads=1, head_dim=32, vocab_size=vocab)  # fmt: skip
-    text_encoder = T5GemmaEncoderModel(
-        T5GemmaConfig(encoder=gemma, decoder=gemma.to_dict(), is_encoder_decoder=False, vocab_size=vocab)
-    )
-    audio_text_encoder = T5EncoderModel(T5Config(d_model=32, d_kv=16, d_ff=64, num_layers=1, num_heads=2,
-                                                 vocab_size=vocab, feed_forward_proj="gated-gelu"))  # fmt: skip
-    image_encoder = CLIPVisionModelWithProjection(CLIPVisionConfig(
-        hidden_size=64, intermediate_size=128, num_hidden_layers=1, num_attention_heads=2, image_size=64,
-        patch_size=16, projection_dim=64, hidden_act="quick_gelu"))  # fmt: skip
-    video_encoder = SynchformerVisionModel(image_size=96, patch_size=16, embed_dim=48, num_layers=1,
-                                           num_attention_heads=2)  # fmt: skip
-    transformer = CineDubTransformer1DModel(
-        in_channels=8, embed_dim=128, num_layers=4, num_attention_heads=2, cond_dim=64, audio_prompt_embed_dim=32,
-        transcript_embed_dim=64, clip_embed_dim=64, sync_embed_dim=48)  # fmt: skip
-    vae = AutoencoderOobleck(encoder_hidden_size=16, downsampling_ratios=[4, 8, 20], channel_multiples=[1, 2, 4],
-                             decoder_channels=16, decoder_input_channels=8, audio_channels=1,
-                             sampling_rate=16000)  # fmt: skip
-    return CineDubPipeline(
-        vae=vae.eval(), transformer=transformer.eval(),
-        scheduler=CosineDPMSolverMultistepScheduler(**released_scheduler_config()),
-        text_encoder=text_encoder.eval(), tokenizer=tokenizer, audio_text_encoder=audio_text_encoder.eval(),
-        audio_tokenizer=tokenizer, image_encoder=image_encoder.eval(), video_encoder=video_encoder.eval(),
-        crop="pad",
-    )  # fmt: skip
+    return tiny_pipeline(seed, tokenizer=tokenizer, crop="pad", **SYNTH_TINY_SIZES)
 
 
 def sentences(row: dict) -> set[str]:

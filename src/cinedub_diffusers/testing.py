@@ -60,12 +60,20 @@ def bright_column(image: np.ndarray) -> int:
     return int(np.argmax(image.astype(int).sum(axis=(0, 2))))
 
 
-def tiny_pipeline(seed: int = 0):
-    """A `CineDubPipeline` with all seven components tiny and randomly initialised, built offline in seconds.
+TINY_SIZES = dict(
+    text_width=16, audio_text_width=16, clip_width=32, clip_image_size=32, sync_width=24, sync_image_size=32,
+    dit_width=64, dit_layers=2, dit_heads=1, cond_dim=32, latent_channels=4, vae_width=8, vae_multiples=(1, 2, 2),
+)  # fmt: skip
+
+
+def tiny_pipeline(seed: int = 0, *, tokenizer=None, crop: str = "center_crop", **sizes):
+    """A `CineDubPipeline` with all seven components small and randomly initialised, built offline in seconds.
 
     Real classes throughout (AutoencoderOobleck with the released 640-sample hop, CineDubTransformer1DModel, the
-    released scheduler, T5Gemma and T5 encoders with byte-level tokenizers, a CLIP image tower and a Synchformer
-    tower); it generates the same 10 s window as the released model. Random weights make noise, not speech.
+    released scheduler, T5Gemma and T5 encoders, a CLIP image tower and a Synchformer tower); it generates the same
+    10 s window as the released model. Random weights make noise, not speech. `sizes` override `TINY_SIZES` (one
+    encoder layer each; the CLIP projection is `cond_dim` wide, as the released conditioner needs); `tokenizer`
+    (default: byte-level ByT5) serves both text encoders.
     """
     import torch
     from diffusers import AutoencoderOobleck, CosineDPMSolverMultistepScheduler
@@ -84,52 +92,52 @@ def tiny_pipeline(seed: int = 0):
     from .models.transformer_cinedub import CineDubTransformer1DModel
     from .pipelines.pipeline_cinedub import CineDubPipeline, released_scheduler_config
 
+    unknown = set(sizes) - set(TINY_SIZES)
+    if unknown:
+        raise ValueError(f"unknown sizes {sorted(unknown)}; choose from {sorted(TINY_SIZES)}")
+    z = {**TINY_SIZES, **sizes}
     torch.manual_seed(seed)
-    vocab = len(ByT5Tokenizer())
+    tokenizer = tokenizer if tokenizer is not None else ByT5Tokenizer()
+    vocab = len(tokenizer)
     gemma = T5GemmaModuleConfig(
-        hidden_size=16, intermediate_size=32, num_hidden_layers=1, num_attention_heads=2, num_key_value_heads=1,
-        head_dim=8, vocab_size=vocab,
+        hidden_size=z["text_width"], intermediate_size=2 * z["text_width"], num_hidden_layers=1, num_attention_heads=2,
+        num_key_value_heads=1, head_dim=z["text_width"] // 2, vocab_size=vocab,
     )  # fmt: skip
     text_encoder = T5GemmaEncoderModel(
         T5GemmaConfig(encoder=gemma, decoder=gemma.to_dict(), is_encoder_decoder=False, vocab_size=vocab)
     )
-    audio_text_encoder = T5EncoderModel(
-        T5Config(
-            d_model=16, d_kv=8, d_ff=32, num_layers=1, num_heads=2, vocab_size=vocab, feed_forward_proj="gated-gelu"
-        )
-    )
-    image_encoder = CLIPVisionModelWithProjection(
-        CLIPVisionConfig(
-            hidden_size=32,
-            intermediate_size=64,
-            num_hidden_layers=1,
-            num_attention_heads=2,
-            image_size=32,
-            patch_size=16,
-            projection_dim=32,
-            hidden_act="quick_gelu",
-        )  # fmt: skip
-    )
+    width = z["audio_text_width"]
+    t5 = T5Config(d_model=width, d_kv=width // 2, d_ff=2 * width, num_layers=1, num_heads=2, vocab_size=vocab,
+                  feed_forward_proj="gated-gelu")  # fmt: skip
+    audio_text_encoder = T5EncoderModel(t5)
+    clip = CLIPVisionConfig(
+        hidden_size=z["clip_width"], intermediate_size=2 * z["clip_width"], num_hidden_layers=1, num_attention_heads=2,
+        image_size=z["clip_image_size"], patch_size=16, projection_dim=z["cond_dim"], hidden_act="quick_gelu",
+    )  # fmt: skip
+    image_encoder = CLIPVisionModelWithProjection(clip)
     video_encoder = SynchformerVisionModel(
-        image_size=32, patch_size=16, embed_dim=24, num_layers=1, num_attention_heads=2
+        image_size=z["sync_image_size"], patch_size=16, embed_dim=z["sync_width"], num_layers=1, num_attention_heads=2
     )
     transformer = CineDubTransformer1DModel(
-        in_channels=4, embed_dim=64, num_layers=2, num_attention_heads=1, cond_dim=32, audio_prompt_embed_dim=16,
-        transcript_embed_dim=16, clip_embed_dim=32, sync_embed_dim=24,
+        in_channels=z["latent_channels"], embed_dim=z["dit_width"], num_layers=z["dit_layers"],
+        num_attention_heads=z["dit_heads"], cond_dim=z["cond_dim"], audio_prompt_embed_dim=z["audio_text_width"],
+        transcript_embed_dim=z["text_width"], clip_embed_dim=z["cond_dim"], sync_embed_dim=z["sync_width"],
     )  # fmt: skip
     vae = AutoencoderOobleck(
-        encoder_hidden_size=8, downsampling_ratios=[4, 8, 20], channel_multiples=[1, 2, 2], decoder_channels=8,
-        decoder_input_channels=4, audio_channels=1, sampling_rate=16000,
+        encoder_hidden_size=2 * z["latent_channels"], downsampling_ratios=[4, 8, 20],
+        channel_multiples=list(z["vae_multiples"]), decoder_channels=z["vae_width"],
+        decoder_input_channels=z["latent_channels"], audio_channels=1, sampling_rate=16000,
     )  # fmt: skip
     pipe = CineDubPipeline(
         vae=vae.eval(),
         transformer=transformer.eval(),
         scheduler=CosineDPMSolverMultistepScheduler(**released_scheduler_config()),
         text_encoder=text_encoder.eval(),
-        tokenizer=ByT5Tokenizer(),
+        tokenizer=tokenizer,
         audio_text_encoder=audio_text_encoder.eval(),
-        audio_tokenizer=ByT5Tokenizer(),
+        audio_tokenizer=tokenizer,
         image_encoder=image_encoder.eval(),
         video_encoder=video_encoder.eval(),
+        crop=crop,
     )
     return pipe
