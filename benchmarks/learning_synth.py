@@ -2,7 +2,7 @@
 """Does CineDub learn? Train the `synth-tiny` pipeline from scratch on CineDub-Synth with our own scripts and score
 it with `cinedub evaluate` on held-out clips (issue 12's learning benchmark).
 
-    python benchmarks/learning_synth.py                                 # the full run (< 1 h on 2 CPU cores)
+    python benchmarks/learning_synth.py                                 # the full run (about an hour on 2 CPU cores)
     python benchmarks/learning_synth.py --quick                         # CI: a few minutes, asserts it learns
     python benchmarks/learning_synth.py --work runs/synth --ship src/cinedub_diffusers/pretrained/synth-tiny
 
@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import shutil
 import subprocess
 import sys
@@ -47,14 +48,11 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from lora_speaker import script, v_loss  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[1]
 LOSS_MARGIN = 0.2  # --quick: the held-out loss must fall by at least this fraction of the random model's
 PRESETS = {
-    "full": dict(clips=360, test_clips=32, size="384x216", vae_steps=1200,
-                 stage1_steps=900, stage2_steps=1800,
+    "full": dict(clips=360, test_clips=32, size="384x216", vae_steps=1200, stage1_steps=900, stage2_steps=1800,
                  batch=6, inference_steps=25, curricula="A->L,joint,L->A"),
-    "quick": dict(clips=40, test_clips=8, size="192x108", vae_steps=80,
-                  stage1_steps=120, stage2_steps=60,
+    "quick": dict(clips=40, test_clips=8, size="192x108", vae_steps=80, stage1_steps=120, stage2_steps=60,
                   batch=4, inference_steps=10, curricula="A->L"),
 }  # fmt: skip
 METRICS = "wer,cpwer,sim,sync,onset"
@@ -101,8 +99,8 @@ def synth_tiny_pipeline(tokenizer, seed: int = 0):
 def sentences(row: dict) -> set[str]:
     """Every sentence a clip says or its reference voices say."""
     said = {s["text"] for s in row.get("segments") or []}
-    for speaker in row.get("speakers") or []:
-        said |= {t.strip() + ("" if t.strip()[-1:] in ".?!" else ".") for t in speaker.get("ref_text", "").split(". ")}
+    for speaker in row.get("speakers") or []:  # the reference's sentences, joined by spaces
+        said |= {t for t in re.split(r"(?<=[.?!])\s+", speaker.get("ref_text", "")) if t}
     return said
 
 
@@ -320,9 +318,6 @@ def ship(model: Path, dest: Path, results: dict) -> None:
         shutil.rmtree(dest)
     pipe.save_pretrained(dest, max_shard_size="4MB")
     (dest / "README.md").write_text(synth_tiny_model_card(results))
-    for path in (dest / "transformer").glob("*"):  # the training card's, replaced by the folder's card above
-        if path.name == "README.md":
-            path.unlink()
 
 
 def main(argv: list[str] | None = None) -> int:
