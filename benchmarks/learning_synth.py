@@ -35,7 +35,6 @@ from __future__ import annotations
 import argparse
 import json
 import re
-import shutil
 import subprocess
 import sys
 import tempfile
@@ -66,6 +65,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--ship", default=None, metavar="DIR", help="write the A->L model there as synth-tiny")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--resume", action="store_true", help="keep the steps already done in --work (same settings)")
+    parser.add_argument("--overwrite", action="store_true", help="replace a non-empty --work or --ship folder")
     for key, value in PRESETS["full"].items():
         parser.add_argument(f"--{key}", type=type(value), default=None, help=f"default {value} (--quick: "
                             f"{PRESETS['quick'][key]})")  # fmt: skip
@@ -311,13 +311,13 @@ def ship(model: Path, dest: Path, results: dict) -> None:
     """The model as a pipeline folder at `dest`: float32 (the figures' precision), safetensors shards under 5 MB,
     with the model card."""
     from cinedub_diffusers import CineDubPipeline
+    from cinedub_diffusers._files import staged_folder
     from cinedub_diffusers.model_card import synth_tiny_model_card
 
     pipe = CineDubPipeline.from_pretrained(model)
-    if dest.exists():
-        shutil.rmtree(dest)
-    pipe.save_pretrained(dest, max_shard_size="4MB")
-    (dest / "README.md").write_text(synth_tiny_model_card(results))
+    with staged_folder(dest) as tmp:  # the folder appears whole, or is left as it was
+        pipe.save_pretrained(tmp, max_shard_size="4MB")
+        (tmp / "README.md").write_text(synth_tiny_model_card(results))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -327,7 +327,17 @@ def main(argv: list[str] | None = None) -> int:
 
     diffusers_logging.disable_progress_bar()
     transformers_logging.disable_progress_bar()
+    from cinedub_diffusers._files import check_output_folder
+
     work = Path(args.work or tempfile.mkdtemp(prefix="learning_synth_"))
+    try:
+        keep = args.resume or args.overwrite
+        check_output_folder(work, keep, flag="--work", overwrite_flag="--resume or --overwrite")
+        if args.ship:  # refused now, not after an hour of training
+            check_output_folder(Path(args.ship), args.overwrite, flag="--ship")
+    except ValueError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 1
     work.mkdir(parents=True, exist_ok=True)
     started, seconds = time.perf_counter(), {}
     if args.resume and (work / "seconds.json").is_file():  # a resumed run keeps the stages it does not redo

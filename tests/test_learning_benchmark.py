@@ -23,3 +23,20 @@ def test_quick_learning_benchmark_learns(tmp_path):
     assert results["corpus"]["shared_sentences"] == 0
     assert results["tokenizer"]["longest_transcript_tokens"] <= results["tokenizer"]["transcript_window"]
     assert "| A->L |" in (tmp_path / "results.md").read_text() and (tmp_path / "truth_vs_generated.png").is_file()
+
+
+def test_learning_benchmark_refuses_to_replace_a_users_folder_before_any_work(tmp_path, capsys):
+    sys.path.insert(0, str(REPO_ROOT / "benchmarks"))
+    import learning_synth
+
+    (tmp_path / "work").mkdir()
+    (tmp_path / "work" / "notes.txt").write_text("mine")
+    (tmp_path / "ship").mkdir()
+    (tmp_path / "ship" / "model_index.json").write_text("{}")
+    assert learning_synth.main(["--quick", "--work", str(tmp_path / "work")]) == 1
+    assert "--work" in capsys.readouterr().err
+    assert learning_synth.main(["--quick", "--work", str(tmp_path / "new"), "--ship", str(tmp_path / "ship")]) == 1
+    err = capsys.readouterr().err
+    assert "--ship" in err and "pass --overwrite" in err
+    assert (tmp_path / "work" / "notes.txt").read_text() == "mine"
+    assert (tmp_path / "ship" / "model_index.json").read_text() == "{}" and not (tmp_path / "new").exists()
