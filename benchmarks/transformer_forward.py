@@ -23,13 +23,21 @@ forward over an 8-step guided loop (t 0.9 -> 0.2) with that `enable_cache` confi
 feed-forward ran, against `uncached loop` (the same loop without a cache). Random weights change little from step
 to step, so they skip more than a trained model would; the settings are those of
 `tests/test_transformer_conformance.py`.
+
+`--authors-src DIR` (a checkout of the authors' inference code, dalision/cinedub_infer, with upstream
+stable-audio-tools' `models/blocks.py` beside its `models/dit.py`; not part of this repository) instead times one
+guided step of their `DiffusionTransformer` (`cfg_scale=7`, their batched [cond; null] pass, float32, their CPU
+attention) round-robin against ours on the same weights (their random state dict through our converter) and inputs:
+uncached, cached, fused QKV + cached, compiled + cached; each with its max relative error against theirs.
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import math
+import os
 import resource
 import statistics
 import subprocess
@@ -268,6 +276,131 @@ def run_cache_variant(size: str, variant: str, device: str, dtype: str, repeats:
     }
 
 
+AUTHORS_STEPS = ("authors", "ours uncached", "ours cached", "ours fused qkv cached", "ours compiled cached")
+
+
+def _authors_and_ours(size: str, authors_src: str):
+    """The authors' DiffusionTransformer at `size` with seeded random weights, and ours converted from them."""
+    import torch
+
+    sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tests"))
+    from cinedub_diffusers import CineDubTransformer1DModel
+    from cinedub_diffusers.conversion._source import _Source
+    from cinedub_diffusers.conversion.cinedub import _convert_transformer, diffusers_configs, unwrap_state_dict
+    from test_full_size_structure import RELEASED_CONFIG, released_conditioner_table
+
+    os.environ["ENABLE_GRADIENT_CHECKPOINT"] = "0"  # as the authors' demo_infer.sh runs inference
+    sys.path.insert(0, authors_src)
+    from stable_audio_tools.models.dit import DiffusionTransformer
+
+    model_config = json.loads(json.dumps(RELEASED_CONFIG))
+    dit = model_config["model"]["diffusion"]["config"]
+    size_config = SIZES[size]
+    dit.update(embed_dim=size_config["embed_dim"], depth=size_config["num_layers"],
+               num_heads=size_config["num_attention_heads"])  # fmt: skip
+    # as the authors' factory builds it (create_diffusion_cond_from_config): the transcript branch is cond_dim wide
+    cond_dim = model_config["model"]["conditioning"]["cond_dim"]
+    authors = DiffusionTransformer(**dit, add_cond_token_dim=cond_dim, diffusion_objective="v").eval()
+    generator = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        for parameter in authors.parameters():
+            parameter.copy_(torch.randn(parameter.shape, generator=generator) * 0.02)
+    raw = {"diffusion.model.model." + k: v for k, v in authors.state_dict().items()}
+    for key, shape in released_conditioner_table().items():  # the condition embedder's weights (not timed)
+        raw[key] = torch.randn(shape, generator=generator) * 0.02
+    transformer_config, _ = diffusers_configs(model_config)
+    with torch.device("meta"):
+        ours = CineDubTransformer1DModel(**transformer_config)
+    converted = _convert_transformer(_Source(unwrap_state_dict(raw)), dit["depth"], ours.rotary_dim)
+    converted.load_into(ours, mismatch="the converted authors' model does not fit ours")
+    return authors, ours.float().eval()
+
+
+def run_authors_comparison(size: str, authors_src: str, repeats: int, reference: bool, names: list[str]) -> list[dict]:
+    """One guided step (CFG 7, batched [cond; null]) of the authors' DiT and of ours (`names`), timed round-robin."""
+    import torch
+
+    from cinedub_diffusers import CineDubConditions
+
+    torch.manual_seed(0)
+    authors, ours = _authors_and_ours(size, authors_src)
+    fused = copy.deepcopy(ours) if "ours fused qkv cached" in names else None
+    compiled = copy.deepcopy(ours) if "ours compiled cached" in names else None
+    if fused is not None:
+        fused.fuse_qkv_projections()
+    with torch.no_grad():
+        conditions = _conditions(ours, "cpu", reference)
+        x = torch.randn(1, ours.config.in_channels, ours.config.sample_frames)
+        t = torch.full((1,), 0.5)
+        batched = CineDubConditions.cat([conditions, conditions.null()])
+        x2, t2 = torch.cat([x, x]), torch.cat([t, t])
+        authors_kwargs = dict(
+            cross_attn_cond=conditions.audio_context,
+            add_cross_attn_cond=conditions.transcript_context,
+            global_embed=conditions.global_embeds,
+            additional_embed=conditions.sync_embeds,
+            prepend_cond=conditions.reference_latents,
+            prepend_cond_mask=None if not reference else torch.ones(1, conditions.reference_latents.shape[-1]),
+            cfg_scale=7.0,
+            cfg_interval=(0.0, 1.0),
+            scale_phi=0.0,
+        )
+
+        def guided(model, conds):
+            v_cond, v_null = model(x2, t2, conds).sample.chunk(2)
+            return v_null + (v_cond - v_null) * 7.0
+
+        def cached(model):
+            cache = model.cache_conditions(batched)
+            return lambda: guided(model, cache)
+
+        steps = {"authors": lambda: authors(x, t, **authors_kwargs), "ours uncached": lambda: guided(ours, batched)}
+        steps |= {"ours cached": cached(ours)} if "ours cached" in names else {}
+        steps |= {"ours fused qkv cached": cached(fused)} if fused is not None else {}
+        if compiled is not None:
+            compiled.compile_repeated_blocks(fullgraph=True)
+            steps["ours compiled cached"] = cached(compiled)
+        outputs, warmup = {}, {}
+        for name, step in steps.items():  # warm-up: fills the caches, compiles
+            start = time.perf_counter()
+            outputs[name] = step()
+            warmup[name] = time.perf_counter() - start
+        times: dict[str, list[float]] = {name: [] for name in steps}
+        for _ in range(repeats):
+            for name, step in steps.items():
+                start = time.perf_counter()
+                step()
+                times[name].append(time.perf_counter() - start)
+    expected = outputs["authors"].double()
+    rows = []
+    for name in steps:
+        error = ((outputs[name].double() - expected).abs().max() / expected.abs().max()).item()
+        ratio = statistics.median(a / b for a, b in zip(times[name], times["authors"]))  # per round
+        rows.append({"size": size, "step": name, "median_s": statistics.median(times[name]), "ratio": ratio,
+                     "max_rel_err": error, "warmup_s": warmup[name]})  # fmt: skip
+    return rows
+
+
+def authors_table(args) -> None:
+    """`--authors-src`: each size in its own process, then the table."""
+    rows = []
+    for size in args.sizes:
+        cmd = [sys.executable, __file__, "--_authors", size, "--authors-src", args.authors_src,
+               "--repeats", str(args.repeats), "--authors-steps", *args.authors_steps]  # fmt: skip
+        cmd += ["--reference"] if args.reference else []
+        result = subprocess.run(cmd, capture_output=True, text=True, check=True)
+        rows += json.loads(result.stdout.strip().splitlines()[-1])
+        print(f"  measured {size}", file=sys.stderr, flush=True)
+    tokens = 250 + 1 + (75 if args.reference else 0)
+    print(f"\nOne guided step (CFG 7, batched [cond; null]), 10 s ({tokens} tokens), cpu, float32, "
+          f"round-robin, median of {args.repeats}")  # fmt: skip
+    print("| size | step | median s | vs authors (per round) | max rel err vs authors | warm-up s |")
+    print("|---|---|---|---|---|---|")
+    for r in rows:
+        print(f"| {r['size']} | {r['step']} | {r['median_s']:.3f} | {r['ratio']:.2f}x | {r['max_rel_err']:.1e} "
+              f"| {r['warmup_s']:.1f} |")  # fmt: skip
+
+
 def run_one(size: str, variant: str, device: str, dtype: str, repeats: int, reference: bool) -> dict:
     run = run_cache_variant if variant in CACHE_VARIANTS else run_forward_variant
     return run(size, variant, device, dtype, repeats, reference)
@@ -281,9 +414,21 @@ def main() -> None:
     parser.add_argument("--dtype", default="float32", choices=["float32", "bfloat16", "float16"])
     parser.add_argument("--repeats", type=int, default=3, help="timed runs per row (median reported)")
     parser.add_argument("--reference", action="store_true", help="include 75 reference-voice tokens")
+    parser.add_argument("--authors-src", metavar="DIR", help="time against the authors' DiT from this checkout")
+    parser.add_argument("--authors-steps", nargs="+", default=list(AUTHORS_STEPS[2:]), choices=AUTHORS_STEPS[2:],
+                        help="our steps timed against the authors' (besides `ours uncached`); each model copy costs "
+                             "its size in memory (at the released size, pick one)")  # fmt: skip
     parser.add_argument("--_row", nargs=2, help=argparse.SUPPRESS)
+    parser.add_argument("--_authors", help=argparse.SUPPRESS)
     args = parser.parse_args()
 
+    if args._authors:
+        rows = run_authors_comparison(args._authors, args.authors_src, args.repeats, args.reference, args.authors_steps)
+        print(json.dumps(rows))
+        return
+    if args.authors_src:
+        authors_table(args)
+        return
     if args._row:
         print(json.dumps(run_one(*args._row, args.device, args.dtype, args.repeats, args.reference)))
         return
