@@ -119,3 +119,39 @@ def test_the_optional_adversarial_term_trains_a_discriminator(clips, tmp_path):
            "--adversarial_weight", "0.1"])  # fmt: skip
     log = [json.loads(line) for line in (out / "train_log.jsonl").read_text().splitlines()]
     assert [r["step"] for r in log] == [1, 2] and all(np.isfinite(r["adversarial"]) for r in log)
+
+
+def test_a_vae_with_its_own_encoder_width_trains_goes_into_a_pipeline_and_fine_tunes(clips, tmp_path):
+    """`encoder_output_channels` in --vae_config: more latent channels than the encoder's hidden width gives
+    (CineDubAutoencoderOobleck); the pipeline's model_index then names that class, and it loads and fine-tunes."""
+    from cinedub_diffusers import CineDubAutoencoderOobleck, CineDubPipeline
+
+    base = dict(tiny_pipeline().vae.config)
+    config = tmp_path / "vae.json"
+    config.write_text(json.dumps({**base, "decoder_input_channels": 12, "encoder_output_channels": 24}))
+    pipe_dir = tmp_path / "pipe"
+    tiny_pipeline(latent_channels=12).save_pretrained(pipe_dir)
+    common = ["--train_data", str(clips), "--max_train_steps", "2", "--train_batch_size", "2", "--segment_seconds",
+              "0.25", "--holdout", "1", "--learning_rate", "1e-3", "--into_pipeline", str(pipe_dir),
+              "--overwrite"]  # fmt: skip
+    assert _main([*common, "--output_dir", str(tmp_path / "vae"), "--vae_config", str(config)]) == 0
+    assert json.loads((pipe_dir / "model_index.json").read_text())["vae"] == [
+        "cinedub_diffusers",
+        "CineDubAutoencoderOobleck",
+    ]
+    pipe = CineDubPipeline.from_pretrained(pipe_dir)
+    assert (
+        type(pipe.vae) is CineDubAutoencoderOobleck
+        and pipe.vae.config.encoder_hidden_size == base["encoder_hidden_size"]
+    )
+    latents = pipe.vae.encode(torch.zeros(1, 1, 1280)).latent_dist.mean
+    assert latents.shape == (1, 12, 2)
+    trained = CineDubAutoencoderOobleck.from_pretrained(tmp_path / "vae").state_dict()
+    assert all(torch.equal(trained[k], v) for k, v in pipe.vae.state_dict().items())
+    # fine-tuning starts from the pipeline's VAE of that class
+    assert (
+        _main([*common, "--output_dir", str(tmp_path / "tuned"), "--pretrained_model_name_or_path", str(pipe_dir)]) == 0
+    )
+    tuned = CineDubPipeline.from_pretrained(pipe_dir).vae
+    assert type(tuned) is CineDubAutoencoderOobleck
+    assert not all(torch.equal(trained[k], v) for k, v in tuned.state_dict().items())

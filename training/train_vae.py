@@ -31,7 +31,8 @@ from diffusers import AutoencoderOobleck
 from diffusers.optimization import get_scheduler
 from tqdm.auto import tqdm
 
-from cinedub_diffusers._files import staged_folder
+from cinedub_diffusers import CineDubAutoencoderOobleck
+from cinedub_diffusers._files import staged_folder, write_atomic
 from cinedub_diffusers.media import SAMPLE_RATE, load_audio
 from cinedub_diffusers.model_card import vae_model_card
 from cinedub_diffusers.requests import resolve_path
@@ -170,13 +171,21 @@ def score(vae: AutoencoderOobleck, clips: list[np.ndarray], device) -> dict:
             "si_sdr_db_per_clip": sdr, "mel_distance_per_clip": mel}  # fmt: skip
 
 
+def vae_class(config: dict) -> type[AutoencoderOobleck]:
+    """`CineDubAutoencoderOobleck` for a config with its own encoder output width, else `AutoencoderOobleck`."""
+    return CineDubAutoencoderOobleck if config.get("encoder_output_channels") is not None else AutoencoderOobleck
+
+
 def initial_vae(args) -> AutoencoderOobleck:
     if args.vae_config:
-        return AutoencoderOobleck.from_config(json.loads(Path(args.vae_config).read_text()))
+        config = json.loads(Path(args.vae_config).read_text())
+        return vae_class(config).from_config(config)
     if args.pretrained_model_name_or_path:
         folder = Path(args.pretrained_model_name_or_path)
         subfolder = "vae" if (folder / "vae").is_dir() else None
-        return AutoencoderOobleck.from_pretrained(args.pretrained_model_name_or_path, subfolder=subfolder)
+        config_file = folder / (subfolder or "") / "config.json"
+        config = json.loads(config_file.read_text()) if config_file.is_file() else {}
+        return vae_class(config).from_pretrained(args.pretrained_model_name_or_path, subfolder=subfolder)
     raise ValueError("give --vae_config (train from random weights) or --pretrained_model_name_or_path (fine-tune)")
 
 
@@ -199,6 +208,13 @@ def place_into_pipeline(vae_dir: Path, pipeline: Path) -> None:
     with staged_folder(pipeline / "vae") as tmp:
         for name in ("config.json", "diffusion_pytorch_model.safetensors"):
             shutil.copy2(vae_dir / name, tmp / name)
+    cls = vae_class(json.loads((vae_dir / "config.json").read_text()))
+    index_file = pipeline / "model_index.json"
+    index = json.loads(index_file.read_text())
+    entry = ["cinedub_diffusers" if cls is CineDubAutoencoderOobleck else "diffusers", cls.__name__]
+    if index.get("vae") != entry:  # the pipeline loads the VAE by the class named here
+        index["vae"] = entry
+        write_atomic(index_file, lambda tmp: tmp.write_text(json.dumps(index, indent=2, sort_keys=True) + "\n"))
 
 
 def main(argv: list[str] | None = None) -> int:
