@@ -3,6 +3,7 @@ errors that name the line and the id, the released example rows unchanged, and c
 
 import _thread
 import json
+import signal
 from pathlib import Path
 
 import numpy as np
@@ -153,7 +154,16 @@ def test_precomputed_features_run_without_the_video_frames(capsys, tmp_path):
     assert not np.array_equal(load_audio(out / video["wav"]), load_audio(out / masked["wav"]))  # same seed
 
 
-def test_ctrl_c_keeps_the_rows_done_and_resume_finishes(capsys, tmp_path, monkeypatch):
+@pytest.fixture
+def sigint_raises():
+    """Python's own SIGINT handler for the test: a process started as a shell's background job (SIGINT ignored) has
+    none, and `_thread.interrupt_main` then does nothing."""
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, previous)
+
+
+def test_ctrl_c_keeps_the_rows_done_and_resume_finishes(capsys, tmp_path, monkeypatch, sigint_raises):
     """A real SIGINT-style interrupt (`_thread.interrupt_main`, a KeyboardInterrupt raised in the main thread by the
     signal machinery) as the second row starts, once the first is in results.jsonl: no traceback, no half-written
     output, exit 130; --resume then skips the row done and dubs the rest. The interrupt is sent from the main thread
