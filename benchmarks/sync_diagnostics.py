@@ -13,7 +13,8 @@ with `cinedub evaluate` (onset F1, +-40 ms), own video against the videos shuffl
 - `oracle_tubelet`: the bump at each token's own frames, (8 s + 2 k + 1) / 25 s for token k of segment s (16-frame
   segments advancing by 8: the released layout, which a real visual tower follows).
 Also a probe: an MLP on the stored features (5 tokens of context and their differences) trained on the training
-split's onset labels, scored on the test split (ROC AUC). Prints a table; writes WORK/sync_diagnostics.json.
+split's onset labels, scored on the test split (ROC AUC). Prints a table; writes WORK/sync_diagnostics.json and
+WORK/sync_diagnostics/ (refused if it is there, unless --overwrite).
 """
 
 from __future__ import annotations
@@ -27,6 +28,8 @@ from pathlib import Path
 import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
+
+from cinedub_diffusers._files import check_output_folder
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from learning_synth import dub_test, evaluate  # noqa: E402
@@ -140,12 +143,17 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--inference_steps", type=int, default=25)
     parser.add_argument("--probe_epochs", type=int, default=300, help="0: no probe")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--overwrite", action="store_true", help="replace WORK/sync_diagnostics from an earlier run")
     args = parser.parse_args(argv)
     work = Path(args.work)
     missing = [p for p in ("random", "features_train", "features_test", "synth/test.jsonl") if not (work / p).exists()]
     if missing:
         parser.error(f"--work: {work} is not a finished learning_synth.py work folder (no {', '.join(missing)})")
     out = work / "sync_diagnostics"
+    try:
+        check_output_folder(out, args.overwrite, flag="--work", overwrite_flag="--overwrite")
+    except ValueError as error:
+        parser.error(str(error))
     results: dict = {"steps": args.steps, "bump": args.bump}
     for row in args.rows:
         features = {split: work / f"features_{split}" for split in ("train", "test")}

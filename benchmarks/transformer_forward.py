@@ -43,6 +43,7 @@ import statistics
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 SIZES = {
     "released": dict(embed_dim=1536, num_layers=24, num_attention_heads=24),
@@ -427,6 +428,11 @@ def main() -> None:
         print(json.dumps(rows))
         return
     if args.authors_src:
+        if not (Path(args.authors_src) / "stable_audio_tools" / "models" / "dit.py").is_file():
+            parser.error(f"--authors-src: {args.authors_src} has no stable_audio_tools/models/dit.py (a checkout of "
+                         "the authors' inference code, with upstream's models/blocks.py beside it)")  # fmt: skip
+        if args.device != "cpu" or args.dtype != "float32":
+            parser.error("--authors-src compares on the CPU in float32 only (drop --device / --dtype)")
         authors_table(args)
         return
     if args._row:
