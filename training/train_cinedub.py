@@ -42,6 +42,7 @@ from cinedub_diffusers.training_utils import (
     usable_rows,
     validation_wavs,
 )
+from cinedub_diffusers.utils.import_utils import run_script
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -170,4 +171,4 @@ def save_pipeline(args, transformer: CineDubTransformer1DModel, output_dir: Path
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(run_script(main))

@@ -50,6 +50,7 @@ from cinedub_diffusers.training_utils import (
     usable_rows,
     validation_wavs,
 )
+from cinedub_diffusers.utils.import_utils import run_script
 
 logger = get_logger(__name__)
 ADAPTER = "default"
@@ -239,4 +240,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(run_script(main))

@@ -48,6 +48,7 @@ from cinedub_diffusers.training_utils import (
     si_sdr,
     stft_magnitude,
 )
+from cinedub_diffusers.utils.import_utils import require_tracker, run_script
 
 AUDIO_SUFFIXES = (".wav", ".flac", ".ogg", ".mp3", ".m4a")
 MANIFEST_KEYS = ("wav", "mix_wav", "speech_wav", "sfx_wav")
@@ -220,6 +221,7 @@ def place_into_pipeline(vae_dir: Path, pipeline: Path) -> None:
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     output_dir = Path(args.output_dir)
+    require_tracker(args.report_to)
     accelerator = Accelerator(
         gradient_accumulation_steps=args.gradient_accumulation_steps,
         mixed_precision=args.mixed_precision,
@@ -351,4 +353,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(run_script(main))

@@ -8,6 +8,7 @@ import math
 import sys
 
 from .requests import BUNDLED_MODELS, DEFAULT_MODEL, resolve_model
+from .utils.import_utils import MissingExtraError
 
 DUB_EXIT_CODES = (
     "exit status: 0 written; 1 bad input or a failed run (an `error:` line says which argument and what to do); "
@@ -74,6 +75,9 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     try:
         return _main(argv)
+    except MissingExtraError as error:  # an optional package a command needs: one line naming the pip command
+        print(f"error: {error}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print("\ninterrupted", file=sys.stderr)
         return 130

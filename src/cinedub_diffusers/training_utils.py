@@ -28,6 +28,7 @@ import torch.nn.functional as F
 from safetensors import safe_open
 
 from .models.transformer_cinedub import CineDubConditions, CineDubTransformer1DModel
+from .utils.import_utils import import_optional, require_tracker
 
 TASKS = ("v2a", "v2s", "v2sa")
 CONDITION_GROUPS = ("audio", "transcript", "sync", "reference")  # what `--condition_dropout_prob` drops, per row
@@ -637,6 +638,7 @@ def make_accelerator(args: argparse.Namespace):
     from accelerate import Accelerator
     from accelerate.utils import DistributedDataParallelKwargs, ProjectConfiguration
 
+    require_tracker(args.report_to)
     output_dir = Path(args.output_dir)
     return Accelerator(
         gradient_accumulation_steps=args.gradient_accumulation_steps,
@@ -954,7 +956,7 @@ def validation_wavs(args: argparse.Namespace, accelerator, transformer, vae, sch
             if tracker.name == "tensorboard":
                 tracker.writer.add_audio(f"validation/{meta['id']}", audio, step, sample_rate=pipe.sample_rate)
             elif tracker.name == "wandb":
-                import wandb
+                wandb = import_optional("wandb", why="--report_to wandb")
 
                 tracker.log({f"validation/{meta['id']}": wandb.Audio(audio, sample_rate=pipe.sample_rate)}, step=step)
     transformer.train()

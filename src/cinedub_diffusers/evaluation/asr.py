@@ -17,6 +17,8 @@ from typing import Protocol
 
 import numpy as np
 
+from ..utils import import_optional
+
 SAMPLE_RATE = 16000
 SYNTH_GRAMMAR = "cinedub-synth"
 
@@ -44,7 +46,7 @@ class PocketSphinx:
     """
 
     def __init__(self, grammar: str | None = None):
-        from pocketsphinx import Decoder
+        Decoder = import_optional("pocketsphinx", why="the pocketsphinx recogniser").Decoder
 
         # dither (seeded): exact digital silence otherwise gives -inf log energies and a derailed search
         self._options = {"samprate": SAMPLE_RATE, "loglevel": "FATAL", "dither": True, "seed": 1}

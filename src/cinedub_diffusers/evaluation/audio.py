@@ -7,6 +7,8 @@ import os
 import numpy as np
 import soundfile as sf
 
+from ..utils import import_optional
+
 SAMPLE_RATE = 16000
 HOP_SECONDS = 0.01
 
@@ -20,7 +22,7 @@ def load_audio(path: str | os.PathLike, sample_rate: int = SAMPLE_RATE, seconds:
     if seconds is not None:
         audio = audio[: int(seconds * rate)]
     if rate != sample_rate:
-        import soxr
+        soxr = import_optional("soxr")
 
         audio = soxr.resample(audio, rate, sample_rate, quality="HQ").astype(np.float32)
     return np.ascontiguousarray(audio, dtype=np.float32)

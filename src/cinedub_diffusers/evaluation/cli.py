@@ -5,11 +5,13 @@ from __future__ import annotations
 import argparse
 import sys
 
+from ..utils.import_utils import MissingExtraError, install_hint, require_extra
+
 EXIT_CODES = (
     "exit status: 0 report written; 1 bad input or a failed run (an `error:` line says which argument and what to "
     "do); 2 bad command line (usage)"
 )
-INSTALL_HINT = "install the evaluation extra: pip install 'cinedub-diffusers[eval]'"
+INSTALL_HINT = install_hint("jiwer", "eval")
 METRICS = ("wer", "cpwer", "sim", "mcd", "sync", "onset", "dist")
 
 
@@ -64,6 +66,7 @@ def run_evaluate(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     try:
+        require_extra("eval", why="cinedub evaluate")
         from .asr import check_recogniser_spec
         from .report import read_manifest
         from .speaker import check_speaker_spec
@@ -96,8 +99,13 @@ def run_evaluate(args: argparse.Namespace) -> int:
 
             check_device(args.device)
         return _run(args, metrics, out)
-    except ImportError as error:
-        print(f"error: {error.name or error} is missing: {INSTALL_HINT}", file=sys.stderr)
+    except MissingExtraError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 1
+    except ImportError as error:  # an installed package that fails to import
+        print(
+            f"error: {error.name or error} does not import ({error}): reinstall it with {INSTALL_HINT}", file=sys.stderr
+        )
         return 1
     except (ValueError, FileNotFoundError, RuntimeError, OSError) as error:
         print(f"error: {error}", file=sys.stderr)

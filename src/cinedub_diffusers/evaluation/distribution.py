@@ -17,6 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..utils import import_optional
+
 EPS = 1e-10
 SAMPLE_RATE = 16000
 
@@ -28,7 +30,7 @@ def kl_divergence(p_truth: np.ndarray, p_generated: np.ndarray) -> np.ndarray:
 
 
 def frechet_distance(truth: np.ndarray, generated: np.ndarray) -> float:
-    from scipy import linalg
+    linalg = import_optional("scipy.linalg", why="FD")
 
     if len(truth) < 2 or len(generated) < 2:
         raise ValueError("FD needs at least two clips on each side")
@@ -67,7 +69,7 @@ class AudioClassifier:
 
         audio = np.asarray(audio, np.float32)
         if self.sample_rate != SAMPLE_RATE:
-            import soxr
+            soxr = import_optional("soxr")
 
             audio = soxr.resample(audio, SAMPLE_RATE, self.sample_rate, quality="HQ").astype(np.float32)
         inputs = self.extractor(audio, sampling_rate=self.sample_rate, return_tensors="pt")

@@ -19,6 +19,8 @@ import warnings
 
 import numpy as np
 
+from ..utils import import_optional
+
 MCD_SAMPLE_RATE = 22050
 FRAME_PERIOD_MS = 5.0
 FFT_SIZE = 512
@@ -30,8 +32,8 @@ def mel_cepstrum(audio: np.ndarray, sample_rate: int = MCD_SAMPLE_RATE) -> np.nd
     """[frames, 14] mel-cepstra (c0..c13) of the WORLD spectral envelope, pymcd's `wav2mcep_numpy`."""
     with warnings.catch_warnings():  # pyworld imports pkg_resources, which warns that it is deprecated
         warnings.simplefilter("ignore", UserWarning)
-        import pysptk
-        import pyworld
+        pysptk = import_optional("pysptk", why="MCD")
+        pyworld = import_optional("pyworld", why="MCD")
 
     x = np.asarray(audio, np.float64)
     coarse_f0, times = pyworld.dio(x, sample_rate, frame_period=FRAME_PERIOD_MS)
@@ -42,8 +44,8 @@ def mel_cepstrum(audio: np.ndarray, sample_rate: int = MCD_SAMPLE_RATE) -> np.nd
 
 def mcd_dtw(generated: np.ndarray, truth: np.ndarray, sample_rate: int = MCD_SAMPLE_RATE) -> tuple[float, float]:
     """(MCD-DTW, MCD-DTW-SL) in dB between two waveforms at `sample_rate` (22,050 Hz as released)."""
-    from fastdtw import fastdtw
-    from scipy.spatial.distance import euclidean
+    fastdtw = import_optional("fastdtw", why="MCD").fastdtw
+    euclidean = import_optional("scipy.spatial.distance", why="MCD").euclidean
 
     a, b = mel_cepstrum(generated, sample_rate), mel_cepstrum(truth, sample_rate)
     _, path = fastdtw(a[:, 1:], b[:, 1:], dist=euclidean)

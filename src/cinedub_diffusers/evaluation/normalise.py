@@ -19,7 +19,7 @@ from __future__ import annotations
 import re
 import string
 
-from word2number import w2n
+from ..utils import import_optional
 
 NUMBER_WORDS = frozenset(
     "zero one two three four five six seven eight nine ten eleven twelve thirteen fourteen fifteen sixteen seventeen "
@@ -45,7 +45,7 @@ def _numbers_to_digits(words: list[str], number_guard: bool) -> list[str]:
             if number_guard and not all(w in NUMBER_WORDS for w in run):
                 continue
             try:
-                value = w2n.word_to_num(" ".join(run))
+                value = import_optional("word2number.w2n").word_to_num(" ".join(run))
             except (ValueError, IndexError):  # not a number, or a run word2number cannot parse
                 continue
             out.append(str(value))

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..utils import import_optional
 from . import mcd as mcd_lib
 from . import sync
 from .audio import SAMPLE_RATE, load_audio, spans_activity, speech_activity
@@ -348,10 +349,9 @@ def format_table(report: dict) -> str:
 def plot_report(report: dict, path: str | os.PathLike, manifest: str | os.PathLike | None = None) -> None:
     """A PNG: the per-clip distribution of each metric, and for one speech clip its generated waveform and
     spectrogram with the true speech segments (green) against the generated speech activity (red)."""
-    import matplotlib
-
+    matplotlib = import_optional("matplotlib", why="--plot")
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = import_optional("matplotlib.pyplot", why="--plot")
 
     names = [n for n in TABLE_ORDER if any(c.get(n) is not None for c in report["clips"])]
     rows_by_id = {r["id"]: r for r in read_manifest(manifest)} if manifest else {}

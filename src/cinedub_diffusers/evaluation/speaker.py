@@ -17,6 +17,8 @@ from typing import Protocol
 
 import numpy as np
 
+from ..utils import import_optional
+
 SAMPLE_RATE = 16000
 
 
@@ -55,7 +57,8 @@ class Resemblyzer:
         with warnings.catch_warnings():  # pkg_resources (webrtcvad) and scipy.ndimage.morphology are deprecated
             warnings.simplefilter("ignore", UserWarning)
             warnings.simplefilter("ignore", DeprecationWarning)
-            from resemblyzer import VoiceEncoder, preprocess_wav
+            resemblyzer = import_optional("resemblyzer", why="the resemblyzer speaker encoder")
+            VoiceEncoder, preprocess_wav = resemblyzer.VoiceEncoder, resemblyzer.preprocess_wav
         self._preprocess = preprocess_wav
         self._encoder = VoiceEncoder(device, verbose=False)
 

@@ -15,9 +15,9 @@ sides go through the WER normaliser, as for WER, so a recogniser's casing and pu
 
 from __future__ import annotations
 
-import jiwer
 import numpy as np
 
+from ..utils import import_optional
 from .audio import SAMPLE_RATE, segments_from_activity, speech_activity
 from .speaker import similarity
 
@@ -26,11 +26,13 @@ SEGMENT_CONTEXT = 0.1  # seconds of audio kept around each segment for the recog
 
 def clip_wer(reference: str, hypothesis: str) -> tuple[float, float]:
     """(WER, CER) of one clip; an empty hypothesis is all deletions."""
+    jiwer = import_optional("jiwer", why="WER")
     return float(jiwer.wer(reference, hypothesis)), float(jiwer.cer(reference, hypothesis))
 
 
 def corpus_wer(references: list[str], hypotheses: list[str]) -> tuple[float, float]:
     """Corpus (WER, CER): total edits over total reference words / characters."""
+    jiwer = import_optional("jiwer", why="WER")
     return float(jiwer.wer(references, hypotheses)), float(jiwer.cer(references, hypotheses))
 
 
@@ -64,7 +66,7 @@ def by_speaker(segments: list[dict]) -> dict[str, str]:
 
 def cpwer(reference: dict[str, str], hypothesis: dict[str, str]) -> tuple[int, int]:
     """(errors, reference words) of meeteval's cpWER."""
-    from meeteval.wer.wer.cp import cp_word_error_rate
+    cp_word_error_rate = import_optional("meeteval.wer.wer.cp", why="cpWER").cp_word_error_rate
 
     reference = {k: v for k, v in reference.items() if v.strip()}
     hypothesis = {k: v for k, v in hypothesis.items() if v.strip()} or {"none": ""}
@@ -75,7 +77,7 @@ def cpwer(reference: dict[str, str], hypothesis: dict[str, str]) -> tuple[int, i
 def sa_wer(reference: dict[str, str], hypothesis: dict[str, str]) -> tuple[int, int]:
     """(errors, reference words) with speakers matched by name: per-speaker edit distances, plus every word given to
     a speaker the reference does not have."""
-    from meeteval.wer.wer.siso import siso_word_error_rate
+    siso_word_error_rate = import_optional("meeteval.wer.wer.siso", why="SA-WER").siso_word_error_rate
 
     errors = length = 0
     for speaker in set(reference) | set(hypothesis):
