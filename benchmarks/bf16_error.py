@@ -36,8 +36,8 @@ from _helpers import (  # noqa: E402
     relative_error,
 )
 from cinedub_diffusers import CineDubConditions, CineDubPipeline  # noqa: E402
-from cinedub_diffusers.cli import DTYPE_COMPONENTS  # noqa: E402
 from cinedub_diffusers.conversion import convert_state_dict, convert_synchformer_state_dict, load_checkpoint  # noqa: E402
+from cinedub_diffusers.pipelines.loading import DTYPE_COMPONENTS  # noqa: E402
 
 BF16 = torch.bfloat16
 

@@ -4,10 +4,11 @@
     python benchmarks/startup.py [--repeats 3]
 
 Each run is `cinedub dub CLIP --model tiny-random --transcript ... --steps 2` in a new interpreter (a 2 s generated
-clip, so the model work is small and what is left is startup). The child wraps `cli.load_pipeline` and the pipeline's
-`_denoise_step` to stamp: the command line parsed and checked (imports of the checks: torch, av), the pipeline module
-imported (diffusers, transformers), the pipeline built, the video decoded and encoded (up to the first step), the
-first step done. Also the top imports by cumulative time (`python -X importtime`) of the pipeline module.
+clip, so the model work is small and what is left is startup). The child wraps `pipelines.loading.load_pipeline`
+and the pipeline's `_denoise_step` to stamp: the command line parsed and checked (imports of the checks: torch, av),
+the pipeline module imported (diffusers, transformers), the pipeline built, the video decoded and encoded (up to the
+first step), the first step done. Also the top imports by cumulative time (`python -X importtime`) of the pipeline
+module.
 """
 
 from __future__ import annotations
@@ -26,8 +27,9 @@ import json, sys, time
 start = time.perf_counter()
 stamps = {}
 import cinedub_diffusers.cli as cli
+import cinedub_diffusers.pipelines.loading as loading
 
-load = cli.load_pipeline
+load = loading.load_pipeline
 
 def timed_load(*args, **kwargs):
     stamps["checked"] = time.perf_counter() - start
@@ -46,7 +48,7 @@ def timed_load(*args, **kwargs):
     pipe._denoise_step = first_step
     return pipe
 
-cli.load_pipeline = timed_load
+loading.load_pipeline = timed_load
 code = cli.main(sys.argv[1:])
 stamps["exit"] = time.perf_counter() - start
 print(json.dumps(stamps))

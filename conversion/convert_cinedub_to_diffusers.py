@@ -9,7 +9,7 @@ Same as `cinedub convert ...`. Run with --help for every option.
 
 import sys
 
-from cinedub_diffusers.conversion.cli import main
+from cinedub_diffusers.commands.convert import main
 
 if __name__ == "__main__":
     sys.exit(main())

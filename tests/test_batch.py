@@ -168,12 +168,12 @@ def test_ctrl_c_keeps_the_rows_done_and_resume_finishes(capsys, tmp_path, monkey
     signal machinery) as the second row starts, once the first is in results.jsonl: no traceback, no half-written
     output, exit 130; --resume then skips the row done and dubs the rest. The interrupt is sent from the main thread
     at the row's start (a watcher thread raced the row on a loaded machine)."""
-    import cinedub_diffusers.cli as cli
+    import cinedub_diffusers.commands.batch as batch_command
 
     make_test_video(tmp_path / "scene.mp4", seconds=1.0, size=(64, 48))
     rows = [{"id": f"row{i}", "video_path": "scene.mp4", "trans_cap": SPEECH} for i in range(2)]
     requests, out = _rows(tmp_path / "requests.jsonl", rows), tmp_path / "out"
-    run_row, calls = cli._run_row, []
+    run_row, calls = batch_command._run_row, []
 
     def interrupted_second_row(*args, **kwargs):
         calls.append(1)
@@ -182,7 +182,7 @@ def test_ctrl_c_keeps_the_rows_done_and_resume_finishes(capsys, tmp_path, monkey
             _thread.interrupt_main()  # delivered at the next bytecode of the real row below
         return run_row(*args, **kwargs)
 
-    monkeypatch.setattr(cli, "_run_row", interrupted_second_row)
+    monkeypatch.setattr(batch_command, "_run_row", interrupted_second_row)
     assert _batch(requests, out) == 130
     monkeypatch.undo()
     err = capsys.readouterr().err

@@ -26,12 +26,12 @@ from cinedub_diffusers import (
     CineDubTransformer1DModel,
     SynchformerVisionModel,
 )
+from cinedub_diffusers.commands.convert import main
 from cinedub_diffusers.conversion import (
     ConversionError,
     clip_main,
     convert_state_dict,
     load_checkpoint,
-    main,
     synchformer_main,
 )
 

@@ -4,7 +4,7 @@ and a video dubs end to end (visual encoders included) close to the float32 run.
 import torch
 
 from _helpers import relative_error
-from cinedub_diffusers.cli import DTYPE_COMPONENTS, load_pipeline
+from cinedub_diffusers.pipelines.loading import DTYPE_COMPONENTS, load_pipeline
 from cinedub_diffusers.testing import make_test_video
 
 

@@ -35,8 +35,8 @@ from safetensors import safe_open
 from safetensors.torch import save_file
 from tqdm.auto import tqdm
 
-from cinedub_diffusers.cli import load_pipeline
 from cinedub_diffusers.media import SAMPLE_RATE, load_audio, probed_duration
+from cinedub_diffusers.pipelines.loading import load_pipeline
 from cinedub_diffusers.reference_audio import pack_multi, pack_single
 from cinedub_diffusers.requests import resolve_path
 from cinedub_diffusers.training_utils import INDEX_NAME, SILENCE_PEAK, mix_at_snr

@@ -27,8 +27,8 @@ from accelerate.utils import set_seed
 from diffusers.training_utils import EMAModel
 
 from cinedub_diffusers import CineDubPipeline, CineDubTransformer1DModel
-from cinedub_diffusers.cli import load_pipeline
 from cinedub_diffusers.model_card import trained_model_card
+from cinedub_diffusers.pipelines.loading import load_pipeline
 from cinedub_diffusers.training_utils import (
     EpochSampler,
     FeatureDataset,

@@ -32,9 +32,9 @@ from peft import LoraConfig, set_peft_model_state_dict
 from peft.utils import get_peft_model_state_dict
 
 from cinedub_diffusers import CineDubPipeline, CineDubTransformer1DModel
-from cinedub_diffusers.cli import load_pipeline
 from cinedub_diffusers.loaders import META_TOKEN_KEYS, META_TOKENS_WEIGHT_NAME, check_target_modules
 from cinedub_diffusers.model_card import lora_model_card
+from cinedub_diffusers.pipelines.loading import load_pipeline
 from cinedub_diffusers.training_utils import (
     EpochSampler,
     FeatureDataset,

@@ -5,12 +5,13 @@
 - `synchformer`: MMAudio's Synchformer -> `SynchformerVisionModel`;
 - `clip`: an open_clip image tower -> transformers `CLIPVisionModelWithProjection`;
 - `_source`: reading checkpoints without running code, every tensor taken exactly once, `ConversionError`;
-- `cli`: the command lines (`cinedub convert`, `conversion/*.py`).
+- `cli`: the tower converters' command lines (`conversion/convert_clip.py`, `convert_synchformer.py`); `cinedub
+  convert` is `commands.convert`.
 """
 
 from ._source import ConversionError, load_checkpoint
 from .cinedub import convert, convert_state_dict, diffusers_configs
-from .cli import clip_main, main, synchformer_main
+from .cli import clip_main, synchformer_main
 from .clip import convert_clip_state_dict
 from .synchformer import convert_synchformer_state_dict
 
@@ -23,6 +24,5 @@ __all__ = [
     "convert_synchformer_state_dict",
     "diffusers_configs",
     "load_checkpoint",
-    "main",
     "synchformer_main",
 ]

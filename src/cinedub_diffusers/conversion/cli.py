@@ -1,6 +1,7 @@
 # Copyright 2026 The cinedub-diffusers authors. Licensed under the Apache License, Version 2.0.
-"""The converters' command lines (`cinedub convert`, `conversion/*.py`): argparse over the library, which names
-each argument at fault; here it is named by its flag. A bad input is one `error:` line and exit status 1."""
+"""The tower converters' command lines (`conversion/convert_clip.py`, `conversion/convert_synchformer.py`): argparse
+over the library, which names each argument at fault; here it is named by its flag. A bad input is one `error:` line
+and exit status 1. (`cinedub convert` is `commands.convert`.)"""
 
 from __future__ import annotations
 
@@ -10,7 +11,6 @@ from pathlib import Path
 
 from .._files import check_output_folder, staged_folder
 from ._source import MAX_SHARD_SIZE, ConversionError, load_checkpoint
-from .cinedub import DTYPES, convert
 from .clip import convert_clip_state_dict
 from .synchformer import convert_synchformer_state_dict
 
@@ -19,7 +19,8 @@ def _flag(argument: str) -> str:
     return "--" + argument.replace("_", "-")
 
 
-def _fail(error: ValueError) -> int:
+def fail(error: ValueError) -> int:
+    """Print a converter's error as one `error:` line naming the flag at fault; exit status 1."""
     message = error.naming(_flag) if isinstance(error, ConversionError) else str(error)
     print(f"error: {message}", flush=True)
     return 1
@@ -39,31 +40,6 @@ def _parse(parser: argparse.ArgumentParser, argv: list[str] | None) -> argparse.
     return parser.parse_args(argv)
 
 
-def main(argv: list[str] | None = None, prog: str = "convert_cinedub_to_diffusers") -> int:
-    """`convert_cinedub_to_diffusers.py` / `cinedub convert`; returns the exit status."""
-    parser = _parser(
-        prog,
-        "Convert the released CineDub stable-audio-tools checkpoint into a diffusers folder "
-        "(transformer, VAE, scheduler, optional text encoders, model card).",
-        "Lightning .ckpt (loaded without running code) or .safetensors",
-    )
-    parser.add_argument("--model-config", required=True, help="the released model_config.json")
-    parser.add_argument("--use-ema", action="store_true", help="take the EMA DiT tower (the released scripts do not)")
-    parser.add_argument("--text-encoder", help="T5Gemma folder or hub id for the transcript, saved alongside")
-    parser.add_argument("--audio-text-encoder", help="flan-t5 folder or hub id for the sound prompt, saved alongside")
-    parser.add_argument("--image-encoder", help="open_clip DFN5B ViT-H/14-384 checkpoint, or a converted CLIP folder")
-    parser.add_argument(
-        "--video-encoder", help="synchformer_state_dict.pth, or a converted SynchformerVisionModel folder"
-    )
-    parser.add_argument("--dtype", default="float32", choices=DTYPES, help="transformer weights dtype")
-    try:
-        out = convert(**vars(_parse(parser, argv)))
-    except ConversionError as error:
-        return _fail(error)
-    print(f"wrote {out}")
-    return 0
-
-
 def _convert_tower(args: argparse.Namespace, convert_tower: Callable) -> int:
     """Check --output, convert the --checkpoint's state dict with `convert_tower`, save the model atomically."""
     output = Path(args.output)
@@ -76,7 +52,7 @@ def _convert_tower(args: argparse.Namespace, convert_tower: Callable) -> int:
         with staged_folder(output) as tmp:
             model.save_pretrained(tmp, max_shard_size=MAX_SHARD_SIZE)
     except ValueError as error:
-        return _fail(error)
+        return fail(error)
     print(f"wrote {output}")
     return 0
 

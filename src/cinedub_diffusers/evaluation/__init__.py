@@ -10,6 +10,8 @@ modules load their libraries (jiwer, meeteval, pocketsphinx, resemblyzer, pyworl
 
 from .normalise import normalise_grid, normalise_text, speech_text
 
+METRICS = ("wer", "cpwer", "sim", "mcd", "sync", "onset", "dist")  # what `evaluate(metrics=...)` takes
+
 _LAZY = {
     "evaluate": "report",
     "format_table": "report",
@@ -18,7 +20,7 @@ _LAZY = {
     "load_recogniser": "asr",
     "load_speaker_encoder": "speaker",
 }
-__all__ = ["normalise_grid", "normalise_text", "speech_text", *_LAZY]
+__all__ = ["METRICS", "normalise_grid", "normalise_text", "speech_text", *_LAZY]
 
 
 def __getattr__(name: str):

@@ -16,10 +16,9 @@ from pathlib import Path
 import numpy as np
 
 from ..utils import import_optional
+from . import METRICS, sync
 from . import mcd as mcd_lib
-from . import sync
 from .audio import SAMPLE_RATE, load_audio, spans_activity, speech_activity
-from .cli import METRICS
 from .distribution import frechet_distance, inception_score, kl_divergence
 from .normalise import normaliser_for, speech_text
 from .speaker import similarity

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from ..evaluation import METRICS
 from ..utils.import_utils import MissingExtraError, install_hint, require_extra
 
 EXIT_CODES = (
@@ -12,11 +13,10 @@ EXIT_CODES = (
     "do); 2 bad command line (usage)"
 )
 INSTALL_HINT = install_hint("jiwer", "eval")
-METRICS = ("wer", "cpwer", "sim", "mcd", "sync", "onset", "dist")
 
 
-def add_evaluate_parser(commands) -> argparse.ArgumentParser:
-    """Register `evaluate` on the `cinedub` subcommand parsers."""
+def register(commands) -> None:
+    """Add `evaluate` to the `cinedub` subcommand parsers."""
     parser = commands.add_parser(
         "evaluate",
         help="score generated wavs against a manifest's truth (WER, cpWER, similarity, MCD, sync proxies, ...)",
@@ -49,7 +49,7 @@ def add_evaluate_parser(commands) -> argparse.ArgumentParser:
     parser.add_argument("--device", default="cpu", help="torch device for the Whisper / WavLM / audio models")
     parser.add_argument("--out", metavar="report.json", help="report path (default: DIR/report.json)")
     parser.add_argument("--plot", metavar="report.png", help="also draw the per-clip distributions and one clip")
-    return parser
+    parser.set_defaults(func=run)
 
 
 def _check_output(path, flag: str) -> None:
@@ -62,14 +62,15 @@ def _check_output(path, flag: str) -> None:
     check_writable_folder(Path(path).absolute().parent, flag)
 
 
-def run_evaluate(args: argparse.Namespace) -> int:
+def run(args: argparse.Namespace) -> int:
+    """`cinedub evaluate`: check everything first, then score and write the report."""
     from pathlib import Path
 
     try:
         require_extra("eval", why="cinedub evaluate")
-        from .asr import check_recogniser_spec
-        from .report import read_manifest
-        from .speaker import check_speaker_spec
+        from ..evaluation.asr import check_recogniser_spec
+        from ..evaluation.report import read_manifest
+        from ..evaluation.speaker import check_speaker_spec
 
         metrics = tuple(m.strip() for m in args.metrics.split(",") if m.strip())
         unknown = [m for m in metrics if m not in METRICS]
@@ -82,8 +83,10 @@ def run_evaluate(args: argparse.Namespace) -> int:
             raise FileNotFoundError(f"--generated: no such folder: {generated}")
         rows = read_manifest(args.manifest)
         if not any((generated / f"{row['id']}.wav").is_file() for row in rows):
-            raise ValueError(f"--generated {generated}: no <id>.wav for any of the {len(rows)} manifest ids (e.g. "
-                             f"{rows[0]['id']}.wav)")  # fmt: skip
+            raise ValueError(
+                f"--generated {generated}: no <id>.wav for any of the {len(rows)} manifest ids (e.g. "
+                f"{rows[0]['id']}.wav)"
+            )
         if args.asr != "none":
             check_recogniser_spec(args.asr)
         if args.speaker_encoder != "none":
@@ -95,7 +98,7 @@ def run_evaluate(args: argparse.Namespace) -> int:
         if args.plot:
             _check_output(args.plot, "--plot")
         if args.device != "cpu":
-            from ..cli import check_device
+            from ..utils.torch_utils import check_device
 
             check_device(args.device)
         return _run(args, metrics, out)
@@ -118,9 +121,9 @@ def _run(args: argparse.Namespace, metrics: tuple, out) -> int:
     from tqdm.auto import tqdm
 
     from .._files import write_atomic
-    from .asr import load_recogniser
-    from .report import evaluate, format_table, plot_report
-    from .speaker import load_speaker_encoder
+    from ..evaluation.asr import load_recogniser
+    from ..evaluation.report import evaluate, format_table, plot_report
+    from ..evaluation.speaker import load_speaker_encoder
 
     needs_asr = {"wer", "cpwer"} & set(metrics)
     needs_speaker = {"sim", "cpwer"} & set(metrics)
@@ -132,10 +135,10 @@ def _run(args: argparse.Namespace, metrics: tuple, out) -> int:
     )
     audio_model = None
     if "dist" in metrics and args.audio_model:
-        from .distribution import AudioClassifier
+        from ..evaluation.distribution import AudioClassifier
 
         audio_model = AudioClassifier(args.audio_model, args.device)
-    from .report import read_manifest
+    from ..evaluation.report import read_manifest
 
     total = len(read_manifest(args.manifest))
     with tqdm(total=total, desc="clips", unit="clip", file=sys.stderr) as bar:

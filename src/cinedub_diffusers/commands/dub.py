@@ -1,0 +1,332 @@
+"""`cinedub dub VIDEO`: one video, any length, written as STEM.wav and STEM.dubbed.mp4."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from ._shared import (
+    at_least,
+    check_encoders,
+    feature_options,
+    generation_options,
+    lora_specs,
+    quiet_warnings,
+    text_argument,
+    write_outputs,
+)
+
+EXIT_CODES = (
+    "exit status: 0 written; 1 bad input or a failed run (an `error:` line says which argument and what to do); "
+    "2 bad command line (usage); 130 interrupted (nothing half-written is left)"
+)
+
+
+def register(commands) -> None:
+    """Add `dub` to the `cinedub` subcommand parsers."""
+    parser = commands.add_parser(
+        "dub",
+        parents=[generation_options()],
+        help="dub a video: write <stem>.wav and <stem>.dubbed.mp4",
+        description="Generate the audio of a video clip (speech from a semantic-bundled transcript, sound effects "
+        "from a caption, or both) and mux it into a copy of the video. The input is never modified. Every input is "
+        "checked before the model loads.",
+        epilog=EXIT_CODES,
+    )
+    parser.add_argument(
+        "video",
+        help="the video to dub, of any length (longer than the model's 10 s window: dubbed "
+        "window by window and joined)",
+    )
+    parser.add_argument("--transcript", help="semantic-bundled transcript, e.g. 'A man says: <S>Hi.<E>', or @FILE")
+    parser.add_argument(
+        "--transcript-file",
+        metavar="SUBTITLES",
+        help="the transcript as timed subtitles, scene.srt or scene.vtt (speakers from WebVTT <v Name> "
+        "tags or a NAME: prefix); instead of --transcript",
+    )
+    parser.add_argument(
+        "--speaker-descriptions",
+        metavar='NAME="DESCRIPTION"',
+        action="append",
+        default=[],
+        help='how a speaker of the transcript sounds, e.g. Anna="a woman with a low voice" (repeatable)',
+    )
+    parser.add_argument(
+        "--window-batch",
+        type=at_least(1),
+        default=1,
+        metavar="N",
+        help="long videos: windows generated in one batch (faster on a GPU; voices then carry over from "
+        "earlier batches)",
+    )
+    parser.add_argument(
+        "--max-window-seconds", type=float, metavar="S", help="long videos: the longest window (default: the model's)"
+    )
+    parser.add_argument(
+        "--overlap-seconds", type=float, metavar="S", help="long videos: the crossfade between windows (default 1)"
+    )
+    parser.add_argument(
+        "--words-per-second",
+        type=float,
+        metavar="R",
+        help="long videos: the speaking rate that places transcript lines without times (default 2.5)",
+    )
+    parser.add_argument("--sound-prompt", help="caption of the sound effects, or @FILE")
+    parser.add_argument(
+        "--reference-audio", help="voice(s) to clone: A.wav or A.wav,B.wav (packed into 3 s; at most two are used)"
+    )
+    parser.add_argument(
+        "--clip-features",
+        metavar="NPY",
+        help="precomputed CLIP features [T, 1024] at 8 per second (.npy), with --sync-features: the video frames are "
+        "then not encoded (the video is still muxed)",
+    )
+    parser.add_argument(
+        "--sync-features", metavar="NPY", help="precomputed Synchformer features [T, 768] at 24 per second"
+    )
+    parser.add_argument("--task", choices=["v2a", "v2s", "v2sa"], help="default: inferred from what is given")
+    parser.add_argument(
+        "--out",
+        help="output folder for STEM.wav and STEM.dubbed.mp4 (default: the video's folder); or a file name for the "
+        "dubbed video, NAME.mp4 (.mkv, .webm, .mov: its container), with NAME.wav beside it; or NAME.wav",
+    )
+    parser.add_argument("--overwrite", action="store_true", help="replace existing outputs")
+    parser.set_defaults(func=run)
+
+
+def _dub_outputs(out: str | None, video):
+    """(wav, dubbed video, whether --out named the video file) for `--out`: a folder (STEM.wav, STEM.dubbed.mp4),
+    NAME.mp4 / .mkv / .webm / .mov (NAME.wav beside it), or NAME.wav (NAME.mp4 beside it)."""
+    from pathlib import Path
+
+    if out is not None and not Path(out).is_dir():
+        path, suffix = Path(out), Path(out).suffix.lower()
+        if suffix in (".mp4", ".mkv", ".webm", ".mov"):
+            return path.with_suffix(".wav"), path, True
+        if suffix == ".wav":
+            return path, path.with_suffix(".mp4"), False
+        if suffix in (".m4v", ".avi", ".flv", ".ts", ".mp3", ".flac", ".m4a", ".aac", ".ogg", ".opus"):
+            raise ValueError(
+                f"--out {out}: cinedub writes a WAV and a copy of the video in mp4, mkv, webm or mov; "
+                "give a folder, NAME.mp4 (.mkv, .webm, .mov) or NAME.wav"
+            )
+    folder = Path(out) if out else video.parent
+    return folder / f"{video.stem}.wav", folder / f"{video.stem}.dubbed.mp4", False
+
+
+def run(args: argparse.Namespace) -> int:
+    """`cinedub dub`: check every input, then load the model, dub and write both outputs (or neither)."""
+    from pathlib import Path
+
+    from .._files import check_writable_folder
+    from ..requests import (
+        CLIP_RATE,
+        SYNC_RATE,
+        check_duration,
+        check_features,
+        check_reference_audio,
+        check_video,
+        model_info,
+        resolve_task,
+    )
+    from ..transcript import BundledTranscript, is_no_sound_prompt, is_no_transcript
+
+    long_form = {
+        "window_batch": args.window_batch,
+        "max_window_seconds": args.max_window_seconds,
+        "overlap_seconds": args.overlap_seconds,
+        "words_per_second": args.words_per_second,
+    }
+    # 1. Everything the request points at, before the model loads
+    notes = []
+    try:
+        video = Path(args.video)
+        if not video.is_file():
+            raise FileNotFoundError(f"VIDEO: no such file: {video}")
+        wav_path, mp4_path, named = _dub_outputs(args.out, video)
+        from ..media import choose_dub_container  # the dubbed copy's container, from the input, before the model loads
+
+        if not named:  # the suffix is the container chosen
+            mp4_path = mp4_path.with_suffix(f".{choose_dub_container(video, args.container)}")
+        elif args.container not in ("auto", mp4_path.suffix.lower()[1:]):
+            raise ValueError(f"--container {args.container}: --out names a {mp4_path.suffix} file ({mp4_path})")
+        else:
+            choose_dub_container(video, mp4_path.suffix.lower()[1:])
+        for path in (wav_path, mp4_path):
+            if path.resolve() == video.resolve():
+                raise ValueError(f"--out: {path} is the input video; choose another --out")
+            if path.is_dir():
+                raise ValueError(f"--out: {path} is a folder")
+            if path.exists() and not args.overwrite:
+                raise ValueError(f"{path} exists; pass --overwrite to replace it")
+        check_writable_folder(wav_path.parent, "--out")
+        if args.feature_cache is not None:
+            check_writable_folder(Path(args.feature_cache), "--feature-cache")
+        transcript = text_argument(args.transcript, "transcript")
+        sound_prompt = text_argument(args.sound_prompt, "sound-prompt")
+        segments = _subtitles(args, transcript)
+        has_transcript = segments is not None or not is_no_transcript(transcript)
+        has_prompt = not is_no_sound_prompt(sound_prompt)
+        if has_transcript and segments is None:
+            try:
+                BundledTranscript.parse(transcript)
+            except ValueError as error:
+                raise ValueError(f"--transcript: {error}") from None
+        task = resolve_task(has_transcript, has_prompt, args.task, "--transcript", "--sound-prompt")
+        info = model_info(args.model)
+        if (args.clip_features is None) != (args.sync_features is None):
+            raise ValueError(
+                "--clip-features and --sync-features go together: give both, or neither to encode the video"
+            )
+        clip = sync = None
+        if args.clip_features is not None:
+            clip = check_features(args.clip_features, None, CLIP_RATE, info.clip_embed_dim, "--clip-features", "CLIP")
+            sync = check_features(
+                args.sync_features, None, SYNC_RATE, info.sync_embed_dim, "--sync-features", "Synchformer"
+            )
+        check_encoders(info, has_transcript, has_prompt, clip is None, " (or pass precomputed features)")
+        clip_info = check_video(video, "VIDEO")
+        windowed = clip is None and _fits_windows(info.window_seconds)  # frames are read window by window
+        check_duration(
+            clip_info.duration,
+            clip_info.fps,
+            None if windowed else info.window_seconds,
+            "VIDEO",
+            needs_frames=clip is None,
+        )
+        descriptions = _plan_long_form(
+            args,
+            clip_info,
+            info.window_seconds,
+            transcript if segments is None else segments,
+            task,
+            windowed,
+            long_form,
+        )
+        for feature, flag in ((clip, "--clip-features"), (sync, "--sync-features")):
+            if feature is not None and abs(feature.seconds - clip_info.duration) > 0.5:
+                notes.append(
+                    f"{flag}: {feature.path} covers {feature.seconds:.2f} s of a {clip_info.duration:.2f} s clip"
+                )
+        references = [r.strip() for r in (args.reference_audio or "").split(",") if r.strip()]
+        for reference in references:
+            if not Path(reference).is_file():
+                raise FileNotFoundError(f"--reference-audio: no such file: {reference}")
+        if references:
+            references, warnings = check_reference_audio(references, "--reference-audio")
+            notes += warnings
+        reference_audio = None if not references else references[0] if len(references) == 1 else references
+        loras = lora_specs(args)
+        from ..utils.torch_utils import check_device
+
+        check_device(args.device)  # last: it imports torch (seconds), the checks above need not
+    except (ValueError, FileNotFoundError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 1
+    for note in notes:
+        print(f"warning: {note}", file=sys.stderr)
+
+    # 2. The model, then the outputs
+    try:
+        import torch
+
+        from ..pipelines.loading import load_pipeline
+
+        pipe = load_pipeline(args.model, args.device, args.dtype, loras)
+        with quiet_warnings(args.model):
+            out = pipe(
+                video=str(video) if clip is None else None,
+                clip_embeds=None if clip is None else [clip.load()],
+                sync_embeds=None if sync is None else [sync.load()],
+                duration=None if clip is None else clip_info.duration,
+                transcript=transcript if segments is None else segments,
+                speaker_descriptions=descriptions or None,
+                **long_form,
+                audio_prompt=sound_prompt,
+                reference_audio=reference_audio,
+                task=task,
+                num_inference_steps=args.steps,
+                guidance_scale=args.guidance,
+                crop=args.crop,
+                generator=torch.Generator().manual_seed(args.seed),
+                **feature_options(args),
+            )
+        write_outputs(
+            video, out.audios[0][0], out.sample_rate, wav_path, mp4_path, None if clip is None else clip_info.duration
+        )
+    except (ValueError, FileNotFoundError, RuntimeError, OSError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 1
+    print(f"wrote {wav_path}\nwrote {mp4_path}")
+    return 0
+
+
+def _subtitles(args: argparse.Namespace, transcript: str | None) -> list | None:
+    """The segments of --transcript-file (None without one)."""
+    if args.transcript_file is None:
+        return None
+    if transcript is not None:
+        raise ValueError("--transcript and --transcript-file: give one of them")
+    from ..longform import read_subtitles
+
+    return read_subtitles(args.transcript_file, "--transcript-file")
+
+
+def _fits_windows(window: float) -> bool:
+    from ..longform import MIN_WINDOW_SECONDS
+
+    return window >= 2 * MIN_WINDOW_SECONDS
+
+
+def _plan_long_form(args, clip_info, window: float, transcript, task: str, windowed: bool, options: dict) -> dict:
+    """Check a long video's plan before the model loads (the windows fit the segments, the described speakers
+    speak); return --speaker-descriptions as a dict."""
+    from ..longform import (
+        DEFAULT_OVERLAP_SECONDS,
+        WORDS_PER_SECOND,
+        place_segments,
+        plan_windows,
+        speaker_key,
+        to_segments,
+    )
+
+    descriptions = {}
+    for item in args.speaker_descriptions:
+        name, equals, text = item.partition("=")
+        if not equals or not name.strip() or not text.strip():
+            raise ValueError(f'--speaker-descriptions {item!r}: give NAME="a description", e.g. Anna="a woman"')
+        descriptions[name.strip()] = text.strip()
+    chosen = [f"--{k.replace('_', '-')}" for k, v in options.items() if v not in (None, 1)]
+    chosen += ["--speaker-descriptions"] if descriptions else []
+    chosen += [] if isinstance(transcript, str | None) else ["--transcript-file"]
+    long = clip_info.duration > window + 1 / clip_info.fps + 1e-6 or not isinstance(transcript, str | None)
+    if not windowed:
+        if chosen:
+            raise ValueError(f"{chosen[0]}: long-video options need the video's frames (leave out --clip-features)")
+        return descriptions
+    if not (long or chosen):
+        return descriptions
+    if args.feature_cache is not None:
+        raise ValueError("--feature-cache: not used for videos longer than the model's window; leave it out")
+    max_window = window if args.max_window_seconds is None else args.max_window_seconds
+    if max_window > window:
+        raise ValueError(f"--max-window-seconds {max_window:g}: the model generates {window:g} s at a time")
+    overlap = DEFAULT_OVERLAP_SECONDS if args.overlap_seconds is None else args.overlap_seconds
+    rate = WORDS_PER_SECOND if args.words_per_second is None else args.words_per_second
+    if not rate > 0:
+        raise ValueError(f"--words-per-second must be positive, got {args.words_per_second:g}")
+    segments = [] if task == "v2a" else place_segments(to_segments(transcript), clip_info.duration, rate)
+    try:
+        plan_windows(clip_info.duration, segments, max_window, overlap)
+    except ValueError as error:
+        flags = {"`max_window_seconds`": "--max-window-seconds", "`overlap_seconds`": "--overlap-seconds"}
+        message = str(error)
+        for name, flag in flags.items():
+            message = message.replace(name, flag)
+        raise ValueError(f"VIDEO: {message}") from None
+    speakers = {speaker_key(s) for s in segments}
+    unknown = sorted(k for k in descriptions if k not in speakers)
+    if unknown:
+        raise ValueError(f"--speaker-descriptions: {', '.join(unknown)} speak(s) no segment of the transcript")
+    return descriptions
