@@ -1,6 +1,6 @@
 """How close each diffusers scheduler comes to one solution on the CineDub model: a table.
 
-From one initial noise and one request, without CFG, each scheduler (built with `scheduler_for(cls, config)`) runs
+From one initial noise and one request, without CFG, each scheduler (`cls.from_config(released config)`, the idiom) runs
 `--steps` steps; the table gives max |x - x_ref| / max |x_ref| of its final latents against `--reference-steps` steps
 of the deterministic EDM DPM-Solver++(2M) (the released sampler's ODE), and the std ratio to the reference (the
 stochastic samplers draw other samples: their std shows whether they keep the scale).
@@ -38,7 +38,6 @@ from diffusers import (
 from cinedub_diffusers.pipelines.pipeline_cinedub import (
     released_ode_scheduler_config,
     released_scheduler_config,
-    scheduler_for,
 )
 from cinedub_diffusers.testing import tiny_pipeline
 
@@ -89,7 +88,8 @@ def main() -> None:
           "| std ratio | seconds |")  # fmt: skip
     print("|---|---|---|---|")
     for name, cls, overrides in SCHEDULERS:
-        pipe.scheduler = scheduler_for(cls, released_scheduler_config(), **overrides)
+        released = CosineDPMSolverMultistepScheduler(**released_scheduler_config())
+        pipe.scheduler = cls.from_config(released.config, **overrides)
         start = time.perf_counter()
         x = pipe(**request, latents=noise, num_inference_steps=args.steps, generator=torch.Generator().manual_seed(1))
         x = x.audios

@@ -11,6 +11,7 @@ the model-offload / xformers / multi-accelerator tests (no accelerator in CI).
 """
 
 import copy
+import logging
 
 import numpy as np
 import pytest
@@ -202,8 +203,12 @@ def test_a_callback_can_edit_the_condition_tensors(pipe):
         return {"transcript_context": torch.zeros_like(kw["transcript_context"])} if i == 0 else {}
 
     plain = pipe(**_inputs(pipe), generator=torch.Generator().manual_seed(0)).audios
-    edited = pipe(**_inputs(pipe), generator=torch.Generator().manual_seed(0), callback_on_step_end=drop_transcript,
-                  callback_on_step_end_tensor_inputs=["transcript_context"]).audios  # fmt: skip
+    edited = pipe(
+        **_inputs(pipe),
+        generator=torch.Generator().manual_seed(0),
+        callback_on_step_end=drop_transcript,
+        callback_on_step_end_tensor_inputs=["transcript_context"],
+    ).audios
     assert not np.allclose(plain, edited, atol=1e-4)
 
 
@@ -258,8 +263,10 @@ def full_pipe():
 def test_bad_arguments_are_reported_before_any_encoder_runs(full_pipe, tmp_path, override, message):
     video = make_test_video(tmp_path / "clip.mp4", seconds=1.0)
     calls = []
-    hooks = [getattr(full_pipe, name).register_forward_pre_hook(lambda *a, name=name: calls.append(name))
-             for name in ("video_encoder", "image_encoder", "text_encoder")]  # fmt: skip
+    hooks = [
+        getattr(full_pipe, name).register_forward_pre_hook(lambda *a, name=name: calls.append(name))
+        for name in ("video_encoder", "image_encoder", "text_encoder")
+    ]
     try:
         with pytest.raises(ValueError, match=message):
             full_pipe(**{"video": str(video), "transcript": "A man says: <S>hi<E>", **override})
@@ -305,8 +312,9 @@ def test_save_load_with_a_variant_and_without_optional_components(pipe, tmp_path
 
 def test_dtype_dict_alias_and_to(pipe, tmp_path):
     pipe.save_pretrained(tmp_path / "p")
-    mixed = CineDubPipeline.from_pretrained(tmp_path / "p", dtype={"transformer": torch.bfloat16,
-                                                                          "default": torch.float32})  # fmt: skip
+    mixed = CineDubPipeline.from_pretrained(
+        tmp_path / "p", dtype={"transformer": torch.bfloat16, "default": torch.float32}
+    )
     assert mixed.transformer.dtype == torch.bfloat16 and mixed.vae.dtype == torch.float32
     mixed.set_progress_bar_config(disable=True)
     audio = mixed(**_inputs(mixed), generator=torch.Generator().manual_seed(0)).audios
@@ -356,8 +364,9 @@ def _run_with(pipe, scheduler, noise, inputs) -> torch.Tensor:
     released = pipe.scheduler
     pipe.scheduler = scheduler
     try:
-        return pipe(**{**inputs, "num_inference_steps": STEPS}, latents=noise,
-                    generator=torch.Generator().manual_seed(1)).audios  # fmt: skip
+        return pipe(
+            **{**inputs, "num_inference_steps": STEPS}, latents=noise, generator=torch.Generator().manual_seed(1)
+        ).audios
     finally:
         pipe.scheduler = released
 
@@ -366,7 +375,7 @@ def _run_with(pipe, scheduler, noise, inputs) -> torch.Tensor:
 def test_deterministic_schedulers_converge_to_the_same_solution(pipe, scheduler_reference, scheduler_cls):
     noise, inputs, solution = scheduler_reference
     tolerance, overrides = DETERMINISTIC[scheduler_cls]
-    x = _run_with(pipe, scheduler_for(scheduler_cls, pipe.scheduler.config, **overrides), noise, inputs)
+    x = _run_with(pipe, scheduler_cls.from_config(pipe.scheduler.config, **overrides), noise, inputs)  # the idiom
     error = ((x - solution).abs().max() / solution.abs().max()).item()
     assert error < tolerance, f"{scheduler_cls.__name__} {overrides}: {error:.2e}"
 
@@ -378,22 +387,76 @@ def released_sde_sample(pipe, scheduler_reference) -> torch.Tensor:
 
 
 @pytest.mark.parametrize("scheduler_cls", STOCHASTIC, ids=lambda c: c.__name__)
-def test_stochastic_schedulers_keep_the_scale_of_the_released_sampler(pipe, scheduler_reference, released_sde_sample,
-                                                                      scheduler_cls):  # fmt: skip
+def test_stochastic_schedulers_keep_the_scale_of_the_released_sampler(
+    pipe, scheduler_reference, released_sde_sample, scheduler_cls
+):
     """Measured std ratios to the released DPM-Solver++(2M) SDE: DDPM 0.80, Euler ancestral 0.80, KDPM2 ancestral
     1.00, DPM-Solver SDE 0.96 (before the fix the multistep solvers exploded to 1e5 and DDPM clipped to 1)."""
     noise, inputs, _ = scheduler_reference
-    x = _run_with(pipe, scheduler_for(scheduler_cls, pipe.scheduler.config), noise, inputs)
+    x = _run_with(pipe, scheduler_cls.from_config(pipe.scheduler.config), noise, inputs)
     assert torch.isfinite(x).all()
     assert 0.6 < (x.std() / released_sde_sample.std()).item() < 1.5
     assert x.abs().max() > 1.5  # not clipped to [-1, 1]
 
 
-def test_ddim_and_ddpm_from_the_pipeline_config_are_configured_for_the_model(pipe):
-    for cls in (DDIMScheduler, DDPMScheduler):
-        scheduler = scheduler_for(cls, pipe.scheduler.config)
-        assert scheduler.config.prediction_type == "v_prediction" and scheduler.config.clip_sample is False
-        assert scheduler.config.beta_schedule == "squaredcos_cap_v2"
+@pytest.mark.parametrize("scheduler_cls", [*DETERMINISTIC, *STOCHASTIC], ids=lambda c: c.__name__)
+def test_the_plain_from_config_idiom_builds_every_scheduler_for_the_model(pipe, scheduler_cls):
+    """`pipe.scheduler = X.from_config(pipe.scheduler.config)` gives what `scheduler_for` gives: the cosine betas,
+    v-prediction, no clipping (DDIM / DDPM sampled at 0.2 of the scale before)."""
+    released = pipe.scheduler
+    try:
+        pipe.scheduler = scheduler_cls.from_config(released.config)
+        expected = scheduler_for(scheduler_cls, released.config)
+        assert type(pipe.scheduler) is scheduler_cls
+        for key in ("beta_schedule", "prediction_type", "clip_sample", "thresholding", "timestep_spacing"):
+            assert pipe.scheduler.config.get(key) == expected.config.get(key), key
+        if hasattr(expected, "alphas_cumprod"):
+            assert torch.equal(pipe.scheduler.alphas_cumprod, expected.alphas_cumprod)
+    finally:
+        pipe.scheduler = released
+
+
+def test_a_scheduler_setting_the_caller_chose_is_kept(pipe):
+    released = pipe.scheduler
+    try:
+        pipe.scheduler = DDIMScheduler.from_config(released.config, beta_schedule="linear", clip_sample=True)
+        assert pipe.scheduler.config.beta_schedule == "linear" and pipe.scheduler.config.clip_sample is True
+        assert pipe.scheduler.config.timestep_spacing == "trailing"  # left at the class default: fixed
+        explicit = DDPMScheduler(
+            beta_schedule="squaredcos_cap_v2",
+            clip_sample=False,
+            prediction_type="v_prediction",
+            timestep_spacing="leading",
+        )
+        pipe.scheduler = explicit
+        assert pipe.scheduler is explicit  # nothing defaulted that matters: the very object
+    finally:
+        pipe.scheduler = released
+
+
+def test_a_pipeline_saved_with_ddim_loads_it_unchanged_and_without_warnings(pipe, tmp_path, caplog):
+    released = pipe.scheduler
+    try:
+        pipe.scheduler = DDIMScheduler.from_config(released.config)
+        pipe.save_pretrained(tmp_path / "ddim")
+    finally:
+        pipe.scheduler = released
+    diffusers_logger = logging.getLogger("diffusers")  # it does not propagate to the root logger caplog watches
+    diffusers_logger.addHandler(caplog.handler)
+    try:
+        with caplog.at_level(logging.WARNING, logger="diffusers"):
+            loaded = CineDubPipeline.from_pretrained(tmp_path / "ddim")
+            ddim_config = loaded.scheduler.config
+            loaded.scheduler = DDPMScheduler.from_config(ddim_config)
+            loaded.scheduler = CosineDPMSolverMultistepScheduler.from_config(ddim_config)  # and back
+            CosineDPMSolverMultistepScheduler.from_config({**released.config, "clip_sample": False})  # the check works
+    finally:
+        diffusers_logger.removeHandler(caplog.handler)
+    unexpected = [r.getMessage() for r in caplog.records if "not expected" in r.getMessage()]
+    assert len(unexpected) == 1 and "'clip_sample': False" in unexpected[0], unexpected
+    ddim = CineDubPipeline.from_pretrained(tmp_path / "ddim").scheduler
+    assert isinstance(ddim, DDIMScheduler)
+    assert (ddim.config.beta_schedule, ddim.config.clip_sample) == ("squaredcos_cap_v2", False)
 
 
 def test_a_transformer_cache_runs_in_the_pipeline_and_skips_blocks(converted):

@@ -86,22 +86,43 @@ VP_SCHEDULER_OVERRIDES = {
 
 
 def scheduler_for(scheduler_cls, config: dict | None = None, **overrides):
-    """A diffusers scheduler of class `scheduler_cls` configured for CineDub.
+    """A diffusers scheduler of class `scheduler_cls` configured for CineDub: `config`, with the keys of
+    `VP_SCHEDULER_OVERRIDES` that the class accepts (the cosine schedule, v-prediction, no clipping), "trailing" spacing
+    where the class defaults to "leading" (so the first step starts at full noise), then `overrides`.
 
-    `XScheduler.from_config(pipe.scheduler.config)` carries over `prediction_type="v_prediction"` but not the schedule:
-    a discrete scheduler (DDPM, DDIM, PNDM, Euler, LMS, Heun, DPM-Solver, UniPC, DEIS, ...) then falls back to its
-    default linear betas (sigma_max 157 instead of the model's 1000) and DDPM/DDIM clip the sample to [-1, 1]. This
-    sets the keys of `VP_SCHEDULER_OVERRIDES` that the class accepts (the cosine schedule, v-prediction, no clipping),
-    "trailing" spacing where the class defaults to "leading" (so the first step starts at full noise), then
-    `overrides`.
-
-        pipe.scheduler = scheduler_for(DDIMScheduler, pipe.scheduler.config)
+    The pipeline applies this itself to a scheduler it is given (see `vp_scheduler`), so the diffusers idiom
+    `pipe.scheduler = DDIMScheduler.from_config(pipe.scheduler.config)` needs no helper.
     """
     parameters = inspect.signature(scheduler_cls.__init__).parameters
     settings = {**dict(config or {}), **{k: v for k, v in VP_SCHEDULER_OVERRIDES.items() if k in parameters}}
     if "timestep_spacing" in parameters and parameters["timestep_spacing"].default == "leading":
         settings["timestep_spacing"] = "trailing"
     return scheduler_cls.from_config({k: v for k, v in settings.items() if k in parameters}, **overrides)
+
+
+def vp_scheduler(scheduler):
+    """`scheduler`, or the same class rebuilt for the model's schedule where its config left a key of
+    `VP_SCHEDULER_OVERRIDES` (or a "leading" `timestep_spacing`) at the class default.
+
+    `XScheduler.from_config(pipe.scheduler.config)` carries over `prediction_type="v_prediction"` but not the schedule:
+    the released sampler is parameterised by sigmas, so a discrete scheduler (DDPM, DDIM, PNDM, Euler, ...) falls back
+    to its default linear betas (sigma_max 157 instead of 1000), and DDPM/DDIM clip the sample to [-1, 1] (0.2 of the
+    right scale). Keys the caller set are kept (diffusers records the defaulted ones in `_use_default_values`).
+    """
+    config = getattr(scheduler, "config", None)
+    defaulted = set(getattr(config, "_use_default_values", None) or ())
+    if not defaulted:
+        return scheduler
+    parameters = inspect.signature(type(scheduler).__init__).parameters
+    fixes = {k: v for k, v in VP_SCHEDULER_OVERRIDES.items() if k in defaulted and k in parameters}
+    if "timestep_spacing" in defaulted and "timestep_spacing" in parameters:
+        if parameters["timestep_spacing"].default == "leading":
+            fixes["timestep_spacing"] = "trailing"
+    fixes = {k: v for k, v in fixes.items() if config.get(k) != v}
+    if not fixes:
+        return scheduler
+    kept = {k: v for k, v in config.items() if k != "_use_default_values" and k not in defaulted}
+    return type(scheduler).from_config({**kept, **fixes})
 
 
 def model_time(sigma: torch.Tensor) -> torch.Tensor:
@@ -135,8 +156,9 @@ class CineDubPipeline(DiffusionPipeline, CineDubLoraLoaderMixin):
     Components:
         vae (`AutoencoderOobleck`): 16 kHz mono waveform VAE.
         transformer (`CineDubTransformer1DModel`): the DiT with its condition embedder.
-        scheduler: any diffusers scheduler; the released sampler is `CosineDPMSolverMultistepScheduler`. Build others
-            with `scheduler_for(XScheduler, pipe.scheduler.config)`.
+        scheduler: any diffusers scheduler; the released sampler is `CosineDPMSolverMultistepScheduler`. Swap it the
+            diffusers way, `pipe.scheduler = XScheduler.from_config(pipe.scheduler.config)`: a discrete scheduler whose
+            config leaves the schedule at its class defaults is rebuilt for the model's (`vp_scheduler`).
         text_encoder / tokenizer: T5Gemma encoder for the transcript.
         audio_text_encoder / audio_tokenizer: flan-T5 encoder for the sound prompt.
         image_encoder / video_encoder: CLIP and Synchformer towers (optional when features are passed).
@@ -154,6 +176,11 @@ class CineDubPipeline(DiffusionPipeline, CineDubLoraLoaderMixin):
         "video_encoder",
     ]
     _callback_tensor_inputs = ["latents", *CONDITION_TENSORS]
+
+    def __setattr__(self, name: str, value) -> None:
+        if name == "scheduler" and value is not None:  # `pipe.scheduler = X.from_config(...)` and register_modules
+            value = vp_scheduler(value)
+        super().__setattr__(name, value)
 
     def __init__(
         self,
