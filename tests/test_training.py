@@ -3,6 +3,7 @@ real (a few steps of each stage, exact resume, two processes against one, the ou
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import subprocess
@@ -23,6 +24,7 @@ from cinedub_diffusers.testing import tiny_pipeline
 from cinedub_diffusers.training_utils import (
     CONDITION_GROUPS,
     CineDubTrainingObjective,
+    EpochSampler,
     FeatureDataset,
     ObjectiveConfig,
     choose_task,
@@ -32,6 +34,7 @@ from cinedub_diffusers.training_utils import (
     parse_probs,
     row_generator,
     stage_tasks,
+    usable_rows,
     v_objective,
 )
 
@@ -58,15 +61,39 @@ def data(tmp_path_factory) -> dict[str, Path]:
     pipe_dir = root / "tiny"
     tiny_pipeline().save_pretrained(pipe_dir)
     features = root / "features"
-    _run("precompute_features", "--manifest", str(manifest), "--pretrained_model_name_or_path", str(pipe_dir),
-         "--output_dir", str(features), "--rows_per_shard", "3")  # fmt: skip
+    _run(
+        "precompute_features",
+        "--manifest",
+        str(manifest),
+        "--pretrained_model_name_or_path",
+        str(pipe_dir),
+        "--output_dir",
+        str(features),
+        "--rows_per_shard",
+        "3",
+    )
     return {"root": root, "manifest": manifest, "pipe": pipe_dir, "features": features}
 
 
 def _train(data, output: Path, *extra: str, stage: str = "linguistic", base: Path | None = None) -> Path:
-    _run("train_cinedub", "--pretrained_model_name_or_path", str(base or data["pipe"]),
-         "--train_data_dir", str(data["features"]), "--output_dir", str(output), "--stage", stage,
-         "--train_batch_size", "2", "--learning_rate", "1e-3", "--num_validation_rows", "0", *extra)  # fmt: skip
+    _run(
+        "train_cinedub",
+        "--pretrained_model_name_or_path",
+        str(base or data["pipe"]),
+        "--train_data_dir",
+        str(data["features"]),
+        "--output_dir",
+        str(output),
+        "--stage",
+        stage,
+        "--train_batch_size",
+        "2",
+        "--learning_rate",
+        "1e-3",
+        "--num_validation_rows",
+        "0",
+        *extra,
+    )
     return output
 
 
@@ -139,8 +166,9 @@ def test_prepended_reference_tokens_are_not_in_the_prediction(data):
     loss, row_losses, tasks = objective([row], epoch=0)
     assert tasks[0] in ("v2s", "v2sa") and torch.isfinite(loss)
     frames = pipe.transformer.config.sample_frames
-    conditions = pipe.transformer.embed_conditions(clip_embeds=[row["clip_embeds"]], sync_embeds=[row["sync_embeds"]],
-                                                   seconds_total=torch.tensor([3.0]))  # fmt: skip
+    conditions = pipe.transformer.embed_conditions(
+        clip_embeds=[row["clip_embeds"]], sync_embeds=[row["sync_embeds"]], seconds_total=torch.tensor([3.0])
+    )
     conditions.reference_latents = row["reference_mean"][None]
     out = pipe.transformer(torch.zeros(1, 4, frames), torch.tensor([0.5]), conditions).sample
     assert out.shape == (1, 4, frames)
@@ -167,10 +195,13 @@ def test_mix_at_snr_sets_the_power_ratio_and_never_clips():
 META = {
     "v2a": {"latents": ["sfx", "wav"], "has_transcript": False, "has_prompt": True},
     "v2s": {"latents": ["speech", "wav"], "has_transcript": True, "has_prompt": False},
-    "v2sa": {"latents": ["mix_snr-5", "mix_snr0", "mix_snr10", "sfx", "speech", "wav"], "has_transcript": True,
-             "has_prompt": True},
+    "v2sa": {
+        "latents": ["mix_snr-5", "mix_snr0", "mix_snr10", "sfx", "speech", "wav"],
+        "has_transcript": True,
+        "has_prompt": True,
+    },
     "speech_wav_only": {"latents": ["wav"], "has_transcript": True, "has_prompt": False},
-}  # fmt: skip
+}
 
 
 def test_each_stage_routes_the_tasks_a_row_supports():
@@ -192,8 +223,9 @@ def test_task_draws_follow_task_probs():
     for task, p in probs.items():
         share = draws.count(task) / len(draws)
         assert abs(share - p) < 4 * (p * (1 - p) / len(draws)) ** 0.5, (task, share)
-    only_speech = [choose_task(META["v2sa"], "linguistic", {"v2s": 1.0}, (-5, 10), row_generator(0, 0, i))[0]
-                   for i in range(50)]  # fmt: skip
+    only_speech = [
+        choose_task(META["v2sa"], "linguistic", {"v2s": 1.0}, (-5, 10), row_generator(0, 0, i))[0] for i in range(50)
+    ]
     assert set(only_speech) == {"v2s"}
 
 
@@ -201,8 +233,10 @@ def test_condition_dropout_rates_and_the_null_they_drop_to(data):
     pipe = CineDubPipeline.from_pretrained(data["pipe"])
     probs = {"audio": 0.3, "transcript": 0.1, "sync": 0.5, "reference": 0.0}
     objective = CineDubTrainingObjective(pipe.transformer, ObjectiveConfig(dropout_probs=probs), pipe.window_seconds)
-    row = {"meta": {**META["v2sa"], "row": 0}, **{f"{n}_{s}": torch.zeros(4, 75) for n in META["v2sa"]["latents"]
-                                                    for s in ("mean", "std")}}  # fmt: skip
+    row = {
+        "meta": {**META["v2sa"], "row": 0},
+        **{f"{n}_{s}": torch.zeros(4, 75) for n in META["v2sa"]["latents"] for s in ("mean", "std")},
+    }
     n = 4000
     draws = [objective.draw({**row, "meta": {**row["meta"], "row": i}}, epoch=0)["dropped"] for i in range(n)]
     for group in CONDITION_GROUPS:
@@ -217,9 +251,14 @@ def test_condition_dropout_rates_and_the_null_they_drop_to(data):
         seconds_total=torch.tensor([2.0, 3.0, 4.0]),
     )
     conditions.reference_latents = torch.randn(3, 4, 75, generator=generator)
-    dropped = drop_conditions(conditions, {"audio": torch.tensor([True, False, False]),
-                                           "sync": torch.tensor([False, True, True]),
-                                           "reference": torch.tensor([False, False, True])})  # fmt: skip
+    dropped = drop_conditions(
+        conditions,
+        {
+            "audio": torch.tensor([True, False, False]),
+            "sync": torch.tensor([False, True, True]),
+            "reference": torch.tensor([False, False, True]),
+        },
+    )
     null = conditions.null()
     assert torch.equal(dropped.audio_context[0], null.audio_context[0]) and dropped.audio_context[0].abs().sum() == 0
     assert torch.equal(dropped.audio_context[1:], conditions.audio_context[1:])
@@ -232,8 +271,11 @@ def test_condition_dropout_rates_and_the_null_they_drop_to(data):
 
 
 def test_parse_probs_reads_pairs_and_refuses_unknown_keys():
-    assert parse_probs("v2a=0.3,v2s=0.7", ("v2a", "v2s", "v2sa"), "--task_probs") == {"v2a": 0.3, "v2s": 0.7,
-                                                                                      "v2sa": 0.0}  # fmt: skip
+    assert parse_probs("v2a=0.3,v2s=0.7", ("v2a", "v2s", "v2sa"), "--task_probs") == {
+        "v2a": 0.3,
+        "v2s": 0.7,
+        "v2sa": 0.0,
+    }
     assert parse_probs("0.2", CONDITION_GROUPS, "--condition_dropout_prob") == dict.fromkeys(CONDITION_GROUPS, 0.2)
     with pytest.raises(ValueError, match="--task_probs: unknown keys \\['v2x'\\]"):
         parse_probs("v2x=1", ("v2a", "v2s", "v2sa"), "--task_probs")
@@ -284,8 +326,17 @@ def test_precompute_resumes_keeping_finished_shards(data, tmp_path):
         (features / shard.name).write_bytes(shard.read_bytes())
     (features / "shard-00001.safetensors").unlink()
     kept = (features / "shard-00000.safetensors").stat().st_mtime_ns
-    _run("precompute_features", "--manifest", str(data["manifest"]), "--pretrained_model_name_or_path",
-         str(data["pipe"]), "--output_dir", str(features), "--rows_per_shard", "3")  # fmt: skip
+    _run(
+        "precompute_features",
+        "--manifest",
+        str(data["manifest"]),
+        "--pretrained_model_name_or_path",
+        str(data["pipe"]),
+        "--output_dir",
+        str(features),
+        "--rows_per_shard",
+        "3",
+    )
     assert (features / "shard-00000.safetensors").stat().st_mtime_ns == kept
     assert (features / "index.jsonl").read_text() == (data["features"] / "index.jsonl").read_text()
     assert (
@@ -320,11 +371,32 @@ def curriculum(data) -> dict[str, Path]:
     """Stage 1 (ambient) from random weights of a config, then stage 2 (linguistic) from its output."""
     config = data["root"] / "transformer.json"
     config.write_text(json.dumps({**dict(tiny_pipeline().transformer.config), "num_layers": 1}))
-    stage1 = _train(data, data["root"] / "stage1", "--transformer_config", str(config), "--max_train_steps", "3",
-                    "--meta_token_learning_rate", "1e-2", stage="ambient")  # fmt: skip
-    stage2 = _train(data, data["root"] / "stage2", "--max_train_steps", "4", "--task_probs", "v2a=0.2,v2s=0.5,v2sa=0.3",
-                    "--validation_steps", "4", "--num_validation_rows", "2", "--validation_inference_steps", "2",
-                    base=stage1)  # fmt: skip
+    stage1 = _train(
+        data,
+        data["root"] / "stage1",
+        "--transformer_config",
+        str(config),
+        "--max_train_steps",
+        "3",
+        "--meta_token_learning_rate",
+        "1e-2",
+        stage="ambient",
+    )
+    stage2 = _train(
+        data,
+        data["root"] / "stage2",
+        "--max_train_steps",
+        "4",
+        "--task_probs",
+        "v2a=0.2,v2s=0.5,v2sa=0.3",
+        "--validation_steps",
+        "4",
+        "--num_validation_rows",
+        "2",
+        "--validation_inference_steps",
+        "2",
+        base=stage1,
+    )
     return {"stage1": stage1, "stage2": stage2, "config": config}
 
 
@@ -367,8 +439,19 @@ def test_trained_folder_loads_dubs_and_has_a_model_card(curriculum, data):
 def test_resume_from_checkpoint_continues_bit_for_bit(data, tmp_path):
     """4 steps straight against 2 steps, then `--resume_from_checkpoint latest` to 4: the same weights, to the bit
     (EMA, warmup schedule, optimiser state and the data position mid-epoch included)."""
-    common = ("--checkpointing_steps", "2", "--use_ema", "--ema_decay", "0.9", "--lr_scheduler", "constant_with_warmup",
-              "--lr_warmup_steps", "3", "--task_probs", "v2s=0.5,v2sa=0.5")  # fmt: skip
+    common = (
+        "--checkpointing_steps",
+        "2",
+        "--use_ema",
+        "--ema_decay",
+        "0.9",
+        "--lr_scheduler",
+        "constant_with_warmup",
+        "--lr_warmup_steps",
+        "3",
+        "--task_probs",
+        "v2s=0.5,v2sa=0.5",
+    )
     straight = _train(data, tmp_path / "straight", "--max_train_steps", "4", *common)
     resumed = tmp_path / "resumed"
     _train(data, resumed, "--max_train_steps", "2", *common)
@@ -381,30 +464,82 @@ def test_resume_from_checkpoint_continues_bit_for_bit(data, tmp_path):
 
 
 def test_two_processes_give_the_weights_of_one_with_the_same_global_batch(data, tmp_path):
-    """torchrun with accelerate on the CPU (gloo DDP, 2 x 1 row) against one process (1 x 2 rows): the same losses
-    and weights within 1e-4 after 3 AdamW steps at lr 1e-3 (the all-reduce sums in another order)."""
+    """torchrun with accelerate on the CPU (gloo DDP, 2 x 2 rows) against one process (1 x 4 rows), on a row count that
+    a global batch of 4 does not divide, over 3 epochs: the same losses and weights within 1e-4 after 3 AdamW steps at
+    lr 1e-3 (the all-reduce sums in another order). Before each epoch was cut to whole global batches, accelerate
+    repeated rows to even out the last one on two processes (12 % of the update apart)."""
+    defaults = argparse.Namespace(
+        stage="linguistic", task_probs_dict={"v2a": 0.3, "v2s": 0.4, "v2sa": 0.3}, snr_range=(-5.0, 10.0)
+    )
+    rows = usable_rows(data["features"], defaults)
+    assert len(rows) % 4 and len(rows) < 8, f"{len(rows)} rows: pick a global batch that does not divide them"
     script = str(ROOT / "training" / "train_cinedub.py")
-    common = ["--pretrained_model_name_or_path", str(data["pipe"]), "--train_data_dir", str(data["features"]),
-              "--stage", "linguistic", "--max_train_steps", "3", "--learning_rate", "1e-3", "--num_validation_rows",
-              "0"]  # fmt: skip
+    common = [
+        "--pretrained_model_name_or_path",
+        str(data["pipe"]),
+        "--train_data_dir",
+        str(data["features"]),
+        "--stage",
+        "linguistic",
+        "--max_train_steps",
+        "3",
+        "--learning_rate",
+        "1e-3",
+        "--num_validation_rows",
+        "0",
+    ]
     env = {**os.environ, "ACCELERATE_USE_CPU": "true", "OMP_NUM_THREADS": "1"}
-    _torchrun([script, *common, "--output_dir", str(tmp_path / "two"), "--train_batch_size", "1"], env)
-    _train(data, tmp_path / "one", "--max_train_steps", "3")
-    assert [r["loss"] for r in _log(tmp_path / "two")] == pytest.approx([r["loss"] for r in _log(tmp_path / "one")],
-                                                                        rel=1e-5)  # fmt: skip
+    _torchrun([script, *common, "--output_dir", str(tmp_path / "two"), "--train_batch_size", "2"], env)
+    _run("train_cinedub", *common, "--output_dir", str(tmp_path / "one"), "--train_batch_size", "4")
+    one, two = _log(tmp_path / "one"), _log(tmp_path / "two")
+    assert [r["epoch"] for r in one] == [0, 1, 2] == [r["epoch"] for r in two]  # one global batch an epoch
+    assert [r["loss"] for r in two] == pytest.approx([r["loss"] for r in one], rel=1e-5)
     a, b = _weights(tmp_path / "two"), _weights(tmp_path / "one")
     assert max(float((a[k] - b[k]).abs().max()) for k in a) < 1e-4
 
 
+def test_an_epoch_is_cut_to_whole_global_batches_and_differs_by_epoch():
+    sampler = EpochSampler(7, seed=0, global_batch_size=3)
+    assert len(sampler) == 6
+    first = list(sampler)
+    sampler.epoch = 1
+    second = list(sampler)
+    assert len(first) == len(second) == 6 and len(set(first)) == 6 and first != second
+    assert sorted(EpochSampler(7, seed=0, global_batch_size=8)) == list(range(7))  # smaller than a batch: all rows
+
+
 def test_bad_arguments_fail_clearly(data, tmp_path):
     with pytest.raises(SystemExit):
-        _script("train_cinedub").parse_args(["--pretrained_model_name_or_path", "x", "--train_data_dir", "y",
-                                             "--output_dir", "z", "--stage", "linguistic", "--max_train_steps", "1",
-                                             "--task_probs", "v2x=1"])  # fmt: skip
+        _script("train_cinedub").parse_args(
+            [
+                "--pretrained_model_name_or_path",
+                "x",
+                "--train_data_dir",
+                "y",
+                "--output_dir",
+                "z",
+                "--stage",
+                "linguistic",
+                "--max_train_steps",
+                "1",
+                "--task_probs",
+                "v2x=1",
+            ]
+        )
     with pytest.raises(FileNotFoundError, match="--train_data_dir: .*precompute_features.py"):
-        _run("train_cinedub", "--pretrained_model_name_or_path", str(data["pipe"]), "--train_data_dir",
-             str(tmp_path / "nothing"), "--output_dir", str(tmp_path / "out"), "--stage", "ambient",
-             "--max_train_steps", "1")  # fmt: skip
+        _run(
+            "train_cinedub",
+            "--pretrained_model_name_or_path",
+            str(data["pipe"]),
+            "--train_data_dir",
+            str(tmp_path / "nothing"),
+            "--output_dir",
+            str(tmp_path / "out"),
+            "--stage",
+            "ambient",
+            "--max_train_steps",
+            "1",
+        )
 
 
 def test_an_audio_only_row_gets_masked_video_features(data, tmp_path):
@@ -415,8 +550,15 @@ def test_an_audio_only_row_gets_masked_video_features(data, tmp_path):
     audio_only.update(id="book", trans_cap=row["trans_cap"], text_prompt="clean speech", dur=row["dur"])
     manifest = tmp_path / "audio.jsonl"
     manifest.write_text(json.dumps(audio_only) + "\n")
-    _run("precompute_features", "--manifest", str(manifest), "--pretrained_model_name_or_path", str(data["pipe"]),
-         "--output_dir", str(tmp_path / "features"))  # fmt: skip
+    _run(
+        "precompute_features",
+        "--manifest",
+        str(manifest),
+        "--pretrained_model_name_or_path",
+        str(data["pipe"]),
+        "--output_dir",
+        str(tmp_path / "features"),
+    )
     item = FeatureDataset(tmp_path / "features")[0]
     assert item["meta"]["latents"] == ["speech"] and item["meta"]["dur"] == row["dur"]
     assert item["clip_embeds"].shape == (24, 32) and not item["clip_embeds"].any()
@@ -432,13 +574,28 @@ def test_a_row_without_ref_wav_takes_a_cut_of_another_utterance_of_its_speaker(d
     row = json.loads(data["manifest"].read_text().splitlines()[1])  # a one-speaker v2s row
     rows = []
     for name in ("first", "second"):
-        rows.append({"id": name, "video_path": str(base / row["video_path"]), "trans_cap": row["trans_cap"],
-                     "speech_wav": str(base / row["speech_wav"]), "speaker": "anna", "dur": row["dur"]})  # fmt: skip
+        rows.append(
+            {
+                "id": name,
+                "video_path": str(base / row["video_path"]),
+                "trans_cap": row["trans_cap"],
+                "speech_wav": str(base / row["speech_wav"]),
+                "speaker": "anna",
+                "dur": row["dur"],
+            }
+        )
     rows[1]["speech_wav"] = str(base / row["ref_wav"])  # another utterance of the same voice
     manifest = tmp_path / "m.jsonl"
     manifest.write_text("".join(json.dumps(r) + "\n" for r in rows))
-    _run("precompute_features", "--manifest", str(manifest), "--pretrained_model_name_or_path", str(data["pipe"]),
-         "--output_dir", str(tmp_path / "features"))  # fmt: skip
+    _run(
+        "precompute_features",
+        "--manifest",
+        str(manifest),
+        "--pretrained_model_name_or_path",
+        str(data["pipe"]),
+        "--output_dir",
+        str(tmp_path / "features"),
+    )
     first, second = (FeatureDataset(tmp_path / "features")[i] for i in range(2))
     assert first["meta"]["reference"] == "cut from another utterance"
     np.testing.assert_array_equal(first["reference_wave"].numpy(), pack_single((rows[1]["speech_wav"], 0.0, 3.0)))
@@ -450,9 +607,20 @@ def test_precompute_in_two_processes_writes_what_one_process_writes(data, tmp_pa
     merges the index; the index equals the one-process run's, every tensor within float32 rounding (one thread per
     process here against two in this process: the encoders' sums run in another order)."""
     env = {**os.environ, "ACCELERATE_USE_CPU": "true", "OMP_NUM_THREADS": "1"}
-    _torchrun([str(ROOT / "training" / "precompute_features.py"), "--manifest", str(data["manifest"]),
-               "--pretrained_model_name_or_path", str(data["pipe"]), "--output_dir", str(tmp_path / "two"),
-               "--rows_per_shard", "3"], env)  # fmt: skip
+    _torchrun(
+        [
+            str(ROOT / "training" / "precompute_features.py"),
+            "--manifest",
+            str(data["manifest"]),
+            "--pretrained_model_name_or_path",
+            str(data["pipe"]),
+            "--output_dir",
+            str(tmp_path / "two"),
+            "--rows_per_shard",
+            "3",
+        ],
+        env,
+    )
     assert (tmp_path / "two" / "index.jsonl").read_text() == (data["features"] / "index.jsonl").read_text()
     for shard in sorted(data["features"].glob("shard-*.safetensors")):
         one, two = load_file(str(shard)), load_file(str(tmp_path / "two" / shard.name))
@@ -464,8 +632,16 @@ def test_precompute_in_two_processes_writes_what_one_process_writes(data, tmp_pa
 def test_gradient_accumulation_gives_the_weights_of_the_whole_batch(data, tmp_path):
     """2 micro-batches of 1 row accumulated = 1 batch of 2 rows (the same rows, draws and AdamW steps)."""
     _train(data, tmp_path / "whole", "--max_train_steps", "3")
-    _train(data, tmp_path / "accumulated", "--max_train_steps", "3", "--train_batch_size", "1",
-           "--gradient_accumulation_steps", "2")  # fmt: skip
+    _train(
+        data,
+        tmp_path / "accumulated",
+        "--max_train_steps",
+        "3",
+        "--train_batch_size",
+        "1",
+        "--gradient_accumulation_steps",
+        "2",
+    )
     assert [r["loss"] for r in _log(tmp_path / "accumulated")] == pytest.approx(
         [r["loss"] for r in _log(tmp_path / "whole")], rel=1e-5
     )
@@ -476,11 +652,28 @@ def test_gradient_accumulation_gives_the_weights_of_the_whole_batch(data, tmp_pa
 def test_the_other_flags_run_together(data, tmp_path):
     """The shared-branch ablation (random weights), gradient checkpointing, bf16 autocast, a worker process, the
     learned tokens' own learning rate and a checkpoint limit in one short run."""
-    out = _train(data, tmp_path / "out", "--max_train_steps", "3", "--shared_cross_attention",
-                 "--gradient_checkpointing", "--mixed_precision", "bf16", "--num_workers", "1",
-                 "--meta_token_learning_rate", "1e-2", "--checkpointing_steps", "1", "--checkpoints_total_limit", "2",
-                 "--condition_dropout_prob", "audio=0.5,transcript=0.5,sync=0.5,reference=0.5",
-                 "--timestep_sampling", "logit_normal")  # fmt: skip
+    out = _train(
+        data,
+        tmp_path / "out",
+        "--max_train_steps",
+        "3",
+        "--shared_cross_attention",
+        "--gradient_checkpointing",
+        "--mixed_precision",
+        "bf16",
+        "--num_workers",
+        "1",
+        "--meta_token_learning_rate",
+        "1e-2",
+        "--checkpointing_steps",
+        "1",
+        "--checkpoints_total_limit",
+        "2",
+        "--condition_dropout_prob",
+        "audio=0.5,transcript=0.5,sync=0.5,reference=0.5",
+        "--timestep_sampling",
+        "logit_normal",
+    )
     assert sorted(p.name for p in out.glob("checkpoint-*")) == ["checkpoint-2", "checkpoint-3"]
     assert json.loads((out / "transformer" / "config.json").read_text())["shared_cross_attention"] is True
     assert all(np.isfinite(r["loss"]) for r in _log(out)) and len(_log(out)) == 3

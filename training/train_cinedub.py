@@ -104,7 +104,7 @@ def main(argv: list[str] | None = None) -> int:
         transformer.enable_gradient_checkpointing()
 
     dataset = FeatureDataset(args.train_data_dir, rows=usable_rows(args.train_data_dir, args))
-    sampler = EpochSampler(len(dataset), args.seed)
+    sampler = EpochSampler(len(dataset), args.seed, global_batch_size=args.train_batch_size * accelerator.num_processes)
     dataloader = feature_loader(dataset, sampler, args.train_batch_size, args.num_workers)
     objective = training_objective(transformer, args, window_seconds)
     optimizer, lr_scheduler = make_optimizer(args, transformer, accelerator.num_processes)

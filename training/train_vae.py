@@ -248,7 +248,7 @@ def main(argv: list[str] | None = None) -> int:
     hop = int(np.prod(vae.config.downsampling_ratios))
     crop = math.ceil(args.segment_seconds * SAMPLE_RATE / hop) * hop  # whole latent frames
     dataset = CropDataset(train, crop, args.seed)
-    sampler = EpochSampler(len(dataset), args.seed)
+    sampler = EpochSampler(len(dataset), args.seed, global_batch_size=args.train_batch_size * accelerator.num_processes)
     dataloader = torch.utils.data.DataLoader(dataset, batch_size=args.train_batch_size, sampler=sampler)
     optimizer = torch.optim.AdamW(vae.parameters(), lr=args.learning_rate, betas=(0.8, 0.99))
     lr_scheduler = get_scheduler(

@@ -281,20 +281,29 @@ class FeatureDataset(torch.utils.data.Dataset):
 class EpochSampler(torch.utils.data.Sampler):
     """A shuffled order of the rows per epoch, a function of (seed, epoch) alone: set `.epoch` before iterating.
 
+    With `global_batch_size` (the rows of one optimiser step over all processes: the per-process batch times the
+    process count), each epoch is cut to whole global batches, as `drop_last` does (the rows left out differ from epoch
+    to epoch). So a global batch holds the same rows at any process count: without the cut, accelerate evens out a
+    short last batch by repeating rows on some processes, and two processes trained another model than one. (A data
+    set smaller than one global batch is not cut: its one batch is short.)
+
     It has no `set_epoch`, so accelerate's loaders (which call that with their own iteration count) leave it alone.
     """
 
-    def __init__(self, num_rows: int, seed: int, shuffle: bool = True):
+    def __init__(self, num_rows: int, seed: int, shuffle: bool = True, global_batch_size: int = 1):
         self.num_rows, self.seed, self.shuffle, self.epoch = num_rows, seed, shuffle, 0
+        self.global_batch_size = global_batch_size
 
     def __len__(self) -> int:
-        return self.num_rows
+        if self.num_rows < self.global_batch_size:  # fewer rows than one global batch: every row, one short batch
+            return self.num_rows
+        return self.num_rows - self.num_rows % self.global_batch_size
 
     def __iter__(self):
         if not self.shuffle:
-            return iter(range(self.num_rows))
+            return iter(range(len(self)))
         generator = row_generator(self.seed, self.epoch, -1)
-        return iter(torch.randperm(self.num_rows, generator=generator).tolist())
+        return iter(torch.randperm(self.num_rows, generator=generator)[: len(self)].tolist())
 
 
 def collate_rows(rows: list[dict]) -> list[dict]:
@@ -661,9 +670,13 @@ def usable_rows(feature_dir: str | Path, args: argparse.Namespace, flag: str = "
 def feature_loader(dataset: torch.utils.data.Dataset, sampler, batch_size: int, num_workers: int):
     """A DataLoader of shard rows (lists of dicts, see `collate_rows`) in `sampler`'s order."""
     return torch.utils.data.DataLoader(
-        dataset, batch_size=batch_size, sampler=sampler, collate_fn=collate_rows, num_workers=num_workers,
+        dataset,
+        batch_size=batch_size,
+        sampler=sampler,
+        collate_fn=collate_rows,
+        num_workers=num_workers,
         drop_last=False,
-    )  # fmt: skip
+    )
 
 
 class PriorPreservationDataset(torch.utils.data.Dataset):
@@ -747,9 +760,11 @@ def make_optimizer(args: argparse.Namespace, model: torch.nn.Module, num_process
         parameter_groups(model, args), betas=(args.adam_beta1, args.adam_beta2), eps=args.adam_epsilon
     )
     lr_scheduler = get_scheduler(
-        args.lr_scheduler, optimizer, num_warmup_steps=args.lr_warmup_steps * num_processes,
+        args.lr_scheduler,
+        optimizer,
+        num_warmup_steps=args.lr_warmup_steps * num_processes,
         num_training_steps=args.max_train_steps * num_processes,
-    )  # fmt: skip
+    )
     return optimizer, lr_scheduler
 
 
@@ -792,8 +807,11 @@ def resume_training(accelerator, args: argparse.Namespace) -> int:
     log_path = output_dir / "train_log.jsonl"
     if accelerator.is_main_process:
         output_dir.mkdir(parents=True, exist_ok=True)
-        kept = [line for line in log_path.read_text().splitlines() if json.loads(line)["step"] <= global_step] \
-            if log_path.is_file() and global_step else []  # fmt: skip
+        kept = (
+            [line for line in log_path.read_text().splitlines() if json.loads(line)["step"] <= global_step]
+            if log_path.is_file() and global_step
+            else []
+        )
         log_path.write_text("".join(line + "\n" for line in kept))
     return global_step
 
@@ -831,8 +849,9 @@ def train_loop(
     labels = [*TASKS, *sources]
     first_epoch = global_step // steps_per_epoch
     skip_batches = (global_step % steps_per_epoch) * args.gradient_accumulation_steps
-    bar = tqdm(total=args.max_train_steps, initial=global_step, desc="steps",
-               disable=not accelerator.is_local_main_process)  # fmt: skip
+    bar = tqdm(
+        total=args.max_train_steps, initial=global_step, desc="steps", disable=not accelerator.is_local_main_process
+    )
     sums = torch.zeros(2, len(labels), device=accelerator.device)  # loss sums and row counts per task (and source)
     epoch = first_epoch
     while global_step < args.max_train_steps:
@@ -948,9 +967,14 @@ def validation_wavs(args: argparse.Namespace, accelerator, transformer, vae, sch
     for row in rows:
         meta = row["meta"]
         task, audio = dub_feature_row(
-            pipe, row, stage=args.stage, task_probs=args.task_probs_dict, snr_range=args.snr_range,
-            num_inference_steps=args.validation_inference_steps, seed=args.seed,
-        )  # fmt: skip
+            pipe,
+            row,
+            stage=args.stage,
+            task_probs=args.task_probs_dict,
+            snr_range=args.snr_range,
+            num_inference_steps=args.validation_inference_steps,
+            seed=args.seed,
+        )
         write_wav(folder / f"step-{step:06d}_{meta['id']}_{task}.wav", audio, pipe.sample_rate)
         for tracker in accelerator.trackers:
             if tracker.name == "tensorboard":
