@@ -40,6 +40,13 @@ def test_synth_tiny_is_a_small_complete_pipeline_folder():
     assert "only the CineDub-Synth world" in card.text and "onset_f1" in card.text and "Stage 1 ambient" in card.text
 
 
+def test_the_shipped_configs_name_no_path_of_the_machine_that_built_them():
+    configs = sorted(FOLDER.rglob("*config.json"))
+    assert len(configs) >= 8
+    named = [str(c.relative_to(FOLDER)) for c in configs if "_name_or_path" in json.loads(c.read_text())]
+    assert named == []
+
+
 def test_from_pretrained_on_the_folder_dubs_a_held_out_clip(held_out_clip):
     import torch
 
