@@ -11,6 +11,7 @@ the model-offload / xformers / multi-accelerator tests (no accelerator in CI).
 """
 
 import copy
+import inspect
 import logging
 
 import numpy as np
@@ -41,7 +42,6 @@ from _helpers import ode_sampler, relative_error
 from cinedub_diffusers import CineDubPipeline
 from cinedub_diffusers.pipelines.pipeline_cinedub import (
     released_scheduler_config,
-    scheduler_for,
 )
 from cinedub_diffusers.testing import make_test_video, tiny_pipeline
 
@@ -401,17 +401,29 @@ def test_stochastic_schedulers_keep_the_scale_of_the_released_sampler(
 
 @pytest.mark.parametrize("scheduler_cls", [*DETERMINISTIC, *STOCHASTIC], ids=lambda c: c.__name__)
 def test_the_plain_from_config_idiom_builds_every_scheduler_for_the_model(pipe, scheduler_cls):
-    """`pipe.scheduler = X.from_config(pipe.scheduler.config)` gives what `scheduler_for` gives: the cosine betas,
-    v-prediction, no clipping (DDIM / DDPM sampled at 0.2 of the scale before)."""
+    """`pipe.scheduler = X.from_config(pipe.scheduler.config)` gives the cosine betas, v-prediction, no clipping and a
+    first step at full noise, wherever the class has the setting (DDIM / DDPM sampled at 0.2 of the scale before)."""
+    parameters = inspect.signature(scheduler_cls.__init__).parameters
     released = pipe.scheduler
     try:
         pipe.scheduler = scheduler_cls.from_config(released.config)
-        expected = scheduler_for(scheduler_cls, released.config)
+        config = pipe.scheduler.config
         assert type(pipe.scheduler) is scheduler_cls
-        for key in ("beta_schedule", "prediction_type", "clip_sample", "thresholding", "timestep_spacing"):
-            assert pipe.scheduler.config.get(key) == expected.config.get(key), key
-        if hasattr(expected, "alphas_cumprod"):
-            assert torch.equal(pipe.scheduler.alphas_cumprod, expected.alphas_cumprod)
+        expected = {
+            "beta_schedule": "squaredcos_cap_v2",
+            "prediction_type": "v_prediction",
+            "clip_sample": False,
+            "thresholding": False,
+        }
+        for key, value in expected.items():
+            if key in parameters:
+                assert config[key] == value, key
+        if "timestep_spacing" in parameters:
+            default = parameters["timestep_spacing"].default
+            assert config.timestep_spacing == ("trailing" if default == "leading" else default)
+        if hasattr(pipe.scheduler, "alphas_cumprod"):
+            cosine = scheduler_cls(beta_schedule="squaredcos_cap_v2", num_train_timesteps=config.num_train_timesteps)
+            assert torch.equal(pipe.scheduler.alphas_cumprod, cosine.alphas_cumprod)
     finally:
         pipe.scheduler = released
 

@@ -85,21 +85,6 @@ VP_SCHEDULER_OVERRIDES = {
 }
 
 
-def scheduler_for(scheduler_cls, config: dict | None = None, **overrides):
-    """A diffusers scheduler of class `scheduler_cls` configured for CineDub: `config`, with the keys of
-    `VP_SCHEDULER_OVERRIDES` that the class accepts (the cosine schedule, v-prediction, no clipping), "trailing" spacing
-    where the class defaults to "leading" (so the first step starts at full noise), then `overrides`.
-
-    The pipeline applies this itself to a scheduler it is given (see `vp_scheduler`), so the diffusers idiom
-    `pipe.scheduler = DDIMScheduler.from_config(pipe.scheduler.config)` needs no helper.
-    """
-    parameters = inspect.signature(scheduler_cls.__init__).parameters
-    settings = {**dict(config or {}), **{k: v for k, v in VP_SCHEDULER_OVERRIDES.items() if k in parameters}}
-    if "timestep_spacing" in parameters and parameters["timestep_spacing"].default == "leading":
-        settings["timestep_spacing"] = "trailing"
-    return scheduler_cls.from_config({k: v for k, v in settings.items() if k in parameters}, **overrides)
-
-
 def vp_scheduler(scheduler):
     """`scheduler`, or the same class rebuilt for the model's schedule where its config left a key of
     `VP_SCHEDULER_OVERRIDES` (or a "leading" `timestep_spacing`) at the class default.
@@ -107,18 +92,16 @@ def vp_scheduler(scheduler):
     `XScheduler.from_config(pipe.scheduler.config)` carries over `prediction_type="v_prediction"` but not the schedule:
     the released sampler is parameterised by sigmas, so a discrete scheduler (DDPM, DDIM, PNDM, Euler, ...) falls back
     to its default linear betas (sigma_max 157 instead of 1000), and DDPM/DDIM clip the sample to [-1, 1] (0.2 of the
-    right scale). Keys the caller set are kept (diffusers records the defaulted ones in `_use_default_values`).
+    right scale). Keys the caller set are kept (diffusers records the defaulted ones in `_use_default_values`);
+    "trailing" spacing replaces a default "leading" so that the first step starts at full noise.
     """
     config = getattr(scheduler, "config", None)
     defaulted = set(getattr(config, "_use_default_values", None) or ())
-    if not defaulted:
-        return scheduler
     parameters = inspect.signature(type(scheduler).__init__).parameters
-    fixes = {k: v for k, v in VP_SCHEDULER_OVERRIDES.items() if k in defaulted and k in parameters}
-    if "timestep_spacing" in defaulted and "timestep_spacing" in parameters:
-        if parameters["timestep_spacing"].default == "leading":
-            fixes["timestep_spacing"] = "trailing"
-    fixes = {k: v for k, v in fixes.items() if config.get(k) != v}
+    fixes = {k: v for k, v in VP_SCHEDULER_OVERRIDES.items() if k in parameters}
+    if "timestep_spacing" in parameters and parameters["timestep_spacing"].default == "leading":
+        fixes["timestep_spacing"] = "trailing"
+    fixes = {k: v for k, v in fixes.items() if k in defaulted and config.get(k) != v}
     if not fixes:
         return scheduler
     kept = {k: v for k, v in config.items() if k != "_use_default_values" and k not in defaulted}

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import importlib
 import importlib.util
+import sys
 from collections.abc import Callable
 from types import ModuleType
 
@@ -30,8 +31,6 @@ EXTRAS: dict[str, tuple[str, ...]] = {
     ),
     "train": ("tensorboard",),
 }
-# packages no extra brings: the pip line that installs each
-STANDALONE = {"wandb": "pip install wandb"}
 
 
 class MissingExtraError(ImportError):
@@ -39,12 +38,12 @@ class MissingExtraError(ImportError):
 
 
 def install_hint(module: str, extra: str | None = None) -> str:
-    """The pip line that installs `module`: its extra's, or its own."""
+    """The pip line that installs `module`: its extra's, or its own (`pip install wandb`)."""
     root = module.split(".")[0]
     extra = extra or next((name for name, modules in EXTRAS.items() if root in modules), None)
     if extra is not None:
         return f'pip install "cinedub-diffusers[{extra}]"'
-    return STANDALONE.get(root, f"pip install {root}")
+    return f"pip install {root}"
 
 
 def _missing_message(modules: list[str], extra: str | None, why: str | None) -> str:
@@ -68,34 +67,28 @@ def import_optional(module: str, extra: str | None = None, why: str | None = Non
         raise MissingExtraError(_missing_message([root], extra, why), name=root) from None
 
 
-def missing_packages(extra: str) -> list[str]:
-    """The import names of `extra` that are not installed (without importing any of them)."""
-    if extra not in EXTRAS:
-        raise KeyError(f"unknown extra {extra!r}; choose from {', '.join(EXTRAS)}")
-    return [module for module in EXTRAS[extra] if importlib.util.find_spec(module) is None]
-
-
-def require_extra(extra: str, why: str | None = None) -> None:
-    """Raise `MissingExtraError` naming every package of `extra` that is not installed, before any work starts."""
-    missing = missing_packages(extra)
+def require(modules: tuple[str, ...] | list[str], extra: str | None = None, why: str | None = None) -> None:
+    """Raise `MissingExtraError` naming every one of `modules` that is not installed (nothing is imported)."""
+    missing = [module for module in modules if importlib.util.find_spec(module) is None]
     if missing:
         raise MissingExtraError(_missing_message(missing, extra, why), name=missing[0])
 
 
+def require_extra(extra: str, why: str | None = None) -> None:
+    """`require` every package of `extra`, before any work starts."""
+    if extra not in EXTRAS:
+        raise KeyError(f"unknown extra {extra!r}; choose from {', '.join(EXTRAS)}")
+    require(EXTRAS[extra], extra, why)
+
+
 def require_tracker(report_to: str) -> None:
-    """Raise `MissingExtraError` if the package of a training script's `--report_to` tracker is not installed."""
-    if report_to == "tensorboard" and importlib.util.find_spec("tensorboard") is None:
-        raise MissingExtraError(
-            _missing_message(["tensorboard"], "train", "--report_to tensorboard"), name="tensorboard"
-        )
-    if report_to == "wandb" and importlib.util.find_spec("wandb") is None:
-        raise MissingExtraError(_missing_message(["wandb"], None, "--report_to wandb"), name="wandb")
+    """`require` the package of a training script's `--report_to` tracker (tensorboard: the `train` extra)."""
+    if report_to in ("tensorboard", "wandb"):
+        require([report_to], "train" if report_to == "tensorboard" else None, f"--report_to {report_to}")
 
 
 def run_script(main: Callable[[], int]) -> int:
     """A script's `main()`, with a `MissingExtraError` printed as one `error:` line and exit status 1."""
-    import sys
-
     try:
         return main()
     except MissingExtraError as error:
