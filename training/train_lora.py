@@ -181,10 +181,8 @@ def train(args: argparse.Namespace) -> CineDubTransformer1DModel:
         sampler = PriorPreservationSampler(len(instance), len(prior), args.seed)
         batch_size, sources = 2 * args.train_batch_size, ("instance", "prior")
     else:
-        dataset, sampler = (
-            instance,
-            EpochSampler(len(instance), args.seed, global_batch_size=args.train_batch_size * accelerator.num_processes),
-        )
+        global_batch_size = args.train_batch_size * accelerator.num_processes
+        dataset, sampler = instance, EpochSampler(len(instance), args.seed, global_batch_size=global_batch_size)
         batch_size, sources = args.train_batch_size, ()
     dataloader = feature_loader(dataset, sampler, batch_size, args.num_workers)
     objective = training_objective(transformer, args, window_seconds)
