@@ -2,26 +2,26 @@
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 import pytest
 import torch
 
+from cinedub_diffusers import CineDubLongFormPipeline
 from cinedub_diffusers.longform import (
     Window,
     join_windows,
     loudness,
-    parse_srt,
-    parse_vtt,
     place_segments,
     plan_windows,
-    read_subtitles,
     speaker_speech,
     window_gains,
     window_references,
 )
 from cinedub_diffusers.media import probed_duration, read_frame_windows, read_frames
 from cinedub_diffusers.testing import bright_column, make_test_video
-from cinedub_diffusers.transcript import BundledTranscript, TranscriptSegment
+from cinedub_diffusers.transcript import BundledTranscript, TranscriptSegment, parse_srt, parse_vtt, read_subtitles
 
 SRT = """1
 00:00:01,000 --> 00:00:03,500
@@ -289,7 +289,7 @@ def test_read_frame_windows_take_the_whole_video_readers_frames(tmp_path):
 # ----------------------------------------------------------------------------------------------------------------------
 
 
-def test_a_long_video_through_the_pipeline(pipe, tmp_path, monkeypatch):
+def test_a_long_video_through_the_long_form_pipeline(pipe, tmp_path, monkeypatch):
     starts = []  # what each window's conditions are embedded with (the real method runs)
     embed = pipe.transformer.embed_conditions
     monkeypatch.setattr(pipe.transformer, "embed_conditions",
@@ -302,8 +302,17 @@ def test_a_long_video_through_the_pipeline(pipe, tmp_path, monkeypatch):
         {"text": "Fine.", "start": 17.0, "end": 18.5, "speaker": "A"},
     ]
     voice = 0.3 * np.sin(np.arange(48000) / 5).astype(np.float32)
-    out = pipe(video=video, transcript=segments, reference_audio={"B": voice}, speaker_descriptions={"A": "a man"},
-               num_inference_steps=2, generator=torch.Generator().manual_seed(0), return_windows=True)  # fmt: skip
+    long_pipe = CineDubLongFormPipeline.from_pipe(pipe)
+    assert all(getattr(long_pipe, name) is component for name, component in pipe.components.items())  # shared
+    out = long_pipe(
+        video=video,
+        transcript=segments,
+        reference_audio={"B": voice},
+        speaker_descriptions={"A": "a man"},
+        num_inference_steps=2,
+        generator=torch.Generator().manual_seed(0),
+        return_windows=True,
+    )
     total = int(probed_duration(video) * 16000)
     assert out.audios.shape == (1, 1, total) and out.audio_lengths == [total]
     assert [(w.window.start, w.window.end) for w in out.windows] == [(0.0, 8.25), (7.25, 15.5), (14.5, 21.0)]
@@ -315,12 +324,25 @@ def test_a_long_video_through_the_pipeline(pipe, tmp_path, monkeypatch):
     for w in out.windows:
         assert len(w.audio) == int(w.window.duration * 16000) and np.abs(w.audio).max() > 0
     assert np.isfinite(out.audios).all() and np.abs(out.audios).max() > 0
-    with pytest.raises(ValueError, match="`latents` is not supported for long videos"):
-        pipe(video=video, transcript=segments, latents=torch.zeros(1, 4, 250))
     with pytest.raises(ValueError, match="`speaker_descriptions` names \\['Z'\\]"):
-        pipe(video=video, transcript=segments, speaker_descriptions={"Z": "a cat"})
+        long_pipe(video=video, transcript=segments, speaker_descriptions={"Z": "a cat"})
     with pytest.raises(ValueError, match="max_window_seconds"):
-        pipe(video=video, transcript=segments, max_window_seconds=12)
+        long_pipe(video=video, transcript=segments, max_window_seconds=12)
+    # the one-window pipeline points long videos and timed segments to the long-form one, before any work
+    with pytest.raises(ValueError, match="lasts 21.00 s .* `CineDubLongFormPipeline.from_pipe"):
+        pipe(video=video, transcript="A man says: <S>Hi.<E>")
+    with pytest.raises(ValueError, match="timed segments: .* `CineDubLongFormPipeline.from_pipe"):
+        pipe(video=video, transcript=segments)
+
+
+def test_from_pipe_keeps_each_components_dtype(pipe):
+    mixed = copy.deepcopy(pipe)
+    mixed.transformer.to(torch.bfloat16)
+    long_pipe = CineDubLongFormPipeline.from_pipe(mixed)  # diffusers' from_pipe would cast all to float32
+    assert long_pipe.transformer.dtype == torch.bfloat16 and long_pipe.vae.dtype == torch.float32
+    assert long_pipe.config.crop == mixed.config.crop
+    with pytest.raises(ValueError, match="not components"):
+        CineDubLongFormPipeline.from_pipe(pipe, unet=None)
 
 
 def test_seconds_start_is_a_condition_and_zero_by_default(pipe):

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from cinedub_diffusers import CineDubPipeline
+from cinedub_diffusers import CineDubLongFormPipeline, CineDubPipeline
 from cinedub_diffusers.media import load_audio, probed_duration, video_duration, write_wav
 from cinedub_diffusers.testing import make_test_video
 
@@ -53,8 +53,10 @@ def test_mixed_batch_of_tasks_and_references(pipe, scene, tmp_path):
 
 def test_clip_length_limits(pipe, tmp_path):
     long = str(make_test_video(tmp_path / "long.mp4", seconds=10.5))
-    # longer than the window: dubbed window by window (cinedub_diffusers.longform), one waveform of the clip's length
-    out = pipe(video=long, transcript=TRANSCRIPT, num_inference_steps=1)
+    # longer than the window: dubbed window by window (CineDubLongFormPipeline), one waveform of the clip's length
+    with pytest.raises(ValueError, match="lasts 10.50 s .* CineDubLongFormPipeline"):
+        pipe(video=long, transcript=TRANSCRIPT, num_inference_steps=1)
+    out = CineDubLongFormPipeline.from_pipe(pipe)(video=long, transcript=TRANSCRIPT, num_inference_steps=1)
     assert out.audios.shape == (1, 1, int(probed_duration(long) * 16000)) == (1, 1, out.audio_lengths[0])
     # an ordinary "10 s" clip: 300 frames at 29.97 fps last 10.01 s (the window plus one source frame is accepted,
     # seconds_total clamped to 10 as released, the output the window's 160000 samples)

@@ -14,6 +14,7 @@ _LAZY = {
     # diffusers resolves a component's loading methods by looking this name up in the component's library module
     "ModelMixin": "diffusers.models.modeling_utils",
     "CineDubPipeline": "cinedub_diffusers.pipelines.pipeline_cinedub",
+    "CineDubLongFormPipeline": "cinedub_diffusers.pipelines.pipeline_cinedub_longform",
     "CineDubPipelineOutput": "cinedub_diffusers.pipelines.pipeline_output",
     "BundledTranscript": "cinedub_diffusers.transcript",
     "SynchformerVisionModel": "cinedub_diffusers.models.synchformer",
@@ -27,6 +28,7 @@ __all__ = [
     "BundledTranscript",
     "CineDubAutoencoderOobleck",
     "CineDubConditions",
+    "CineDubLongFormPipeline",
     "CineDubPipeline",
     "CineDubPipelineOutput",
     "CineDubTransformer1DModel",
@@ -39,6 +41,7 @@ if TYPE_CHECKING:  # pragma: no cover
     from .models.synchformer import SynchformerVisionModel
     from .models.transformer_cinedub import CineDubConditions, CineDubTransformer1DModel
     from .pipelines.pipeline_cinedub import CineDubPipeline
+    from .pipelines.pipeline_cinedub_longform import CineDubLongFormPipeline
     from .pipelines.pipeline_output import CineDubPipelineOutput
     from .transcript import BundledTranscript, TranscriptSegment
 

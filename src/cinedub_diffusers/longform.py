@@ -1,177 +1,36 @@
-"""Long videos: any length, dubbed window by window around the unchanged one-window pipeline call.
+"""Long videos: the planner and the joiner of `CineDubLongFormPipeline`, pure functions over segment times and
+waveforms (subtitle files are read in `transcript`):
 
-A planner (pure functions over segment times: where to cut, which segments go where) and a joiner (crossfades,
-loudness, exact length):
-
-- `read_subtitles` / `parse_srt` / `parse_vtt`: timed segments from subtitle files (speakers from WebVTT voice tags
-  `<v Anna>` or a `NAME:` prefix).
 - `place_segments`: times for the segments that have none (a speaking-rate estimate between their timed neighbours).
 - `plan_windows`: windows of at most `max_window_seconds`, overlapping by `overlap_seconds`, cut in the pauses between
   segments where there are any and never inside a segment; every segment goes whole to exactly one window.
 - `join_windows`: equal-power crossfades over the overlaps, loudness matched between windows, exactly the video's
   length.
-- `run_long_form`: the run (`CineDubPipeline.__call__` routes long clips here): each window gets its segments as a
-  semantic-bundled transcript, its own visual features (decoded window by window in one pass), its own duration, and
-  each speaker's voice (their reference, else 3 s of their own speech generated in an earlier window).
 """
 
 from __future__ import annotations
 
-import html
 import math
 import os
 import re
 import warnings
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
-from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .media import SAMPLE_RATE, probed_duration, read_frame_windows, video_frame_rate
-from .transcript import BundledTranscript, TranscriptSegment, is_no_sound_prompt, is_no_transcript
+from .media import SAMPLE_RATE
+from .transcript import BundledTranscript, TranscriptSegment
 
 if TYPE_CHECKING:  # the pipelines import diffusers: the CLI plans before it loads them
-    from .pipelines.pipeline_output import CineDubPipelineOutput
+    pass
 
 DEFAULT_OVERLAP_SECONDS = 1.0
 WORDS_PER_SECOND = 2.5  # ~150 words a minute, conversational English
 MIN_WINDOW_SECONDS = 1.0  # a window holds at least one Synchformer segment (0.64 s) with room to spare
 VOICE_SECONDS = 3.0  # the released reference prompt
 MAX_GAIN_DB = 6.0  # loudness matching never moves a window by more than this
-
-# ----------------------------------------------------------------------------------------------------------------------
-# Subtitles
-# ----------------------------------------------------------------------------------------------------------------------
-
-_TIME = r"(?:(\d+):)?(\d{1,2}):(\d{2})[,.](\d{1,3})"
-_TIMING = re.compile(rf"^\s*{_TIME}\s*-->\s*{_TIME}(?:\s+.*)?$")
-_NAME_PREFIX = re.compile(r"^\s*-?\s*([A-Za-z][\w.'\-]*(?: [A-Za-z][\w.'\-]*){0,2})\s*:\s+(\S.*)$")
-_VOICE = re.compile(r"<v(?:\.[\w.\-]+)?\s+([^>]+)>(.*?)(?:</v>|(?=<v[\s.])|$)", re.S)
-_TAG = re.compile(r"<[^>]*>")
-
-
-def _seconds(groups: Sequence[str | None]) -> float:
-    hours, minutes, seconds, fraction = groups
-    return int(hours or 0) * 3600 + int(minutes) * 60 + int(seconds) + int(fraction.ljust(3, "0")) / 1000
-
-
-def _timing(line: str, number: int, source: str, example: str) -> tuple[float, float]:
-    match = _TIMING.match(line)
-    if match is None:
-        raise ValueError(f"{source}: line {number}: expected a timing line like {example!r}, got {line.strip()!r}")
-    start, end = _seconds(match.groups()[:4]), _seconds(match.groups()[4:])
-    if not end > start:
-        raise ValueError(f"{source}: line {number}: the cue ends ({end:.3f} s) before it starts ({start:.3f} s)")
-    return start, end
-
-
-def _plain(text: str) -> str:
-    return " ".join(html.unescape(_TAG.sub("", text)).split())
-
-
-def _cue_segments(parts: list[tuple[str | None, str]], start: float, end: float) -> list[TranscriptSegment]:
-    """Segments of one cue: one per speaker turn, the cue's time shared out by the length of each turn's text."""
-    parts = [(speaker, text) for speaker, text in parts if text]
-    total = sum(len(text) for _, text in parts)
-    segments, at = [], start
-    for k, (speaker, text) in enumerate(parts):
-        until = end if k == len(parts) - 1 else at + (end - start) * len(text) / total
-        segments.append(TranscriptSegment("", text, start=at, end=until, speaker=speaker))
-        at = until
-    return segments
-
-
-def _turns(lines: list[str]) -> list[tuple[str | None, str]]:
-    """(speaker, text) turns of a cue's lines: a `NAME:` prefix or a dialogue dash starts a turn."""
-    turns: list[tuple[str | None, str]] = []
-    for line in lines:
-        text = _plain(line)
-        named = _NAME_PREFIX.match(text)
-        if named:
-            turns.append((named.group(1), named.group(2)))
-        elif text.startswith("-") or not turns:
-            turns.append((None, text.lstrip("- ").strip()))
-        else:
-            turns[-1] = (turns[-1][0], f"{turns[-1][1]} {text}")
-    return turns
-
-
-def _blocks(text: str) -> list[list[tuple[int, str]]]:
-    """Blank-line separated blocks of (line number, line)."""
-    blocks, block = [], []
-    for number, line in enumerate(text.splitlines(), 1):
-        if line.strip():
-            block.append((number, line.rstrip("\r")))
-        elif block:
-            blocks.append(block)
-            block = []
-    return blocks + ([block] if block else [])
-
-
-def parse_srt(text: str, source: str = "transcript") -> list[TranscriptSegment]:
-    """Segments of a SubRip file, in order of their start; raise ValueError naming the line of a malformed cue."""
-    segments = []
-    for block in _blocks(text.lstrip("\ufeff")):
-        (number, first), rest = block[0], block[1:]
-        if _TIMING.match(first) is None:
-            if not first.strip().isdigit():
-                raise ValueError(f"{source}: line {number}: expected a cue number, got {first.strip()!r}")
-            if not rest:
-                raise ValueError(f"{source}: line {number}: cue {first.strip()} has no timing line")
-            (number, first), rest = rest[0], rest[1:]
-        start, end = _timing(first, number, source, "00:00:01,000 --> 00:00:04,000")
-        if not rest:
-            raise ValueError(f"{source}: line {number}: the cue has no text")
-        segments += _cue_segments(_turns([line for _, line in rest]), start, end)
-    if not segments:
-        raise ValueError(f"{source}: no subtitle cues")
-    return sorted(segments, key=lambda s: s.start)
-
-
-def parse_vtt(text: str, source: str = "transcript") -> list[TranscriptSegment]:
-    """Segments of a WebVTT file (speakers from `<v Name>` voice spans, else a `NAME:` prefix), in order of their
-    start; NOTE, STYLE and REGION blocks are skipped. Raise ValueError naming the line of a malformed part."""
-    blocks = _blocks(text.lstrip("\ufeff"))
-    if not blocks or not re.match(r"^WEBVTT(?:[ \t].*)?$", blocks[0][0][1]):
-        raise ValueError(f"{source}: line 1: a WebVTT file starts with 'WEBVTT'")
-    segments = []
-    for block in blocks[1:]:
-        (number, first), rest = block[0], block[1:]
-        if re.match(r"^(NOTE|STYLE|REGION)\b", first):
-            continue
-        if _TIMING.match(first) is None:  # a cue identifier first
-            if not rest or "-->" not in rest[0][1]:
-                raise ValueError(f"{source}: line {number}: expected a cue timing like '00:01.000 --> 00:04.000' "
-                                 f"(or a cue identifier, then its timing), got {first.strip()!r}")  # fmt: skip
-            (number, first), rest = rest[0], rest[1:]
-        start, end = _timing(first, number, source, "00:01.000 --> 00:04.000")
-        payload = "\n".join(line for _, line in rest)
-        if not payload.strip():
-            raise ValueError(f"{source}: line {number}: the cue has no text")
-        voices = [(name.strip(), _plain(body)) for name, body in _VOICE.findall(payload)]
-        segments += _cue_segments(voices if voices else _turns(payload.split("\n")), start, end)
-    if not segments:
-        raise ValueError(f"{source}: no subtitle cues")
-    return sorted(segments, key=lambda s: s.start)
-
-
-def read_subtitles(path: str | os.PathLike, argument: str = "--transcript-file") -> list[TranscriptSegment]:
-    """Timed segments of a `.srt` or `.vtt` file."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{argument}: no such file: {path}")
-    parsers = {".srt": parse_srt, ".vtt": parse_vtt}
-    parser = parsers.get(path.suffix.lower())
-    if parser is None:
-        raise ValueError(f"{argument}: {path}: give a SubRip (.srt) or WebVTT (.vtt) file")
-    try:
-        text = path.read_text(encoding="utf-8-sig")
-    except UnicodeDecodeError:
-        raise ValueError(f"{argument}: {path} is not UTF-8 text; save it as UTF-8") from None
-    return parser(text, f"{argument}: {path}")
-
 
 # ----------------------------------------------------------------------------------------------------------------------
 # Segments
@@ -183,16 +42,6 @@ def _words(text: str) -> float:
     cjk = len(re.findall(r"[\u3040-\u30ff\u3400-\u9fff\uac00-\ud7af]", text))
     words = len(re.findall(r"\w+", re.sub(r"[\u3040-\u30ff\u3400-\u9fff\uac00-\ud7af]", " ", text)))
     return max(words + cjk / 2, 1.0)
-
-
-def to_segments(transcript) -> list[TranscriptSegment]:
-    """The segments of a transcript value: a semantic-bundled string, a `BundledTranscript`, a `.srt` / `.vtt` path
-    (`os.PathLike`), or a list of `TranscriptSegment`s, (description, text) pairs or dicts."""
-    if transcript is None or (isinstance(transcript, str) and is_no_transcript(transcript)):
-        return []
-    if isinstance(transcript, os.PathLike):
-        return read_subtitles(transcript, "transcript")
-    return list(BundledTranscript.from_value(transcript).segments)
 
 
 def place_segments(
@@ -521,174 +370,3 @@ class WindowOutput:
     transcript: str | None = None
     task: str | None = None
     reference_sources: dict[str, str | int] = field(default_factory=dict)
-
-
-LONG_FORM_OPTIONS = ("max_window_seconds", "overlap_seconds", "window_batch", "speaker_descriptions",
-                     "return_windows", "words_per_second")  # fmt: skip
-
-
-def needs_long_form(pipe, video, transcript, duration, clip_embeds, sync_embeds, options: Mapping) -> bool:
-    """Whether a call goes to `run_long_form`: a long-form option is set, or a single video file (not features)
-    comes with timed segments or lasts longer than the model's window plus one frame."""
-    defaults = {"window_batch": 1, "return_windows": False}
-    if any(options.get(k) not in (None, defaults.get(k)) for k in LONG_FORM_OPTIONS):
-        return True
-    if not isinstance(video, str | os.PathLike) or clip_embeds is not None or sync_embeds is not None:
-        return False
-    if isinstance(transcript, os.PathLike):
-        return True
-    if not isinstance(transcript, str | type(None)):
-        items = transcript.segments if isinstance(transcript, BundledTranscript) else transcript
-        if isinstance(items, Iterable) and any(
-            (isinstance(s, TranscriptSegment) and s.timed) or (isinstance(s, dict) and "start" in s) for s in items
-        ):
-            return True
-    if duration is not None and not isinstance(duration, int | float):
-        return False
-    seconds = probed_duration(video) if duration is None else float(duration)
-    return seconds > pipe.window_seconds + 1 / video_frame_rate(video) + 1e-6
-
-
-_UNSUPPORTED = {
-    "latents": None, "sync_embeds": None, "clip_embeds": None, "transcript_embeds": None,
-    "transcript_attention_mask": None, "audio_prompt_embeds": None, "audio_prompt_attention_mask": None,
-    "feature_cache": None, "num_waveforms_per_prompt": 1, "seconds_start": None,
-}  # fmt: skip
-
-
-def _frame_transforms(pipe, crop: str) -> dict:
-    from .video_processor import resize_for_clip, resize_for_synchformer
-
-    clip_size, sync_size = pipe.image_encoder.config.image_size, pipe.video_encoder.config.image_size
-    return {25: lambda f: resize_for_synchformer(f, sync_size, crop), 8: lambda f: resize_for_clip(f, clip_size)}
-
-
-def run_long_form(
-    pipe,
-    video,
-    transcript=None,
-    audio_prompt=None,
-    reference_audio=None,
-    task: str | None = None,
-    duration: float | None = None,
-    max_window_seconds: float | None = None,
-    overlap_seconds: float | None = None,
-    window_batch: int = 1,
-    speaker_descriptions: Mapping[str, str] | None = None,
-    return_windows: bool = False,
-    words_per_second: float | None = None,
-    generator=None,
-    output_type: str = "np",
-    return_dict: bool = True,
-    crop: str | None = None,
-    feature_batch_size: int | None = None,
-    **call_kwargs,
-) -> CineDubPipelineOutput | tuple:
-    """Dub one video of any length: plan windows on the segments' times, run each batch of `window_batch` windows
-    through the one-window pipeline call, join. See `CineDubPipeline.__call__` for the shared arguments.
-
-    `reference_audio`: a dict of voices by speaker, or one voice / a list of voices for the speakers in order of first
-    appearance. A speaker without one takes 3 s of their own speech from the latest earlier batch of windows.
-    """
-    import torch
-
-    from .pipelines.pipeline_output import CineDubPipelineOutput
-    from .requests import resolve_task
-    from .video_processor import clip_pixel_values, synchformer_pixel_values
-
-    for name, default in _UNSUPPORTED.items():
-        if call_kwargs.pop(name, default) is not default:
-            raise ValueError(f"`{name}` is not supported for long videos (more than one window): leave it out")
-    if not isinstance(video, str | os.PathLike):
-        raise ValueError("long videos are dubbed one at a time: give `video` as one path")
-    if output_type not in ("np", "pt"):
-        raise ValueError(f"`output_type` must be 'np' or 'pt' for a long video, got {output_type!r}")
-    crop = pipe.default_crop(crop)
-    if isinstance(generator, list):
-        raise ValueError("`generator`: give one generator for a long video (its windows draw from it in turn)")
-    if isinstance(window_batch, bool) or not isinstance(window_batch, int) or window_batch < 1:
-        raise ValueError(f"`window_batch` must be a positive integer, got {window_batch!r}")
-    if pipe.image_encoder is None or pipe.video_encoder is None:
-        raise ValueError("a long video needs the pipeline's image_encoder and video_encoder (its frames are encoded "
-                         "window by window)")  # fmt: skip
-    max_window = pipe.window_seconds if max_window_seconds is None else max_window_seconds
-    if max_window > pipe.window_seconds + 1e-9:
-        raise ValueError(f"`max_window_seconds` ({max_window}) exceeds the model's window ({pipe.window_seconds:g} s)")
-    overlap = DEFAULT_OVERLAP_SECONDS if overlap_seconds is None else overlap_seconds
-    total = probed_duration(video) if duration is None else float(duration)
-    rate = WORDS_PER_SECOND if words_per_second is None else words_per_second
-    segments = place_segments(to_segments(transcript), total, rate)
-    has_prompt = not is_no_sound_prompt(audio_prompt)
-    try:
-        task = resolve_task(bool(segments), has_prompt, task, "`transcript`", "`audio_prompt`")
-    except ValueError as error:
-        raise ValueError(str(error)) from None
-    windows = plan_windows(total, segments if task != "v2a" else [], max_window, overlap)
-    speakers = list(dict.fromkeys(k for k in map(speaker_key, segments) if k is not None))
-    given = given_voices(reference_audio, speakers)
-    descriptions = dict(speaker_descriptions or {})
-    unknown = [k for k in descriptions if k not in speakers]
-    if unknown:
-        raise ValueError(f"`speaker_descriptions` names {unknown}, who speak no segment; the speakers are {speakers}")
-
-    device = pipe._execution_device
-    frames = read_frame_windows(video, (25, 8), [(w.start, w.end) for w in windows],
-                                transforms=_frame_transforms(pipe, crop))  # fmt: skip
-    sync_size, clip_size = pipe.video_encoder.config.image_size, pipe.image_encoder.config.image_size
-    generated: dict[str, tuple[int, np.ndarray]] = {}
-    results: list[WindowOutput] = []
-    try:
-        with pipe._progress(len(windows), "Windows") as bar:
-            for first in range(0, len(windows), window_batch):
-                chunk = windows[first : first + window_batch]
-                rows, clips, syncs, references = [], [], [], []
-                for window in chunk:
-                    picture = next(frames)
-                    text = window.transcript(descriptions) if task != "v2a" else None
-                    row_task = task if text is not None or task == "v2a" else "v2a" if has_prompt else None
-                    voice, sources = window_references(window, given, generated) if text else (None, {})
-                    results.append(WindowOutput(window, np.zeros(0, np.float32), transcript=text, task=row_task,
-                                                reference_sources=sources))  # fmt: skip
-                    if row_task is None:  # speech only, and no one speaks here: silence
-                        continue
-                    rows.append(results[-1])
-                    sync_pixels = synchformer_pixel_values(picture[25], sync_size, crop)
-                    syncs.append(pipe._encode_synchformer(sync_pixels, device, feature_batch_size))
-                    clips.append(
-                        pipe._encode_clip(clip_pixel_values(picture[8], clip_size), device, feature_batch_size)
-                    )
-                    references.append(voice)
-                    del picture
-                if rows:
-                    out = pipe(
-                        clip_embeds=clips, sync_embeds=syncs, duration=[r.window.duration for r in rows],
-                        seconds_start=[r.window.start for r in rows],
-                        transcript=[r.transcript for r in rows], task=[r.task for r in rows],
-                        audio_prompt=[audio_prompt if has_prompt else None for _ in rows],
-                        reference_audio=None if all(v is None for v in references) else references if len(rows) > 1
-                        else references[0],
-                        generator=generator, output_type="np", **call_kwargs,
-                    )  # fmt: skip
-                    for row, audio, length in zip(rows, out.audios, out.audio_lengths):
-                        row.audio = audio[0, :length].astype(np.float32)
-                for result in results[first:]:
-                    if result.task is None:
-                        result.audio = np.zeros(round(result.window.duration * pipe.sample_rate), np.float32)
-                    for key, wave in speaker_speech(result.audio, result.window, pipe.sample_rate).items():
-                        generated[key] = (result.window.index, wave)
-                bar.update(len(chunk))
-    finally:
-        frames.close()  # the video file, at once
-    total_samples = int(total * pipe.sample_rate)
-    gains = window_gains([r.audio for r in results])
-    for result, gain in zip(results, gains):
-        result.gain = gain
-    audio = join_windows([r.audio for r in results], windows, total_samples, pipe.sample_rate, gains)
-    pipe.maybe_free_model_hooks()
-    audios = audio[None, None]
-    if output_type == "pt":
-        audios = torch.from_numpy(audios)
-    if not return_dict:
-        return (audios,)
-    return CineDubPipelineOutput(audios=audios, sample_rate=pipe.sample_rate, audio_lengths=[total_samples],
-                                 windows=results if return_windows else None)  # fmt: skip

@@ -21,11 +21,14 @@ after `strip().lower()` as the released code does.
 
 from __future__ import annotations
 
+import html
 import math
+import os
 import re
 import warnings
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 
 START, END = "<S>", "<E>"
 NO_TRANSCRIPT = "none_speech"
@@ -179,3 +182,159 @@ class BundledTranscript:
 def _quote(text: str, start: int, end: int, context: int = 20) -> str:
     left, right = max(0, start - context), min(len(text), end + context)
     return repr(("..." if left else "") + text[left:right] + ("..." if right < len(text) else ""))
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# Subtitles
+# ----------------------------------------------------------------------------------------------------------------------
+# Our own parser, not pysubs2 or webvtt-py: both pass malformed files silently (pysubs2 merges a cue with a bad timing
+# line into the text of the cue before it and keeps cues that end before they start; webvtt-py drops such a cue),
+# where a user needs the line named; and neither splits a cue into speaker turns (`NAME:`, dialogue dashes, `<v>`).
+
+_TIME = r"(?:(\d+):)?(\d{1,2}):(\d{2})[,.](\d{1,3})"
+_TIMING = re.compile(rf"^\s*{_TIME}\s*-->\s*{_TIME}(?:\s+.*)?$")
+_NAME_PREFIX = re.compile(r"^\s*-?\s*([A-Za-z][\w.'\-]*(?: [A-Za-z][\w.'\-]*){0,2})\s*:\s+(\S.*)$")
+_VOICE = re.compile(r"<v(?:\.[\w.\-]+)?\s+([^>]+)>(.*?)(?:</v>|(?=<v[\s.])|$)", re.S)
+_TAG = re.compile(r"<[^>]*>")
+
+
+def _seconds(groups: Sequence[str | None]) -> float:
+    hours, minutes, seconds, fraction = groups
+    return int(hours or 0) * 3600 + int(minutes) * 60 + int(seconds) + int(fraction.ljust(3, "0")) / 1000
+
+
+def _timing(line: str, number: int, source: str, example: str) -> tuple[float, float]:
+    match = _TIMING.match(line)
+    if match is None:
+        raise ValueError(f"{source}: line {number}: expected a timing line like {example!r}, got {line.strip()!r}")
+    start, end = _seconds(match.groups()[:4]), _seconds(match.groups()[4:])
+    if not end > start:
+        raise ValueError(f"{source}: line {number}: the cue ends ({end:.3f} s) before it starts ({start:.3f} s)")
+    return start, end
+
+
+def _plain(text: str) -> str:
+    return " ".join(html.unescape(_TAG.sub("", text)).split())
+
+
+def _cue_segments(parts: list[tuple[str | None, str]], start: float, end: float) -> list[TranscriptSegment]:
+    """Segments of one cue: one per speaker turn, the cue's time shared out by the length of each turn's text."""
+    parts = [(speaker, text) for speaker, text in parts if text]
+    total = sum(len(text) for _, text in parts)
+    segments, at = [], start
+    for k, (speaker, text) in enumerate(parts):
+        until = end if k == len(parts) - 1 else at + (end - start) * len(text) / total
+        segments.append(TranscriptSegment("", text, start=at, end=until, speaker=speaker))
+        at = until
+    return segments
+
+
+def _turns(lines: list[str]) -> list[tuple[str | None, str]]:
+    """(speaker, text) turns of a cue's lines: a `NAME:` prefix or a dialogue dash starts a turn."""
+    turns: list[tuple[str | None, str]] = []
+    for line in lines:
+        text = _plain(line)
+        named = _NAME_PREFIX.match(text)
+        if named:
+            turns.append((named.group(1), named.group(2)))
+        elif text.startswith("-") or not turns:
+            turns.append((None, text.lstrip("- ").strip()))
+        else:
+            turns[-1] = (turns[-1][0], f"{turns[-1][1]} {text}")
+    return turns
+
+
+def _blocks(text: str) -> list[list[tuple[int, str]]]:
+    """Blank-line separated blocks of (line number, line)."""
+    blocks, block = [], []
+    for number, line in enumerate(text.splitlines(), 1):
+        if line.strip():
+            block.append((number, line.rstrip("\r")))
+        elif block:
+            blocks.append(block)
+            block = []
+    return blocks + ([block] if block else [])
+
+
+def parse_srt(text: str, source: str = "transcript") -> list[TranscriptSegment]:
+    """Segments of a SubRip file, in order of their start; raise ValueError naming the line of a malformed cue."""
+    segments = []
+    for block in _blocks(text.lstrip("\ufeff")):
+        (number, first), rest = block[0], block[1:]
+        if _TIMING.match(first) is None:
+            if not first.strip().isdigit():
+                raise ValueError(f"{source}: line {number}: expected a cue number, got {first.strip()!r}")
+            if not rest:
+                raise ValueError(f"{source}: line {number}: cue {first.strip()} has no timing line")
+            (number, first), rest = rest[0], rest[1:]
+        start, end = _timing(first, number, source, "00:00:01,000 --> 00:00:04,000")
+        if not rest:
+            raise ValueError(f"{source}: line {number}: the cue has no text")
+        segments += _cue_segments(_turns([line for _, line in rest]), start, end)
+    if not segments:
+        raise ValueError(f"{source}: no subtitle cues")
+    return sorted(segments, key=lambda s: s.start)
+
+
+def parse_vtt(text: str, source: str = "transcript") -> list[TranscriptSegment]:
+    """Segments of a WebVTT file (speakers from `<v Name>` voice spans, else a `NAME:` prefix), in order of their
+    start; NOTE, STYLE and REGION blocks are skipped. Raise ValueError naming the line of a malformed part."""
+    blocks = _blocks(text.lstrip("\ufeff"))
+    if not blocks or not re.match(r"^WEBVTT(?:[ \t].*)?$", blocks[0][0][1]):
+        raise ValueError(f"{source}: line 1: a WebVTT file starts with 'WEBVTT'")
+    segments = []
+    for block in blocks[1:]:
+        (number, first), rest = block[0], block[1:]
+        if re.match(r"^(NOTE|STYLE|REGION)\b", first):
+            continue
+        if _TIMING.match(first) is None:  # a cue identifier first
+            if not rest or "-->" not in rest[0][1]:
+                raise ValueError(f"{source}: line {number}: expected a cue timing like '00:01.000 --> 00:04.000' "
+                                 f"(or a cue identifier, then its timing), got {first.strip()!r}")  # fmt: skip
+            (number, first), rest = rest[0], rest[1:]
+        start, end = _timing(first, number, source, "00:01.000 --> 00:04.000")
+        payload = "\n".join(line for _, line in rest)
+        if not payload.strip():
+            raise ValueError(f"{source}: line {number}: the cue has no text")
+        voices = [(name.strip(), _plain(body)) for name, body in _VOICE.findall(payload)]
+        segments += _cue_segments(voices if voices else _turns(payload.split("\n")), start, end)
+    if not segments:
+        raise ValueError(f"{source}: no subtitle cues")
+    return sorted(segments, key=lambda s: s.start)
+
+
+def read_subtitles(path: str | os.PathLike, argument: str = "--transcript-file") -> list[TranscriptSegment]:
+    """Timed segments of a `.srt` or `.vtt` file."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{argument}: no such file: {path}")
+    parsers = {".srt": parse_srt, ".vtt": parse_vtt}
+    parser = parsers.get(path.suffix.lower())
+    if parser is None:
+        raise ValueError(f"{argument}: {path}: give a SubRip (.srt) or WebVTT (.vtt) file")
+    try:
+        text = path.read_text(encoding="utf-8-sig")
+    except UnicodeDecodeError:
+        raise ValueError(f"{argument}: {path} is not UTF-8 text; save it as UTF-8") from None
+    return parser(text, f"{argument}: {path}")
+
+
+def to_segments(transcript) -> list[TranscriptSegment]:
+    """The segments of a transcript value: a semantic-bundled string, a `BundledTranscript`, a `.srt` / `.vtt` path
+    (`os.PathLike`), or a list of `TranscriptSegment`s, (description, text) pairs or dicts."""
+    if transcript is None or (isinstance(transcript, str) and is_no_transcript(transcript)):
+        return []
+    if isinstance(transcript, os.PathLike):
+        return read_subtitles(transcript, "transcript")
+    return list(BundledTranscript.from_value(transcript).segments)
+
+
+def has_timed_segments(transcript) -> bool:
+    """Whether a transcript value places its speech on the video's timeline: a subtitle file (`os.PathLike`), or
+    segments (`TranscriptSegment`s or dicts) that say when they are spoken."""
+    if isinstance(transcript, os.PathLike):
+        return True
+    items = transcript.segments if isinstance(transcript, BundledTranscript) else transcript
+    if isinstance(transcript, str) or not isinstance(items, Iterable):
+        return False
+    return any((isinstance(s, TranscriptSegment) and s.timed) or (isinstance(s, dict) and "start" in s) for s in items)

@@ -195,7 +195,7 @@ def run(args: argparse.Namespace) -> int:
             "VIDEO",
             needs_frames=clip is None,
         )
-        descriptions = _plan_long_form(
+        descriptions, long_video = _plan_long_form(
             args,
             clip_info,
             info.window_seconds,
@@ -234,24 +234,34 @@ def run(args: argparse.Namespace) -> int:
         from ..pipelines.loading import load_pipeline
 
         pipe = load_pipeline(args.model, args.device, args.dtype, loras)
+        request = {
+            "transcript": transcript if segments is None else segments,
+            "audio_prompt": sound_prompt,
+            "reference_audio": reference_audio,
+            "task": task,
+            "num_inference_steps": args.steps,
+            "guidance_scale": args.guidance,
+            "crop": args.crop,
+            "generator": torch.Generator().manual_seed(args.seed),
+        }
         with quiet_warnings(args.model):
-            out = pipe(
-                video=str(video) if clip is None else None,
-                clip_embeds=None if clip is None else [clip.load()],
-                sync_embeds=None if sync is None else [sync.load()],
-                duration=None if clip is None else clip_info.duration,
-                transcript=transcript if segments is None else segments,
-                speaker_descriptions=descriptions or None,
-                **long_form,
-                audio_prompt=sound_prompt,
-                reference_audio=reference_audio,
-                task=task,
-                num_inference_steps=args.steps,
-                guidance_scale=args.guidance,
-                crop=args.crop,
-                generator=torch.Generator().manual_seed(args.seed),
-                **feature_options(args),
-            )
+            if long_video:  # window by window, through the same components
+                from ..pipelines import CineDubLongFormPipeline
+
+                options = feature_options(args)
+                options.pop("feature_cache")  # refused for long videos by _plan_long_form
+                out = CineDubLongFormPipeline.from_pipe(pipe)(
+                    video=str(video), speaker_descriptions=descriptions or None, **long_form, **request, **options
+                )
+            else:
+                out = pipe(
+                    video=str(video) if clip is None else None,
+                    clip_embeds=None if clip is None else [clip.load()],
+                    sync_embeds=None if sync is None else [sync.load()],
+                    duration=None if clip is None else clip_info.duration,
+                    **request,
+                    **feature_options(args),
+                )
         write_outputs(
             video, out.audios[0][0], out.sample_rate, wav_path, mp4_path, None if clip is None else clip_info.duration
         )
@@ -268,7 +278,7 @@ def _subtitles(args: argparse.Namespace, transcript: str | None) -> list | None:
         return None
     if transcript is not None:
         raise ValueError("--transcript and --transcript-file: give one of them")
-    from ..longform import read_subtitles
+    from ..transcript import read_subtitles
 
     return read_subtitles(args.transcript_file, "--transcript-file")
 
@@ -279,17 +289,14 @@ def _fits_windows(window: float) -> bool:
     return window >= 2 * MIN_WINDOW_SECONDS
 
 
-def _plan_long_form(args, clip_info, window: float, transcript, task: str, windowed: bool, options: dict) -> dict:
+def _plan_long_form(
+    args, clip_info, window: float, transcript, task: str, windowed: bool, options: dict
+) -> tuple[dict, bool]:
     """Check a long video's plan before the model loads (the windows fit the segments, the described speakers
-    speak); return --speaker-descriptions as a dict."""
-    from ..longform import (
-        DEFAULT_OVERLAP_SECONDS,
-        WORDS_PER_SECOND,
-        place_segments,
-        plan_windows,
-        speaker_key,
-        to_segments,
-    )
+    speak); return --speaker-descriptions as a dict, and whether the video is dubbed window by window (it is longer
+    than the window, has timed segments, or a long-video option is set)."""
+    from ..longform import DEFAULT_OVERLAP_SECONDS, WORDS_PER_SECOND, place_segments, plan_windows, speaker_key
+    from ..transcript import to_segments
 
     descriptions = {}
     for item in args.speaker_descriptions:
@@ -304,9 +311,9 @@ def _plan_long_form(args, clip_info, window: float, transcript, task: str, windo
     if not windowed:
         if chosen:
             raise ValueError(f"{chosen[0]}: long-video options need the video's frames (leave out --clip-features)")
-        return descriptions
+        return descriptions, False
     if not (long or chosen):
-        return descriptions
+        return descriptions, False
     if args.feature_cache is not None:
         raise ValueError("--feature-cache: not used for videos longer than the model's window; leave it out")
     max_window = window if args.max_window_seconds is None else args.max_window_seconds
@@ -329,4 +336,4 @@ def _plan_long_form(args, clip_info, window: float, transcript, task: str, windo
     unknown = sorted(k for k in descriptions if k not in speakers)
     if unknown:
         raise ValueError(f"--speaker-descriptions: {', '.join(unknown)} speak(s) no segment of the transcript")
-    return descriptions
+    return descriptions, True

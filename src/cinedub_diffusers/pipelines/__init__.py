@@ -5,11 +5,16 @@ from __future__ import annotations
 import importlib
 from typing import TYPE_CHECKING
 
-_LAZY = {"CineDubPipeline": ".pipeline_cinedub", "CineDubPipelineOutput": ".pipeline_output"}
-__all__ = ["CineDubPipeline", "CineDubPipelineOutput"]
+_LAZY = {
+    "CineDubPipeline": ".pipeline_cinedub",
+    "CineDubLongFormPipeline": ".pipeline_cinedub_longform",
+    "CineDubPipelineOutput": ".pipeline_output",
+}
+__all__ = ["CineDubLongFormPipeline", "CineDubPipeline", "CineDubPipelineOutput"]
 
 if TYPE_CHECKING:  # pragma: no cover
     from .pipeline_cinedub import CineDubPipeline
+    from .pipeline_cinedub_longform import CineDubLongFormPipeline
     from .pipeline_output import CineDubPipelineOutput
 
 

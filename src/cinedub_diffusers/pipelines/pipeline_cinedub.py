@@ -16,9 +16,8 @@ import torch
 from diffusers import AutoencoderOobleck, DiffusionPipeline
 from diffusers.callbacks import MultiPipelineCallbacks, PipelineCallback
 from diffusers.models.autoencoders.autoencoder_oobleck import OobleckDiagonalGaussianDistribution
-from diffusers.utils import logging
+from diffusers.utils import logging, replace_example_docstring
 from diffusers.utils.torch_utils import randn_tensor
-from tqdm.auto import tqdm
 
 from ..feature_cache import FeatureCache, encoder_fingerprint
 from ..loaders import CineDubLoraLoaderMixin
@@ -27,7 +26,7 @@ from ..models.synchformer import SynchformerVisionModel
 from ..models.transformer_cinedub import CineDubConditions, CineDubTransformer1DModel
 from ..reference_audio import pack_multi, pack_single
 from ..requests import resolve_task
-from ..transcript import BundledTranscript, is_no_sound_prompt, is_no_transcript
+from ..transcript import BundledTranscript, has_timed_segments, is_no_sound_prompt, is_no_transcript
 from ..video_processor import (
     check_crop,
     clip_pixel_values,
@@ -43,6 +42,24 @@ DEFAULT_GUIDANCE = {"v2a": 2.5, "v2s": 7.0, "v2sa": 7.0}  # the released per-tas
 CONDITION_TENSORS = ("audio_context", "transcript_context", "global_embeds", "sync_embeds")
 SYNCHFORMER_SEGMENTS_PER_PASS = 8  # segments are independent: encoded in chunks (progress, bounded memory)
 CLIP_FRAMES_PER_PASS = 16
+
+EXAMPLE_DOC_STRING = """
+    Examples:
+        ```py
+        >>> import soundfile as sf
+        >>> import torch
+        >>> from cinedub_diffusers import CineDubPipeline
+
+        >>> pipe = CineDubPipeline.from_pretrained("./cinedub-diffusers")  # `cinedub convert` writes this folder
+        >>> output = pipe(
+        ...     video="scene.mp4",
+        ...     transcript="A woman says angrily: <S>You're late!<E> A man replies: <S>Traffic.<E>",
+        ...     reference_audio=["woman.wav", "man.wav"],  # optional: the two voices to clone
+        ...     generator=torch.Generator().manual_seed(0),
+        ... )
+        >>> sf.write("scene.wav", output.audios[0, 0], output.sample_rate)
+        ```
+"""
 
 
 def released_scheduler_config() -> dict:
@@ -291,7 +308,7 @@ class CineDubPipeline(DiffusionPipeline, CineDubLoraLoaderMixin):
             if duration > self.window_seconds + slack + 1e-6:
                 raise ValueError(
                     f"row {i}: the clip lasts {duration:.2f} s but the model generates {self.window_seconds:g} s at "
-                    "a time; cut the video into clips of at most that length"
+                    "a time; dub it window by window with `CineDubLongFormPipeline.from_pipe(pipe)`"
                 )
 
     # ------------------------------------------------------------------------------------------------------------------
@@ -341,11 +358,6 @@ class CineDubPipeline(DiffusionPipeline, CineDubLoraLoaderMixin):
             prompts, self.audio_text_encoder, self.audio_tokenizer, max_length, "audio_prompt", device
         )
 
-    def _progress(self, total: int, desc: str):
-        config = {**self._progress_bar_config} if hasattr(self, "_progress_bar_config") else {}
-        config.setdefault("desc", desc)
-        return tqdm(total=total, **config)
-
     @torch.no_grad()
     def encode_video(
         self,
@@ -382,10 +394,7 @@ class CineDubPipeline(DiffusionPipeline, CineDubLoraLoaderMixin):
             encoders = "|".join(encoder_fingerprint(e) for e in (self.image_encoder, self.video_encoder))
         clip_size = self.image_encoder.config.image_size
         sync_size = self.video_encoder.config.image_size
-        transforms = {
-            25: lambda frame: resize_for_synchformer(frame, sync_size, crop),
-            8: lambda frame: resize_for_clip(frame, clip_size),
-        }
+        transforms = self.frame_transforms(crop)
         clip_embeds, sync_embeds = [], []
         for video in videos:
             key = None if cache is None else cache.key(video, crop, encoders)
@@ -397,27 +406,42 @@ class CineDubPipeline(DiffusionPipeline, CineDubLoraLoaderMixin):
             frames = read_frames(video, rates=(25, 8), transforms=transforms)
             sync_pixels = synchformer_pixel_values(frames[25], size=sync_size, crop=crop)  # [S, 16, 3, H, W]
             clip_pixels = clip_pixel_values(frames[8], size=clip_size)  # [Tc, 3, H, W]
-            sync_embeds.append(self._encode_synchformer(sync_pixels, device, batch_size))  # [S * 8, D]
-            clip_embeds.append(self._encode_clip(clip_pixels, device, batch_size))  # [Tc, Dc]
+            sync_embeds.append(self.encode_sync_pixels(sync_pixels, device, batch_size))  # [S * 8, D]
+            clip_embeds.append(self.encode_clip_pixels(clip_pixels, device, batch_size))  # [Tc, Dc]
             if cache is not None:
                 cache.save(key, clip_embeds[-1], sync_embeds[-1], source=video)
         return clip_embeds, sync_embeds
 
-    def _encode_synchformer(self, pixels: torch.Tensor, device, batch_size: int | None = None) -> torch.Tensor:
-        """`[S, 16, 3, H, W]` segments -> `[S * 8, D]` tokens, a few segments per pass (segments are independent)."""
+    def frame_transforms(self, crop: str) -> dict[int, Callable[[np.ndarray], np.ndarray]]:
+        """What each decoded frame becomes, by frame rate: the Synchformer's frames at 25 fps (framed by `crop`), the
+        image encoder's at 8 fps, both uint8 as released (so memory is bounded by the model inputs)."""
+        clip_size, sync_size = self.image_encoder.config.image_size, self.video_encoder.config.image_size
+        return {
+            25: lambda frame: resize_for_synchformer(frame, sync_size, crop),
+            8: lambda frame: resize_for_clip(frame, clip_size),
+        }
+
+    @torch.no_grad()
+    def encode_sync_pixels(self, pixel_values: torch.Tensor, device, batch_size: int | None = None) -> torch.Tensor:
+        """Synchformer tokens `[S * 8, D]` of `[S, 16, 3, H, W]` segments (`synchformer_pixel_values`), `batch_size`
+        segments per pass (default `SYNCHFORMER_SEGMENTS_PER_PASS`; segments are independent)."""
         tokens = []
-        with self._progress(len(pixels), "Synchformer segments") as bar:
-            for chunk in pixels.split(batch_size or SYNCHFORMER_SEGMENTS_PER_PASS):
+        with self.progress_bar(total=len(pixel_values)) as bar:
+            bar.set_description("Synchformer segments")
+            for chunk in pixel_values.split(batch_size or SYNCHFORMER_SEGMENTS_PER_PASS):
                 out = self.video_encoder(chunk[None].to(device, self.video_encoder.dtype))  # [1, s, 8, D]
                 tokens.append(out[0].flatten(0, 1).float())
                 bar.update(len(chunk))
         return torch.cat(tokens)
 
-    def _encode_clip(self, pixels: torch.Tensor, device, batch_size: int | None = None) -> torch.Tensor:
-        """`[Tc, 3, H, W]` frames -> L2-normalised `[Tc, Dc]` image embeddings."""
+    @torch.no_grad()
+    def encode_clip_pixels(self, pixel_values: torch.Tensor, device, batch_size: int | None = None) -> torch.Tensor:
+        """L2-normalised image embeddings `[Tc, Dc]` of `[Tc, 3, H, W]` frames (`clip_pixel_values`), `batch_size`
+        frames per pass (default `CLIP_FRAMES_PER_PASS`)."""
         embeds = []
-        with self._progress(len(pixels), "CLIP frames") as bar:
-            for chunk in pixels.split(batch_size or CLIP_FRAMES_PER_PASS):
+        with self.progress_bar(total=len(pixel_values)) as bar:
+            bar.set_description("CLIP frames")
+            for chunk in pixel_values.split(batch_size or CLIP_FRAMES_PER_PASS):
                 image = self.image_encoder(pixel_values=chunk.to(device, self.image_encoder.dtype)).image_embeds
                 embeds.append(torch.nn.functional.normalize(image.float(), dim=-1))
                 bar.update(len(chunk))
@@ -483,11 +507,12 @@ class CineDubPipeline(DiffusionPipeline, CineDubLoraLoaderMixin):
     # ------------------------------------------------------------------------------------------------------------------
 
     @torch.no_grad()
+    @replace_example_docstring(EXAMPLE_DOC_STRING)
     def __call__(
         self,
-        video=None,
-        transcript=None,
-        audio_prompt=None,
+        video: str | os.PathLike | list | None = None,
+        transcript: str | BundledTranscript | list | None = None,
+        audio_prompt: str | list[str] | None = None,
         reference_audio=None,
         task: str | list[str] | None = None,
         duration: float | list[float] | None = None,
@@ -497,8 +522,8 @@ class CineDubPipeline(DiffusionPipeline, CineDubLoraLoaderMixin):
         num_waveforms_per_prompt: int = 1,
         generator: torch.Generator | list[torch.Generator] | None = None,
         latents: torch.Tensor | None = None,
-        sync_embeds=None,
-        clip_embeds=None,
+        sync_embeds: torch.Tensor | list[torch.Tensor] | None = None,
+        clip_embeds: torch.Tensor | list[torch.Tensor] | None = None,
         transcript_embeds: torch.Tensor | None = None,
         transcript_attention_mask: torch.Tensor | None = None,
         audio_prompt_embeds: torch.Tensor | None = None,
@@ -511,62 +536,77 @@ class CineDubPipeline(DiffusionPipeline, CineDubLoraLoaderMixin):
         crop: str | None = None,
         feature_batch_size: int | None = None,
         feature_cache: str | os.PathLike | FeatureCache | None = None,
-        max_window_seconds: float | None = None,
-        overlap_seconds: float | None = None,
-        window_batch: int = 1,
-        speaker_descriptions: dict[str, str] | None = None,
-        return_windows: bool = False,
-        words_per_second: float | None = None,
     ) -> CineDubPipelineOutput | tuple:
-        r"""Generate the audio of one clip or a batch.
+        r"""Generate the audio of one clip (at most the model's window) or a batch of clips.
 
         Args:
-            video: a video path (or a list, one per row). Needs `image_encoder` and `video_encoder`, or pass
-                `clip_embeds` / `sync_embeds`.
-            transcript: semantic-bundled transcript(s), e.g. `"A man says: <S>Hello.<E>"`; `None` or
-                `"none_speech"` marks a row without speech. The encoder reads it as written.
-            audio_prompt: sound-effect caption(s); `None` or `"clean speech"` marks a row without one.
-            reference_audio: the voice(s) to clone, per row: one speaker or a list of two (packed into 3 s as
-                released), or a `[B, 1, N]` tensor of packed waveforms.
-            task: "v2a", "v2s" or "v2sa" (per row or for all); inferred from what each row has when omitted.
-            duration: seconds of each clip (default: the video's, else the model's window). The model always
-                generates its whole window with `seconds_total = min(duration, window)`; the output is trimmed. A clip
-                may last the window plus one source frame.
-            seconds_start: where each clip starts in its source, in seconds (the `seconds_start` condition; default
-                0, as the released scripts always pass). A long video's windows each get their own start.
-            num_inference_steps: denoising steps (the released demo uses 100).
-            guidance_scale: classifier-free guidance; `None` is the released default per task (2.5 for v2a, 7.0 for
-                speech). Rows at or below 1 take the conditional prediction alone.
-            num_waveforms_per_prompt: takes per row, each from its own noise (outputs are row-major).
-            generator: one generator, or one per waveform (rows x takes), for reproducibility. The reference-voice
-                VAE noise is drawn first, then the initial noise, then the sampler's noise (as released).
-            latents: `[B * takes, C, T]` unit-variance initial noise (scaled by the scheduler's `init_noise_sigma`).
-            sync_embeds / clip_embeds: per-row `[T_i, D]` features (24 / 8 per second) or padded `[B, T, D]`.
-            transcript_embeds / audio_prompt_embeds (+ masks): encoder states for every row; the text lists, if
-                also given, only mark the rows without a transcript / prompt.
-            output_type: "np", "pt" or "latent".
-            attention_kwargs: passed to the transformer's attention (e.g. `{"scale": 0.5}` for a LoRA's strength).
-            callback_on_step_end: `fn(pipe, step, timestep, callback_kwargs) -> dict` after each step, or a
-                diffusers `PipelineCallback` / `MultiPipelineCallbacks`. `callback_kwargs` holds the tensors named in
-                `callback_on_step_end_tensor_inputs` (`latents` and the condition tensors, full batch).
-            crop: how video frames reach the Synchformer: "center_crop" (released) or "pad" (letterbox); default: the
+            video (`str`, `os.PathLike` or `list`, *optional*):
+                A video file, or one per row. Needs `image_encoder` and `video_encoder`; or pass `clip_embeds` and
+                `sync_embeds`. A video longer than the window goes to [`CineDubLongFormPipeline`].
+            transcript (`str`, `BundledTranscript` or `list`, *optional*):
+                The semantic-bundled transcript of each row, e.g. `"A man says: <S>Hello.<E>"`, read by the encoder as
+                written. `None` or `"none_speech"` marks a row without speech.
+            audio_prompt (`str` or `list[str]`, *optional*):
+                The sound-effect caption of each row; `None` or `"clean speech"` marks a row without one.
+            reference_audio (`str`, `np.ndarray`, `list` or `torch.Tensor`, *optional*):
+                The voice(s) to clone, per row: one speaker (a path, a waveform or `(path, start_s, end_s)`) or a list
+                of two, packed into 3 s as released; or a `(batch_size, 1, samples)` tensor of packed waveforms.
+            task (`str` or `list[str]`, *optional*):
+                "v2a", "v2s" or "v2sa", per row or for all; inferred from what each row has when omitted.
+            duration (`float` or `list[float]`, *optional*):
+                Seconds of each clip (default: the video's, else the model's window). The model always generates its
+                whole window with `seconds_total = min(duration, window)`; the output is trimmed. A clip may last the
+                window plus one source frame.
+            seconds_start (`float` or `list[float]`, *optional*, defaults to 0):
+                Where each clip starts in its source (the `seconds_start` condition; the released scripts pass 0).
+            num_inference_steps (`int`, *optional*, defaults to 100):
+                Denoising steps (the released demo uses 100).
+            guidance_scale (`float` or `list[float]`, *optional*):
+                Classifier-free guidance; `None` is the released default per task (2.5 for v2a, 7.0 for speech). Rows
+                at or below 1 take the conditional prediction alone.
+            num_waveforms_per_prompt (`int`, *optional*, defaults to 1):
+                Takes per row, each from its own noise (outputs are row-major).
+            generator (`torch.Generator` or `list[torch.Generator]`, *optional*):
+                One generator, or one per waveform (rows x takes). The reference-voice VAE noise is drawn first, then
+                the initial noise, then the sampler's noise (as released).
+            latents (`torch.Tensor` of shape `(batch_size * takes, channels, frames)`, *optional*):
+                Unit-variance initial noise (scaled by the scheduler's `init_noise_sigma`).
+            sync_embeds / clip_embeds (`torch.Tensor` or `list[torch.Tensor]`, *optional*):
+                Per-row Synchformer (24 per second) / CLIP (8 per second) features `(frames, dim)`, or padded
+                `(batch_size, frames, dim)`.
+            transcript_embeds / audio_prompt_embeds (`torch.Tensor`, *optional*), with their attention masks:
+                Encoder states for every row; the text lists, if also given, only mark the rows without text.
+            output_type (`str`, *optional*, defaults to `"np"`):
+                "np", "pt" or "latent".
+            return_dict (`bool`, *optional*, defaults to `True`):
+                Whether to return a [`CineDubPipelineOutput`] rather than a tuple.
+            attention_kwargs (`dict`, *optional*):
+                Passed to the transformer's attention, e.g. `{"scale": 0.5}` for a LoRA's strength.
+            callback_on_step_end (`Callable`, `PipelineCallback` or `MultiPipelineCallbacks`, *optional*):
+                `fn(pipe, step, timestep, callback_kwargs) -> dict` after each step; `callback_kwargs` holds the
+                tensors named in `callback_on_step_end_tensor_inputs` (`latents` and the condition tensors).
+            callback_on_step_end_tensor_inputs (`list[str]`, *optional*, defaults to `["latents"]`):
+                The tensors passed to `callback_on_step_end`.
+            crop (`str`, *optional*):
+                How frames reach the Synchformer: "center_crop" (released) or "pad" (letterbox); default: the
                 pipeline's `config.crop`.
-            feature_batch_size: Synchformer segments / CLIP frames per encoder pass (see `encode_video`).
-            feature_cache: a folder of visual features keyed by the video's content (see `encode_video`).
-            max_window_seconds / overlap_seconds / window_batch / speaker_descriptions / return_windows: long videos.
-                A single video longer than the window (or with timed segments, or any of these set) is dubbed window by
-                window and joined into one waveform of its length (`cinedub_diffusers.longform.run_long_form`).
-            words_per_second: long videos: the speaking rate that places segments without times (default 2.5).
+            feature_batch_size (`int`, *optional*):
+                Synchformer segments / CLIP frames per encoder pass (see `encode_video`).
+            feature_cache (`str`, `os.PathLike` or `FeatureCache`, *optional*):
+                A folder of visual features keyed by the video's content (see `encode_video`).
+
+        Examples:
 
         Returns:
-            `CineDubPipelineOutput`: `audios` `[B * takes, 1, samples]`, zero past each row's `audio_lengths` (a row is
-            trimmed to its duration), and `sample_rate`; or the latents with `output_type="latent"`.
+            [`CineDubPipelineOutput`] or `tuple`: `audios` of shape `(batch_size * takes, 1, samples)`, zero past each
+            row's `audio_lengths`, and `sample_rate`; or the latents with `output_type="latent"`.
         """
-        arguments = {k: v for k, v in locals().items() if k != "self"}  # the call's arguments, nothing else yet
-        from ..longform import needs_long_form, run_long_form  # here: longform imports the pipelines package
-
-        if needs_long_form(self, video, transcript, duration, clip_embeds, sync_embeds, arguments):
-            return run_long_form(self, **arguments)
+        transcript_rows = transcript if isinstance(transcript, list | tuple) else [transcript]
+        if has_timed_segments(transcript) or any(has_timed_segments(t) for t in transcript_rows):
+            raise ValueError(
+                "`transcript` is a subtitle file or has timed segments: they are placed on the video's timeline by "
+                "`CineDubLongFormPipeline.from_pipe(pipe)`"
+            )
         if isinstance(callback_on_step_end, PipelineCallback | MultiPipelineCallbacks):
             callback_on_step_end_tensor_inputs = callback_on_step_end.tensor_inputs
         device = self._execution_device
