@@ -227,8 +227,12 @@ def test_join_is_exactly_the_length_with_equal_power_crossfades(duration):
 def test_loudness_matched_between_windows():
     windows = plan_windows(19.0, [], 10.0, 1.0)
     t = np.arange(160000) / 16000
-    loud, quiet = 0.5 * np.sin(2 * np.pi * 220 * t), 0.3 * np.sin(2 * np.pi * 330 * t)
-    assert loudness(loud) == pytest.approx(0.5 / np.sqrt(2), rel=1e-3) and loudness(np.zeros(100)) == 0
+    loud, quiet = 0.5 * np.sin(2 * np.pi * 997 * t), 0.3 * np.sin(2 * np.pi * 997 * t)
+    # BS.1770's calibration: a 997 Hz sine of amplitude a reads 20 log10(a / sqrt 2) LUFS (to a few hundredths of a dB)
+    assert loudness(loud) == pytest.approx(0.5 / np.sqrt(2), rel=1e-2) and loudness(np.zeros(16000)) == 0
+    assert loudness(loud[:4000]) == 0  # shorter than one gating block
+    speech_band = 0.5 * np.sin(2 * np.pi * 3000 * t)  # K-weighting: the same amplitude reads louder at 3 kHz
+    assert loudness(speech_band) > 1.1 * loudness(loud)
     gains = window_gains([loud, quiet])
     assert gains == [pytest.approx(0.8, rel=1e-3), pytest.approx(4 / 3, rel=1e-3)]  # both to their median level
     joined = join_windows([loud, quiet], windows, 304000)

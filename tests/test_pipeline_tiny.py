@@ -54,7 +54,7 @@ def test_mixed_batch_of_tasks_and_references(pipe, scene, tmp_path):
 def test_clip_length_limits(pipe, tmp_path):
     long = str(make_test_video(tmp_path / "long.mp4", seconds=10.5))
     # longer than the window: dubbed window by window (CineDubLongFormPipeline), one waveform of the clip's length
-    with pytest.raises(ValueError, match="lasts 10.50 s .* CineDubLongFormPipeline"):
+    with pytest.raises(ValueError, match="lasts 10.5. s .*CineDubLongFormPipeline"):
         pipe(video=long, transcript=TRANSCRIPT, num_inference_steps=1)
     out = CineDubLongFormPipeline.from_pipe(pipe)(video=long, transcript=TRANSCRIPT, num_inference_steps=1)
     assert out.audios.shape == (1, 1, int(probed_duration(long) * 16000)) == (1, 1, out.audio_lengths[0])

@@ -218,21 +218,16 @@ def plan_windows(
 
 
 def loudness(audio: np.ndarray, sample_rate: int = SAMPLE_RATE) -> float:
-    """Gated RMS level (linear): 400 ms blocks every 100 ms, blocks under -70 dBFS dropped, then blocks 10 dB under
-    the mean of the rest (ITU-R BS.1770's gating, without its K-weighting, on mono). 0 for silence."""
+    """Integrated loudness (ITU-R BS.1770-4: K-weighted, gated; pyloudnorm) as a linear level, `10 ** (LUFS / 20)`
+    (a 997 Hz sine of amplitude `a` reads about `a / sqrt(2)`); 0 for silence and for audio shorter than one 400 ms
+    gating block."""
+    import pyloudnorm
+
     audio = np.asarray(audio, np.float64).reshape(-1)
-    size, hop = int(0.4 * sample_rate), int(0.1 * sample_rate)
-    if len(audio) <= size:
-        powers = np.array([np.mean(audio**2)]) if len(audio) else np.zeros(0)
-    else:
-        squares = np.concatenate([[0.0], np.cumsum(audio**2)])
-        starts = np.arange(0, len(audio) - size + 1, hop)
-        powers = (squares[starts + size] - squares[starts]) / size
-    powers = powers[powers > 1e-7]
-    if not len(powers):
+    if len(audio) < int(0.4 * sample_rate) or not np.any(audio):
         return 0.0
-    powers = powers[powers > powers.mean() * 0.1]
-    return float(np.sqrt(powers.mean()))
+    lufs = pyloudnorm.Meter(sample_rate).integrated_loudness(audio)
+    return float(10 ** (lufs / 20)) if np.isfinite(lufs) else 0.0
 
 
 def window_gains(audios: Sequence[np.ndarray], max_gain_db: float = MAX_GAIN_DB) -> list[float]:

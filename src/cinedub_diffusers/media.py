@@ -20,7 +20,17 @@ import soundfile as sf
 
 from ._files import write_atomic
 
+# CineDub's audio rate: what the released VAE reads and writes. A loaded pipeline says it itself
+# (`pipe.sample_rate`, from `vae.config.sampling_rate`); this constant is the default where no pipeline is at hand
+# (media helpers, the synthetic corpus, the metrics, which all read 16 kHz).
 SAMPLE_RATE = 16000
+
+# Resampling policy, one resampler per purpose:
+# - audio the released model reads as conditioning (reference voices): `reference_audio.resample_as_released`,
+#   torchaudio's sinc resampler to the bit, as the released loader does (parity);
+# - audio the metrics read: `evaluation.audio.resample_for_metrics`, soxr HQ, what the released harness's
+#   `librosa.load(sr=...)` uses (the published figures);
+# - everything else (decoded media, the synthetic corpus): `resample` below, libswresample through PyAV.
 
 
 def _check_file(path: str | os.PathLike, argument: str) -> Path:

@@ -18,8 +18,8 @@ from typing import Protocol
 import numpy as np
 
 from ..utils import import_optional
+from .audio import SAMPLE_RATE
 
-SAMPLE_RATE = 16000
 SYNTH_GRAMMAR = "cinedub-synth"
 
 

@@ -7,10 +7,17 @@ import os
 import numpy as np
 import soundfile as sf
 
+from ..media import SAMPLE_RATE
 from ..utils import import_optional
 
-SAMPLE_RATE = 16000
+__all__ = ["SAMPLE_RATE", "load_audio", "resample_for_metrics", "speech_activity"]
 HOP_SECONDS = 0.01
+
+
+def resample_for_metrics(audio: np.ndarray, source_rate: int, target_rate: int) -> np.ndarray:
+    """soxr's HQ resampling, what `librosa.load(sr=...)` uses in the released evaluation (the policy: `media`)."""
+    soxr = import_optional("soxr")
+    return soxr.resample(np.asarray(audio, np.float32), source_rate, target_rate, quality="HQ").astype(np.float32)
 
 
 def load_audio(path: str | os.PathLike, sample_rate: int = SAMPLE_RATE, seconds: float | None = None) -> np.ndarray:
@@ -22,9 +29,7 @@ def load_audio(path: str | os.PathLike, sample_rate: int = SAMPLE_RATE, seconds:
     if seconds is not None:
         audio = audio[: int(seconds * rate)]
     if rate != sample_rate:
-        soxr = import_optional("soxr")
-
-        audio = soxr.resample(audio, rate, sample_rate, quality="HQ").astype(np.float32)
+        audio = resample_for_metrics(audio, rate, sample_rate)
     return np.ascontiguousarray(audio, dtype=np.float32)
 
 

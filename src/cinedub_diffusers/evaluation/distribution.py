@@ -18,9 +18,9 @@ from pathlib import Path
 import numpy as np
 
 from ..utils import import_optional
+from .audio import SAMPLE_RATE, resample_for_metrics
 
 EPS = 1e-10
-SAMPLE_RATE = 16000
 
 
 def kl_divergence(p_truth: np.ndarray, p_generated: np.ndarray) -> np.ndarray:
@@ -69,9 +69,7 @@ class AudioClassifier:
 
         audio = np.asarray(audio, np.float32)
         if self.sample_rate != SAMPLE_RATE:
-            soxr = import_optional("soxr")
-
-            audio = soxr.resample(audio, SAMPLE_RATE, self.sample_rate, quality="HQ").astype(np.float32)
+            audio = resample_for_metrics(audio, SAMPLE_RATE, self.sample_rate)
         inputs = self.extractor(audio, sampling_rate=self.sample_rate, return_tensors="pt")
         with torch.no_grad():
             out = self.model(**{k: v.to(self.device) for k, v in inputs.items()}, output_hidden_states=True)

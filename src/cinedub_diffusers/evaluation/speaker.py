@@ -18,8 +18,7 @@ from typing import Protocol
 import numpy as np
 
 from ..utils import import_optional
-
-SAMPLE_RATE = 16000
+from .audio import SAMPLE_RATE
 
 
 class SpeakerEncoder(Protocol):
