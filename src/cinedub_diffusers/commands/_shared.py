@@ -96,7 +96,7 @@ def generation_options() -> argparse.ArgumentParser:
         default="float32",
         choices=["float32", "bfloat16", "float16"],
         help="dtype of the transformer and the visual encoders (the VAE stays float32); bfloat16 is fast on GPUs and "
-        "on CPUs with AMX / AVX512-BF16, its error is in the README",
+        "on CPUs with AMX / AVX512-BF16 (its error: docs/benchmarks.md)",
     )
     parser.add_argument(
         "--crop",

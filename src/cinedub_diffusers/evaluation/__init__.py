@@ -1,4 +1,4 @@
-"""Evaluation: the paper's metrics on generated wavs against a manifest's truth (see README, Evaluation).
+"""Evaluation: the paper's metrics on generated wavs against a manifest's truth (docs/evaluation.md).
 
 It reads wavs, videos and manifests only, and never imports the pipeline, so it scores any system's outputs. The
 modules load their libraries (jiwer, meeteval, pocketsphinx, resemblyzer, pyworld, ...: the `eval` extra) when used:
