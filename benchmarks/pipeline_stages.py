@@ -141,8 +141,8 @@ def main() -> None:
         ).to(device)  # fmt: skip
         batched = CineDubConditions.cat([conditions, conditions.null()])
         x, t = torch.randn(2, 64, 250, device=device), torch.full((2,), 0.5, device=device)
-        cache, dit16 = dit.cache_conditions(batched), copy.deepcopy(dit).to(torch.bfloat16)
-        cache16 = dit16.cache_conditions(batched.to(dtype=torch.bfloat16))
+        cache, dit16 = dit.prepare_conditions(batched), copy.deepcopy(dit).to(torch.bfloat16)
+        cache16 = dit16.prepare_conditions(batched.to(dtype=torch.bfloat16))
         variants = {"uncached": lambda: dit(x, t, batched).sample, "cached": lambda: dit(x, t, cache).sample,
                     "bf16 cached": lambda: dit16(x.bfloat16(), t, cache16).sample.float()}  # fmt: skip
         outputs = {name: fn() for name, fn in variants.items()}  # warm-up, fills the caches

@@ -163,7 +163,7 @@ def run_forward_variant(size: str, variant: str, device: str, dtype: str, repeat
         batched = CineDubConditions.cat([conditions, conditions.null()])
         x2, t2 = torch.cat([x, x]), torch.cat([t, t])
         variant_batched = batched.to(dtype=variant_dtype)
-        cache = model.cache_conditions(variant_batched) if "cached" in variant else None
+        cache = model.prepare_conditions(variant_batched) if "cached" in variant else None
 
         def sync():
             if device == "cuda":
@@ -191,8 +191,7 @@ def run_forward_variant(size: str, variant: str, device: str, dtype: str, repeat
         fill_s = None
         if cache is not None:
             start = time.perf_counter()
-            cache.clear()
-            model._cached_step_invariant(cache, variant_dtype, torch.device(device))
+            model.prepare_conditions(variant_batched)
             sync()
             fill_s = time.perf_counter() - start
         if device == "cuda":
@@ -352,7 +351,7 @@ def run_authors_comparison(size: str, authors_src: str, repeats: int, reference:
             return v_null + (v_cond - v_null) * 7.0
 
         def cached(model):
-            cache = model.cache_conditions(batched)
+            cache = model.prepare_conditions(batched)
             return lambda: guided(model, cache)
 
         steps = {"authors": lambda: authors(x, t, **authors_kwargs), "ours uncached": lambda: guided(ours, batched)}

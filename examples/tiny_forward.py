@@ -19,7 +19,7 @@ import torch  # noqa: E402
 from safetensors.torch import load_file  # noqa: E402
 
 from cinedub_diffusers import CineDubConditions, CineDubTransformer1DModel  # noqa: E402
-from cinedub_diffusers.models.transformer_cinedub import zero_time_ranges  # noqa: E402
+from cinedub_diffusers.models.transformers.conditioning_cinedub import zero_time_ranges  # noqa: E402
 
 
 def main() -> None:

@@ -9,7 +9,7 @@ from diffusers import EDMDPMSolverMultistepScheduler
 
 from cinedub_diffusers import CineDubConditions
 from cinedub_diffusers.conversion import convert
-from cinedub_diffusers.models.transformer_cinedub import zero_time_ranges
+from cinedub_diffusers.models.transformers.conditioning_cinedub import zero_time_ranges
 from cinedub_diffusers.pipelines.pipeline_cinedub import released_ode_scheduler_config
 
 REPO_ROOT = Path(__file__).resolve().parents[1]

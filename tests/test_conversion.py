@@ -68,8 +68,11 @@ def test_folder_holds_components_scheduler_and_encoders(converted_folder):
     index = json.loads((converted_folder / "model_index.json").read_text())
     assert index["_class_name"] == "CineDubPipeline"
     # written by CineDubPipeline.save_pretrained: our classes by their module, absent optional components as null
-    assert index["transformer"] == ["cinedub_diffusers.models.transformer_cinedub", "CineDubTransformer1DModel"]
-    assert index["vae"] == ["cinedub_diffusers.models.autoencoder_cinedub", "CineDubAutoencoderOobleck"]
+    assert index["transformer"] == [
+        "cinedub_diffusers.models.transformers.transformer_cinedub",
+        "CineDubTransformer1DModel",
+    ]
+    assert index["vae"] == ["cinedub_diffusers.models.autoencoders.autoencoder_cinedub", "CineDubAutoencoderOobleck"]
     assert index["image_encoder"] == index["video_encoder"] == [None, None]
     assert {"vae", "scheduler", "text_encoder", "tokenizer", "audio_text_encoder", "audio_tokenizer"} <= set(index)
     scheduler = CosineDPMSolverMultistepScheduler.from_pretrained(converted_folder / "scheduler")

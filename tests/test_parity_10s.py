@@ -11,7 +11,7 @@ from safetensors.torch import load_file
 from _helpers import FIXTURES_10S, assert_parity
 from cinedub_diffusers import CineDubConditions
 from cinedub_diffusers.conversion import convert_state_dict, load_checkpoint
-from cinedub_diffusers.models.transformer_cinedub import released_resampled_length
+from cinedub_diffusers.models.transformers.conditioning_cinedub import released_resampled_length
 
 CFG_SCALE = 7.0
 

@@ -22,9 +22,10 @@ import torch
 import torch.nn.functional as F
 
 from _helpers import FIXTURES, FIXTURES_10S
+from cinedub_diffusers import CineDubTransformer1DModel
 from cinedub_diffusers.conversion import diffusers_configs
 from cinedub_diffusers.media import load_audio, read_frames
-from cinedub_diffusers.models.transformer_cinedub import CineDubTransformer1DModel, zero_time_ranges
+from cinedub_diffusers.models.transformers.conditioning_cinedub import zero_time_ranges
 from cinedub_diffusers.reference_audio import (
     load_reference,
     pack_multi,

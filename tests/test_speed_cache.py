@@ -1,17 +1,19 @@
-"""The per-call condition cache (`CineDubConditionCache`): outputs equal the uncached forward's, it is refilled when
-what it depends on changes (LoRA scale, adapters, fusion, weights, dtype, edited conditions), it is ignored with
-gradients, and the diffusers caches, regional compile and group offloading work on it."""
+"""The prepared conditions (`CineDubTransformer1DModel.prepare_conditions`): the forward on them equals the forward on
+the conditions, they hold the LoRA scale and adapters they were prepared with (the pipeline prepares once per call,
+and again after a callback edits the conditions), gradients flow through them exactly, and the diffusers caches,
+regional compile, group offloading and accelerate's offload hooks work on them."""
 
 from __future__ import annotations
 
 import pytest
 import torch
+from accelerate import cpu_offload
 from diffusers.hooks import FirstBlockCacheConfig, PyramidAttentionBroadcastConfig
 from peft import LoraConfig
 
 from _helpers import TINY_TRANSFORMER, relative_error
 from cinedub_diffusers import CineDubConditions, CineDubTransformer1DModel
-from cinedub_diffusers.models.transformer_cinedub import CineDubConditionCache
+from cinedub_diffusers.models.transformers import CineDubPreparedConditions
 
 LORA_TARGETS = ["to_q", "to_k", "to_v", "to_out.0"]
 
@@ -46,98 +48,100 @@ def _inputs(batch: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
     return torch.randn(batch, 8, 50, generator=g), torch.rand(batch, generator=g)
 
 
+def _assert_close(actual: torch.Tensor, expected: torch.Tensor) -> None:
+    """Equal to float rounding of the row subsets' matmuls (the null rows skip their cross-attention)."""
+    torch.testing.assert_close(actual, expected, rtol=1e-6, atol=1e-7)
+
+
 @torch.no_grad()
 @pytest.mark.parametrize(
     "overrides, reference, fuse",
     [({}, True, False), ({}, False, False), ({"shared_cross_attention": True}, True, False), ({}, True, True)],
     ids=["reference", "no-reference", "shared-branch", "fused-qkv"],
 )
-def test_cached_forward_equals_uncached(overrides, reference, fuse):
+def test_prepared_forward_equals_the_forward_on_the_conditions(overrides, reference, fuse):
     model = _model(**overrides)
     if fuse:
         model.fuse_qkv_projections()
     batched = _cfg_batch(model, reference=reference)
-    cache = model.cache_conditions(batched)
-    for seed in range(3):  # several steps on one cache
+    prepared = model.prepare_conditions(batched)
+    assert isinstance(prepared, CineDubPreparedConditions) and prepared.batch_size == 4
+    for seed in range(3):  # several steps on one preparation
         x, t = _inputs(batched.batch_size, seed)
-        expected, cached = model(x, t, batched).sample, model(x, t, cache).sample
-        assert torch.equal(cached, expected) or relative_error(cached, expected) < 1e-6
-    assert cache.fills == 1
+        expected, actual = model(x, t, batched).sample, model(x, t, prepared).sample
+        assert torch.equal(actual, expected) or relative_error(actual, expected) < 1e-6
     # the null rows' contexts are all zero: their keys / values are not kept, their cross-attention is skipped
-    audio_kv, transcript_kv = cache._terms.context_kv[0]
+    audio_kv, transcript_kv = prepared.context_kv[0]
     assert audio_kv.rows.tolist() == [0, 1] and audio_kv.key.shape[0] == 2
     assert (transcript_kv is None) == bool(overrides)
+    assert prepared.audio_context is None and prepared.transcript_context is None
 
 
 @torch.no_grad()
-def test_rows_with_a_zero_context_give_the_uncached_output():
+def test_rows_with_a_zero_context_give_the_output_on_the_conditions():
     """A conditional row whose transcript context is all zero (not only the CFG null) takes the skip too."""
     model = _model()
     batched = _cfg_batch(model)
     batched.transcript_context[1] = 0
-    cache = model.cache_conditions(batched)
+    prepared = model.prepare_conditions(batched)
     x, t = _inputs(4)
-    torch.testing.assert_close(model(x, t, cache).sample, model(x, t, batched).sample, rtol=1e-6, atol=1e-7)
-    assert cache._terms.context_kv[0][1].rows.tolist() == [0]
+    _assert_close(model(x, t, prepared).sample, model(x, t, batched).sample)
+    assert prepared.context_kv[0][1].rows.tolist() == [0]
 
 
 @torch.no_grad()
-def test_lora_scale_adapters_and_fusion_refill_the_cache():
+def test_prepared_conditions_hold_the_lora_scale_and_adapters_they_were_prepared_with():
     model = _model()
     batched = _cfg_batch(model)
     x, t = _inputs(4)
     model.add_adapter(LoraConfig(r=4, lora_alpha=4, target_modules=LORA_TARGETS, init_lora_weights=False))
-    cache = model.cache_conditions(batched)
 
-    def check(fills: int, **kwargs):
-        torch.testing.assert_close(model(x, t, cache, **kwargs).sample, model(x, t, batched, **kwargs).sample,
-                                   rtol=1e-6, atol=1e-7)  # fmt: skip
-        assert cache.fills == fills
+    def check(**kwargs) -> CineDubPreparedConditions:
+        prepared = model.prepare_conditions(batched, **kwargs)
+        _assert_close(model(x, t, prepared, **kwargs).sample, model(x, t, batched, **kwargs).sample)
+        return prepared
 
-    check(1)
-    check(1)  # nothing changed: reused
-    half = model(x, t, cache, attention_kwargs={"scale": 0.5}).sample
-    assert relative_error(half, model(x, t, batched).sample) > 1e-3 and cache.fills == 2
-    check(2, attention_kwargs={"scale": 0.5})
-    check(3)  # back to scale 1
+    at_one = check()
+    half = {"attention_kwargs": {"scale": 0.5}}
+    check(**half)
+    # keys / values prepared at scale 1 are not those of scale 0.5: a new scale needs a new preparation
+    assert relative_error(model(x, t, at_one, **half).sample, model(x, t, batched, **half).sample) > 1e-3
     model.disable_adapters()
-    check(4)
+    assert relative_error(model(x, t, at_one).sample, model(x, t, batched).sample) > 1e-3
+    check()
     model.enable_adapters()
-    check(5)
+    check()
     model.fuse_lora()
-    check(6)
+    check()
     model.unfuse_lora()
     model.unload_lora()
-    check(7)
+    check()
 
 
 @torch.no_grad()
-def test_weights_dtype_and_edited_conditions_refill_the_cache():
+def test_prepared_conditions_belong_to_one_batch_and_dtype():
     model = _model()
     batched = _cfg_batch(model)
+    prepared = model.prepare_conditions(batched)
+    with pytest.raises(ValueError, match="conditions have 4 rows but hidden_states has 2"):
+        model(*_inputs(2), prepared)
     x, t = _inputs(4)
-    cache = model.cache_conditions(batched)
-    model(x, t, cache)
-    model.transformer_blocks[1].transcript_cross_attn.to_v.weight.mul_(2)  # in place
-    torch.testing.assert_close(model(x, t, cache).sample, model(x, t, batched).sample, rtol=1e-6, atol=1e-7)
-    batched.sync_embeds.mul_(0.5)  # a callback editing a condition tensor in place
-    torch.testing.assert_close(model(x, t, cache).sample, model(x, t, batched).sample, rtol=1e-6, atol=1e-7)
-    assert cache.fills == 3
-    model.to(torch.float64)
-    out = model(x.double(), t, cache).sample
-    assert out.dtype == torch.float64 and cache.fills == 4
+    with pytest.raises(ValueError, match=r"prepared in torch.float32 but hidden_states is torch.float64"):
+        model.to(torch.float64)(x.double(), t, prepared)
+    out = model(x.double(), t, model.prepare_conditions(batched, dtype=torch.float64)).sample
+    assert out.dtype == torch.float64
     torch.testing.assert_close(out, model(x.double(), t, batched).sample, rtol=1e-12, atol=1e-14)
+    assert model.prepare_conditions(batched).adaln.dtype == torch.float64  # the model's dtype by default
 
 
-def test_gradients_bypass_the_cache():
+def test_gradients_flow_through_the_prepared_conditions_exactly():
+    """With gradients enabled the blocks project their contexts themselves: the forward on the conditions, bitwise."""
     model = _model()
     batched = _cfg_batch(model)
     x, t = _inputs(4)
-    cache = model.cache_conditions(batched)
-    with torch.no_grad():
-        model(x, t, cache)
-    model(x, t, cache).sample.square().mean().backward()
-    assert cache.fills == 1  # filled once without gradients, ignored with them
+    prepared = model.prepare_conditions(batched)
+    assert prepared.context_kv is None and prepared.adaln.requires_grad
+    model(x, t, prepared).sample.square().mean().backward()
     key_grad = model.transformer_blocks[0].audio_cross_attn.to_k.weight.grad
     sync_grad = model.sync_proj[0].weight.grad
     assert key_grad is not None and key_grad.abs().sum() > 0 and sync_grad.abs().sum() > 0
@@ -149,8 +153,9 @@ def test_gradients_bypass_the_cache():
 
 @torch.no_grad()
 @pytest.mark.parametrize("name", ["first_block", "pyramid_attention_broadcast"])
-def test_diffusers_caches_on_the_condition_cache(name):
-    """A short guided loop gives the same outputs with the condition cache as without, under the diffusers cache."""
+def test_diffusers_caches_on_the_prepared_conditions(name):
+    """A short guided loop gives the same outputs on the prepared conditions as on the conditions, under the
+    diffusers cache."""
     state = {"t": 0.9}
     configs = {
         "first_block": lambda: FirstBlockCacheConfig(threshold=0.2),
@@ -179,48 +184,61 @@ def test_diffusers_caches_on_the_condition_cache(name):
         return torch.stack(outputs)
 
     expected = loop(batched)
-    torch.testing.assert_close(loop(model.cache_conditions(batched)), expected, rtol=1e-6, atol=1e-7)
+    _assert_close(loop(model.prepare_conditions(batched)), expected)
 
 
 @torch.no_grad()
-def test_compile_repeated_blocks_on_the_condition_cache():
+def test_compile_repeated_blocks_on_the_prepared_conditions():
     torch.compiler.reset()
     model = _model()
     batched = _cfg_batch(model)
     x, t = _inputs(4)
     expected = model(x, t, batched).sample
     model.compile_repeated_blocks(fullgraph=True, backend="aot_eager")
-    cache = model.cache_conditions(batched)
-    torch.testing.assert_close(model(x, t, cache).sample, expected, rtol=1e-6, atol=1e-7)
-    torch.testing.assert_close(model(x, t, cache).sample, expected, rtol=1e-6, atol=1e-7)
+    prepared = model.prepare_conditions(batched)
+    _assert_close(model(x, t, prepared).sample, expected)
+    _assert_close(model(x, t, prepared).sample, expected)
     torch.compiler.reset()
 
 
 @torch.no_grad()
 @pytest.mark.parametrize("offload_type", ["block_level", "leaf_level"])
-def test_group_offloading_keeps_keys_and_values_in_the_blocks(offload_type):
+@pytest.mark.parametrize("to_disk", [False, True], ids=["memory", "disk"])
+def test_group_offloading_keeps_keys_and_values_in_the_blocks(offload_type, to_disk, tmp_path):
+    """Prepared outside any forward, with the weights placed by the hooks: offloaded to disk, a weight that is not
+    onloaded holds `torch.empty` memory, not its value."""
     model = _model()
     batched = _cfg_batch(model)
     x, t = _inputs(4)
     expected = model(x, t, batched).sample
     extra = {"num_blocks_per_group": 1} if offload_type == "block_level" else {}
+    if to_disk:
+        extra["offload_to_disk_path"] = str(tmp_path)
     model.enable_group_offload(torch.device("cpu"), offload_type=offload_type, **extra)
-    cache = model.cache_conditions(batched)
-    assert torch.equal(model(x, t, cache).sample, expected)
-    assert cache._terms.context_kv is None  # offloaded blocks project their contexts themselves
+    prepared = model.prepare_conditions(batched)
+    assert prepared.context_kv is None  # offloaded blocks project their contexts themselves
+    assert torch.equal(model(x, t, prepared).sample, expected)
 
 
-def test_cache_is_a_cache_of_one_batch():
+@torch.no_grad()
+def test_prepared_under_accelerate_offload_hooks():
+    """accelerate's offload keeps the weights on the meta device until a module's hook places them (sequential CPU
+    offload; model CPU offload places the whole model through the same `_hf_hook` that `prepare_conditions` calls)."""
     model = _model()
-    cache = model.cache_conditions(_cfg_batch(model))
-    assert isinstance(cache, CineDubConditionCache) and cache.batch_size == 4
-    with pytest.raises(ValueError, match="conditions have 4 rows but hidden_states has 2"):
-        model(*_inputs(2), cache)
+    batched = _cfg_batch(model)
+    x, t = _inputs(4)
+    expected = model(x, t, batched).sample
+    cpu_offload(model, execution_device=torch.device("cpu"))
+    assert model.audio_context_proj[0].weight.device.type == "meta"
+    prepared = model.prepare_conditions(batched)
+    assert torch.equal(model(x, t, prepared).sample, model(x, t, batched).sample)
+    _assert_close(model(x, t, prepared).sample, expected)
 
 
-def test_pipeline_output_equals_the_uncached_loop(tmp_path, monkeypatch):
-    """A mixed batch (reference groups, takes, a guidance cut-off callback, a LoRA scale) dubs the same latents with
-    the condition cache as when the transformer gets plain conditions."""
+def test_pipeline_output_equals_the_loop_on_the_conditions(tmp_path, monkeypatch):
+    """A mixed batch (reference groups, takes, a guidance cut-off, a callback editing a condition, two LoRA scales)
+    dubs the same latents on prepared conditions as when the transformer gets the conditions; the pipeline prepares
+    once per group and CFG batch, and again after the callback's edit."""
     from cinedub_diffusers.media import write_wav
     from cinedub_diffusers.testing import make_test_video, tiny_pipeline
 
@@ -229,23 +247,29 @@ def test_pipeline_output_equals_the_uncached_loop(tmp_path, monkeypatch):
     pipe.transformer.add_adapter(LoraConfig(r=4, lora_alpha=4, target_modules=LORA_TARGETS, init_lora_weights=False))
     scene = str(make_test_video(tmp_path / "scene.mp4", seconds=2.0, size=(96, 64)))
     voice = str(write_wav(tmp_path / "v.wav", 0.3 * torch.randn(30000, generator=torch.Generator().manual_seed(0))))
-    fills = []
 
-    def stop_guiding(pipe, step, timestep, callback_kwargs):
+    def edit_and_stop_guiding(pipe, step, timestep, callback_kwargs):
         if step == 1:
             pipe._guidance_scale = 0.0
-        return callback_kwargs
+            return {"sync_embeds": callback_kwargs["sync_embeds"] * 0.5}
+        return {}
 
-    def run():
+    def run(scale: float, callback=edit_and_stop_guiding):
         return pipe(video=[scene, scene], transcript=[None, "A man says: <S>Hi.<E>"], audio_prompt=["Rain.", None],
                     reference_audio=[None, voice], num_waveforms_per_prompt=2, num_inference_steps=4,
                     generator=torch.Generator().manual_seed(0), output_type="latent",
-                    attention_kwargs={"scale": 0.7}, callback_on_step_end=stop_guiding).audios  # fmt: skip
+                    attention_kwargs={"scale": scale}, callback_on_step_end=callback,
+                    callback_on_step_end_tensor_inputs=["sync_embeds"]).audios  # fmt: skip
 
-    cache_conditions = pipe.transformer.cache_conditions
-    monkeypatch.setattr(pipe.transformer, "cache_conditions", lambda c: fills.append(cache_conditions(c)) or fills[-1])
-    cached = run()
-    assert len(fills) == 4 and [c.fills for c in fills] == [1, 1, 1, 1]  # 2 groups x (cond, CFG batch), filled once
-    monkeypatch.setattr(pipe.transformer, "cache_conditions", lambda conditions: conditions)
-    uncached = run()
-    assert relative_error(cached, uncached) < 1e-6
+    prepare = pipe.transformer.prepare_conditions
+    prepared = []
+    monkeypatch.setattr(pipe.transformer, "prepare_conditions", lambda c, **kw: prepared.append(prepare(c, **kw))
+                        or prepared[-1])  # fmt: skip
+    outputs = [run(0.7), run(0.3), run(0.7, callback=None)]
+    # 2 groups x (cond, CFG batch), once at the start and once after the edit at step 1; once without the callback
+    assert len(prepared) == 8 + 8 + 4 and all(p.context_kv is not None for p in prepared)
+    monkeypatch.setattr(pipe.transformer, "prepare_conditions", lambda conditions, **kwargs: conditions)
+    expected = [run(0.7), run(0.3), run(0.7, callback=None)]
+    for actual, wanted in zip(outputs, expected):
+        assert relative_error(actual, wanted) < 1e-6
+    assert relative_error(outputs[0], outputs[1]) > 1e-3 and relative_error(outputs[0], outputs[2]) > 1e-3

@@ -41,7 +41,7 @@ from peft.tuners.tuners_utils import BaseTunerLayer
 
 from _helpers import TINY_TRANSFORMER as TINY
 from cinedub_diffusers import CineDubConditions, CineDubTransformer1DModel
-from cinedub_diffusers.models.transformer_cinedub import CineDubAttention, CineDubAttnProcessor
+from cinedub_diffusers.models.transformers.transformer_cinedub import CineDubAttention, CineDubAttnProcessor
 
 LORA_TARGETS = ["to_q", "to_k", "to_v", "to_out.0"]
 

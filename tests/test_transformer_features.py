@@ -8,7 +8,7 @@ from peft import LoraConfig
 
 from _helpers import TINY_TRANSFORMER, golden_conditions
 from cinedub_diffusers import CineDubConditions, CineDubTransformer1DModel
-from cinedub_diffusers.models.transformer_cinedub import CineDubAttention, CineDubTransformerBlock
+from cinedub_diffusers.models.transformers.transformer_cinedub import CineDubAttention, CineDubTransformerBlock
 
 TINY = {**TINY_TRANSFORMER, "embed_dim": 128}  # heads of 64, as released
 

@@ -18,9 +18,9 @@ _LAZY = {
     "BundledTranscript": "cinedub_diffusers.transcript",
     "SynchformerVisionModel": "cinedub_diffusers.models.synchformer",
     "TranscriptSegment": "cinedub_diffusers.transcript",
-    "CineDubTransformer1DModel": "cinedub_diffusers.models.transformer_cinedub",
-    "CineDubConditions": "cinedub_diffusers.models.transformer_cinedub",
-    "CineDubAutoencoderOobleck": "cinedub_diffusers.models.autoencoder_cinedub",
+    "CineDubTransformer1DModel": "cinedub_diffusers.models.transformers.transformer_cinedub",
+    "CineDubConditions": "cinedub_diffusers.models.transformers.conditioning_cinedub",
+    "CineDubAutoencoderOobleck": "cinedub_diffusers.models.autoencoders.autoencoder_cinedub",
 }
 
 __all__ = [
@@ -35,9 +35,10 @@ __all__ = [
 ]
 
 if TYPE_CHECKING:  # pragma: no cover
-    from .models.autoencoder_cinedub import CineDubAutoencoderOobleck
+    from .models.autoencoders.autoencoder_cinedub import CineDubAutoencoderOobleck
     from .models.synchformer import SynchformerVisionModel
-    from .models.transformer_cinedub import CineDubConditions, CineDubTransformer1DModel
+    from .models.transformers.conditioning_cinedub import CineDubConditions
+    from .models.transformers.transformer_cinedub import CineDubTransformer1DModel
     from .pipelines.pipeline_cinedub import CineDubPipeline
     from .pipelines.pipeline_output import CineDubPipelineOutput
     from .transcript import BundledTranscript, TranscriptSegment

@@ -326,7 +326,7 @@ class FeatureFile:
         import numpy as np
         import torch
 
-        from .models.transformer_cinedub import zero_time_ranges
+        from .models.transformers.conditioning_cinedub import zero_time_ranges
 
         features = torch.from_numpy(np.load(self.path)).float()
         return zero_time_ranges(features, snap_mask_ranges(self.ranges), self.rate) if self.ranges else features

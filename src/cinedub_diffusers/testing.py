@@ -88,8 +88,9 @@ def tiny_pipeline(seed: int = 0, *, tokenizer=None, crop: str = "center_crop", *
     )
     from transformers.models.t5gemma.configuration_t5gemma import T5GemmaModuleConfig
 
+    from .models.autoencoders.autoencoder_cinedub import legacy_weight_norm
     from .models.synchformer import SynchformerVisionModel
-    from .models.transformer_cinedub import CineDubTransformer1DModel
+    from .models.transformers.transformer_cinedub import CineDubTransformer1DModel
     from .pipelines.pipeline_cinedub import CineDubPipeline, released_scheduler_config
 
     unknown = set(sizes) - set(TINY_SIZES)
@@ -123,11 +124,12 @@ def tiny_pipeline(seed: int = 0, *, tokenizer=None, crop: str = "center_crop", *
         num_attention_heads=z["dit_heads"], cond_dim=z["cond_dim"], audio_prompt_embed_dim=z["audio_text_width"],
         transcript_embed_dim=z["text_width"], clip_embed_dim=z["cond_dim"], sync_embed_dim=z["sync_width"],
     )  # fmt: skip
-    vae = AutoencoderOobleck(
-        encoder_hidden_size=2 * z["latent_channels"], downsampling_ratios=[4, 8, 20],
-        channel_multiples=list(z["vae_multiples"]), decoder_channels=z["vae_width"],
-        decoder_input_channels=z["latent_channels"], audio_channels=1, sampling_rate=16000,
-    )  # fmt: skip
+    with legacy_weight_norm():
+        vae = AutoencoderOobleck(
+            encoder_hidden_size=2 * z["latent_channels"], downsampling_ratios=[4, 8, 20],
+            channel_multiples=list(z["vae_multiples"]), decoder_channels=z["vae_width"],
+            decoder_input_channels=z["latent_channels"], audio_channels=1, sampling_rate=16000,
+        )  # fmt: skip
     pipe = CineDubPipeline(
         vae=vae.eval(),
         transformer=transformer.eval(),

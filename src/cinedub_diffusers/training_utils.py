@@ -27,7 +27,8 @@ import torch
 import torch.nn.functional as F
 from safetensors import safe_open
 
-from .models.transformer_cinedub import CineDubConditions, CineDubTransformer1DModel
+from .models.transformers.conditioning_cinedub import CineDubConditions
+from .models.transformers.transformer_cinedub import CineDubTransformer1DModel
 from .utils.import_utils import import_optional, require_tracker
 
 TASKS = ("v2a", "v2s", "v2sa")

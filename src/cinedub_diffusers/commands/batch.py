@@ -195,7 +195,7 @@ def _run_row(pipe, plan: dict, args) -> dict:
     if plan["clip"] is not None:
         clip_embeds, sync_embeds = [plan["clip"].load()], [plan["sync"].load()]
     elif plan["masks"]:  # released `[video, ranges]`: encode the frames, then mask those ranges
-        from ..models.transformer_cinedub import zero_time_ranges
+        from ..models.transformers.conditioning_cinedub import zero_time_ranges
         from ..requests import snap_mask_ranges
 
         clip_embeds, sync_embeds = pipe.encode_video(

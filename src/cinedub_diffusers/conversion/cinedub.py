@@ -286,12 +286,12 @@ def convert_state_dict(
     """
     from diffusers import AutoencoderOobleck
 
-    from ..models.autoencoder_cinedub import CineDubAutoencoderOobleck
-    from ..models.transformer_cinedub import CineDubTransformer1DModel
+    from ..models.autoencoders.autoencoder_cinedub import CineDubAutoencoderOobleck, legacy_weight_norm
+    from ..models.transformers.transformer_cinedub import CineDubTransformer1DModel
 
     transformer_config, vae_config = diffusers_configs(model_config, audio_prompt_embed_dim, transcript_embed_dim)
     src = _Source(unwrap_state_dict(raw, use_ema=use_ema))
-    with torch.device("meta"):
+    with torch.device("meta"), legacy_weight_norm():
         transformer = CineDubTransformer1DModel(**transformer_config)
         vae_cls = CineDubAutoencoderOobleck if "encoder_output_channels" in vae_config else AutoencoderOobleck
         vae = vae_cls(**vae_config)

@@ -1,7 +1,8 @@
 # Every component class is imported with the package's models: diffusers resolves a saved component's module
 # (`model_index.json` names e.g. `cinedub_diffusers.models.synchformer`) only if the process has imported it.
-from .autoencoder_cinedub import CineDubAutoencoderOobleck
+from .autoencoders.autoencoder_cinedub import CineDubAutoencoderOobleck
 from .synchformer import SynchformerVisionModel
-from .transformer_cinedub import CineDubConditions, CineDubTransformer1DModel
+from .transformers.conditioning_cinedub import CineDubConditions
+from .transformers.transformer_cinedub import CineDubTransformer1DModel
 
 __all__ = ["CineDubAutoencoderOobleck", "CineDubConditions", "CineDubTransformer1DModel", "SynchformerVisionModel"]

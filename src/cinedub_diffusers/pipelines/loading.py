@@ -44,7 +44,10 @@ def load_pipeline(model: str, device: str = "cpu", dtype: str = "float32", loras
         dtypes = {**dict.fromkeys(DTYPE_COMPONENTS, getattr(torch, dtype)), "default": torch.float32}
         if device.startswith("cuda"):
             dtypes.update(text_encoder=torch.bfloat16, audio_text_encoder=torch.float16)
-        pipe = CineDubPipeline.from_pretrained(model, dtype=dtypes)
+        from ..models.autoencoders.autoencoder_cinedub import legacy_weight_norm
+
+        with legacy_weight_norm():
+            pipe = CineDubPipeline.from_pretrained(model, dtype=dtypes)
     if loras:
         from ..loaders import apply_loras
 

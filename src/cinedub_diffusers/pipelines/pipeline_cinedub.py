@@ -24,7 +24,8 @@ from ..feature_cache import FeatureCache, encoder_fingerprint
 from ..loaders import CineDubLoraLoaderMixin
 from ..media import probed_duration, read_frames, video_frame_rate
 from ..models.synchformer import SynchformerVisionModel
-from ..models.transformer_cinedub import CineDubConditions, CineDubTransformer1DModel
+from ..models.transformers.conditioning_cinedub import CineDubConditions
+from ..models.transformers.transformer_cinedub import CineDubTransformer1DModel
 from ..reference_audio import pack_multi, pack_single
 from ..requests import resolve_task
 from ..transcript import BundledTranscript, is_no_sound_prompt, is_no_transcript
@@ -720,11 +721,16 @@ class CineDubPipeline(DiffusionPipeline, CineDubLoraLoaderMixin):
 
     def _group_conditions(self, conditions: CineDubConditions, rows: list[int], reference_latents):
         """One group's row index, its conditions (with its reference latents) and their [cond; null] CFG batch, each
-        as a `CineDubConditionCache`: what the transformer computes from them alone is computed once per call."""
+        prepared by `transformer.prepare_conditions`: what the transformer computes from them alone runs once per
+        call (and again after a callback edits them)."""
         index = torch.tensor(rows, device=conditions.audio_context.device)
         group = replace(conditions.select(index), reference_latents=reference_latents)
         batched = CineDubConditions.cat([group, group.null()])
-        return index, self.transformer.cache_conditions(group), self.transformer.cache_conditions(batched)
+        dtype, attention_kwargs = self.transformer.dtype, self.attention_kwargs
+        return index, *(
+            self.transformer.prepare_conditions(c, dtype=dtype, attention_kwargs=attention_kwargs)
+            for c in (group, batched)
+        )
 
     def _denoise_step(self, scheduler, latents, t, conditions, batched, rows: list[int], step_kwargs, cache):
         """One scheduler step for one group of rows, CFG as one batched [cond; null] pass.
@@ -743,7 +749,8 @@ class CineDubPipeline(DiffusionPipeline, CineDubLoraLoaderMixin):
         return scheduler.step(v, t, latents, **step_kwargs, return_dict=False)[0]
 
     def _guided_v(self, model_input, time, conditions, batched, rows: list[int]) -> torch.Tensor:
-        """The (classifier-free guided) v-prediction of one group of rows."""
+        """The (classifier-free guided) v-prediction of one group of rows; `conditions` and `batched` are the
+        group's prepared conditions and those of its [cond; null] CFG batch."""
         dtype = self.transformer.dtype
         guidance = self._guidance_scale
         scale = [guidance[w] for w in rows] if isinstance(guidance, list) else [guidance] * len(rows)

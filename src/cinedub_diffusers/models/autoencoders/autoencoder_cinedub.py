@@ -10,6 +10,8 @@ extra setting below; everything else is diffusers' own code.
 from __future__ import annotations
 
 import warnings
+from collections.abc import Iterator
+from contextlib import contextmanager
 
 import torch.nn as nn
 from diffusers import AutoencoderOobleck
@@ -17,9 +19,19 @@ from diffusers.configuration_utils import register_to_config
 from diffusers.models.modeling_utils import ModelMixin  # noqa: F401  (diffusers looks this name up in the module)
 from torch.nn.utils import weight_norm
 
-# diffusers' AutoencoderOobleck builds its convs with the legacy `weight_norm` (its checkpoints store weight_g /
-# weight_v); torch's FutureWarning about it fires on every load and is nothing a user can act on.
-warnings.filterwarnings("ignore", message=r"`torch\.nn\.utils\.weight_norm` is deprecated", category=FutureWarning)
+
+@contextmanager
+def legacy_weight_norm() -> Iterator[None]:
+    """Silence torch's FutureWarning about the legacy `weight_norm` while building an Oobleck VAE.
+
+    diffusers' `AutoencoderOobleck` builds its convs with it (its checkpoints store weight_g / weight_v): the warning
+    fires on every build or load and is nothing a user can act on.
+    """
+    with warnings.catch_warnings():
+        warnings.filterwarnings(
+            "ignore", message=r"`torch\.nn\.utils\.weight_norm` is deprecated", category=FutureWarning
+        )
+        yield
 
 
 class CineDubAutoencoderOobleck(AutoencoderOobleck):
@@ -42,15 +54,16 @@ class CineDubAutoencoderOobleck(AutoencoderOobleck):
         sampling_rate: int = 16000,
         encoder_output_channels: int | None = None,
     ):
-        super().__init__(
-            encoder_hidden_size=encoder_hidden_size,
-            downsampling_ratios=list(downsampling_ratios),
-            channel_multiples=list(channel_multiples),
-            decoder_channels=decoder_channels,
-            decoder_input_channels=decoder_input_channels,
-            audio_channels=audio_channels,
-            sampling_rate=sampling_rate,
-        )
-        if encoder_output_channels not in (None, encoder_hidden_size):
-            last = self.encoder.conv2
-            self.encoder.conv2 = weight_norm(nn.Conv1d(last.in_channels, encoder_output_channels, 3, padding=1))
+        with legacy_weight_norm():
+            super().__init__(
+                encoder_hidden_size=encoder_hidden_size,
+                downsampling_ratios=list(downsampling_ratios),
+                channel_multiples=list(channel_multiples),
+                decoder_channels=decoder_channels,
+                decoder_input_channels=decoder_input_channels,
+                audio_channels=audio_channels,
+                sampling_rate=sampling_rate,
+            )
+            if encoder_output_channels not in (None, encoder_hidden_size):
+                last = self.encoder.conv2
+                self.encoder.conv2 = weight_norm(nn.Conv1d(last.in_channels, encoder_output_channels, 3, padding=1))

@@ -1,0 +1,3 @@
+from .autoencoder_cinedub import CineDubAutoencoderOobleck
+
+__all__ = ["CineDubAutoencoderOobleck"]
