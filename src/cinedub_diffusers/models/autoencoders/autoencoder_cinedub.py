@@ -35,11 +35,13 @@ def legacy_weight_norm() -> Iterator[None]:
 
 
 class CineDubAutoencoderOobleck(AutoencoderOobleck):
-    """`AutoencoderOobleck` whose encoder outputs `encoder_output_channels` (= 2 x latent channels).
+    r"""
+    `AutoencoderOobleck` whose encoder outputs `encoder_output_channels` (= 2 x latent channels); the other arguments
+    are `AutoencoderOobleck`'s.
 
     Args:
-        encoder_output_channels: width of the encoder's final conv; `None` means `encoder_hidden_size`, i.e. exactly
-            `AutoencoderOobleck`.
+        encoder_output_channels (`int`, *optional*):
+            Width of the encoder's final conv; `None` means `encoder_hidden_size`, i.e. exactly `AutoencoderOobleck`.
     """
 
     @register_to_config

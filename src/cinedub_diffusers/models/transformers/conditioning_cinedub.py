@@ -83,18 +83,24 @@ def pad_or_truncate(x: torch.Tensor, length: int) -> torch.Tensor:
 
 @dataclass
 class CineDubConditions:
-    """Conditioning tensors of one call, embedded once by `CineDubTransformer1DModel.embed_conditions`.
+    r"""
+    Conditioning tensors of one call, embedded once by [`CineDubTransformer1DModel.embed_conditions`].
 
     Registered as a pytree node, so `torch.export` and `torch.compile` take it as an input (a `None`
     `reference_latents` is part of the exported program's input spec).
 
     Args:
-        audio_context: `[B, Lc, cond_dim]` tokens of the audio cross-attention branch (CLIP frames, sound prompt,
-            seconds_start, seconds_total, in that order).
-        transcript_context: `[B, Lt, cond_dim]` tokens of the transcript cross-attention branch.
-        global_embeds: `[B, 2 * cond_dim]` concatenated seconds_start / seconds_total embeddings (the global token).
-        sync_embeds: `[B, T, cond_dim]` Synchformer tokens at the latent rate (source of the adaLN modulation).
-        reference_latents: `[B, C, Tr]` VAE latents of the reference voice (prepended tokens), or `None`.
+        audio_context (`torch.Tensor` of shape `(batch_size, audio_tokens, cond_dim)`):
+            Tokens of the audio cross-attention branch (CLIP frames, sound prompt, seconds_start, seconds_total, in
+            that order).
+        transcript_context (`torch.Tensor` of shape `(batch_size, transcript_tokens, cond_dim)`):
+            Tokens of the transcript cross-attention branch.
+        global_embeds (`torch.Tensor` of shape `(batch_size, 2 * cond_dim)`):
+            Concatenated seconds_start / seconds_total embeddings (the global token).
+        sync_embeds (`torch.Tensor` of shape `(batch_size, frames, cond_dim)`):
+            Synchformer tokens at the latent rate (source of the adaLN modulation).
+        reference_latents (`torch.Tensor` of shape `(batch_size, in_channels, reference_frames)`, *optional*):
+            VAE latents of the reference voice (prepended tokens).
     """
 
     audio_context: torch.Tensor

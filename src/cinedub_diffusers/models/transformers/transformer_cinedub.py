@@ -25,6 +25,9 @@ from diffusers.hooks import (
     TaylorSeerCacheConfig,
     TextKVCacheConfig,
 )
+
+# The two private diffusers names below have no public equivalent in diffusers 0.42.1 (the block registry of the
+# block-level caches; whether group offloading is on): tests/test_private_diffusers_api.py fails if they change.
 from diffusers.hooks._helpers import TransformerBlockMetadata, TransformerBlockRegistry
 from diffusers.hooks.group_offloading import _is_group_offload_enabled
 from diffusers.loaders import PeftAdapterMixin
@@ -36,10 +39,6 @@ from diffusers.utils import BaseOutput, apply_lora_scale
 from diffusers.utils.accelerate_utils import apply_forward_hook
 
 from .conditioning_cinedub import CineDubConditionEmbedder, CineDubConditions, FrameFeatures
-
-# Two private diffusers names have no public equivalent in diffusers 0.42.1: `TransformerBlockRegistry` (how the
-# block-level caches find a block's input and output) and `_is_group_offload_enabled`;
-# tests/test_private_diffusers_api.py fails with a clear message if either moves or changes.
 
 # ----------------------------------------------------------------------------------------------------------------------
 # Small pure functions
@@ -525,23 +524,38 @@ class CineDubTransformer1DModel(ModelMixin, ConfigMixin, PeftAdapterMixin, Atten
         audio_prompt_is_null: torch.Tensor | None = None,
         transcript_is_null: torch.Tensor | None = None,
     ) -> CineDubConditions:
-        """Embed raw encoder outputs exactly as the released conditioners do; call once per pipeline call.
+        r"""
+        Embed raw encoder outputs exactly as the released conditioners do; call once per pipeline call.
+
+        A padded `(batch_size, frames, dim)` frame tensor counts every row as `frames` long (all-zero frames become
+        the mask token); pass a list to give each row its own length, as the released batch collation does.
 
         Args:
-            audio_prompt_embeds: `[B, La, Da]` sound-prompt (T5) states, or `None` when no row has a sound prompt.
-            audio_prompt_attention_mask: `[B, La]` tokenizer mask; masked positions become zero tokens.
-            transcript_embeds: `[B, Lt, Dt]` transcript (T5Gemma) states, or `None` when no row has a transcript.
-            transcript_attention_mask: `[B, Lt]`.
-            clip_embeds: per-row `[Tc_i, Dc]` CLIP frames (8 per second) or a padded `[B, Tc, Dc]`.
-            sync_embeds: per-row `[Ts_i, Ds]` Synchformer tokens (24 per second) or a padded `[B, Ts, Ds]`.
-            seconds_start: `[B]` seconds (default 0).
-            seconds_total: `[B]` seconds of the clip (the released pipeline uses `min(duration, 10)`).
-            reference_latents: `[B, C, Tr]` VAE latents of the packed reference voice, or `None`.
-            audio_prompt_is_null: bool `[B]`, rows that take `audio_meta_token` (their embeds are ignored).
-            transcript_is_null: bool `[B]`, rows that take `transcript_meta_token`.
+            audio_prompt_embeds (`torch.Tensor` of shape `(batch_size, tokens, audio_prompt_embed_dim)`, *optional*):
+                Sound-prompt (T5) states; `None` when no row has a sound prompt.
+            audio_prompt_attention_mask (`torch.Tensor` of shape `(batch_size, tokens)`, *optional*):
+                Tokenizer mask; masked positions become zero tokens.
+            transcript_embeds (`torch.Tensor` of shape `(batch_size, tokens, transcript_embed_dim)`, *optional*):
+                Transcript (T5Gemma) states; `None` when no row has a transcript.
+            transcript_attention_mask (`torch.Tensor` of shape `(batch_size, tokens)`, *optional*):
+                Tokenizer mask of the transcript.
+            clip_embeds (`torch.Tensor` of shape `(batch_size, frames, clip_embed_dim)`, or `list[torch.Tensor]`):
+                CLIP frames, 8 per second; a list holds one `(frames_i, clip_embed_dim)` per row.
+            sync_embeds (`torch.Tensor` of shape `(batch_size, frames, sync_embed_dim)`, or `list[torch.Tensor]`):
+                Synchformer tokens, 24 per second; a list holds one `(frames_i, sync_embed_dim)` per row.
+            seconds_start (`torch.Tensor` of shape `(batch_size,)` or `float`, *optional*, defaults to 0):
+                Start of the clip in seconds.
+            seconds_total (`torch.Tensor` of shape `(batch_size,)` or `float`):
+                Seconds of the clip (the released pipeline uses `min(duration, 10)`).
+            reference_latents (`torch.Tensor` of shape `(batch_size, in_channels, reference_frames)`, *optional*):
+                VAE latents of the packed reference voice.
+            audio_prompt_is_null (`torch.Tensor` of shape `(batch_size,)`, *optional*):
+                Bool, rows that take `audio_meta_token` (their embeds are ignored).
+            transcript_is_null (`torch.Tensor` of shape `(batch_size,)`, *optional*):
+                Bool, rows that take `transcript_meta_token`.
 
-        A padded `[B, T, D]` frame tensor counts every row as `T` frames long (all-zero frames become the mask token);
-        pass a list to give each row its own length, as the released batch collation does.
+        Returns:
+            [`CineDubConditions`]
         """
         return self.condition_embedder(
             audio_prompt_embeds=audio_prompt_embeds,
