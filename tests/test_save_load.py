@@ -53,6 +53,19 @@ def test_saved_pipeline_loads_in_a_fresh_interpreter(saved_folders, name):
         assert "CineDubAutoencoderOobleck" in loaded.values()
 
 
+def test_a_folder_saved_before_the_models_moved_loads_in_a_fresh_interpreter(saved_folders, tmp_path):
+    """Folders saved before models/transformers/ and models/autoencoders/ name the old modules in model_index.json."""
+    folder = shutil.copytree(saved_folders["converted"], tmp_path / "old")
+    index = json.loads((folder / "model_index.json").read_text())
+    index["transformer"][0] = "cinedub_diffusers.models.transformer_cinedub"
+    index["vae"][0] = "cinedub_diffusers.models.autoencoder_cinedub"
+    (folder / "model_index.json").write_text(json.dumps(index))
+    done = _fresh_python("-c", LOAD_IN_FRESH_PROCESS, str(folder))
+    assert done.returncode == 0, done.stderr[-2000:]
+    loaded = json.loads(done.stdout.strip().splitlines()[-1])
+    assert loaded["transformer"] == "CineDubTransformer1DModel" and loaded["vae"] == "CineDubAutoencoderOobleck"
+
+
 def test_cinedub_dub_runs_on_a_saved_folder_in_a_fresh_process(saved_folders, tmp_path):
     video = make_test_video(tmp_path / "scene.mp4", seconds=1.0)
     cli = shutil.which("cinedub")
