@@ -1,16 +1,13 @@
 """Helpers the test modules share (conftest.py keeps the pytest fixtures and prints the parity report): fixture
-paths, golden-parity checks, the golden cases' inputs and conditions, released request rows, a tiny open_clip tower.
-Nothing here downloads."""
+paths, golden-parity checks, released request rows, a tiny open_clip tower (the golden cases' inputs and conditions
+are in `cinedub_diffusers.testing`, which the benchmarks share). Nothing here downloads."""
 
 from pathlib import Path
 
 import torch
-from diffusers import EDMDPMSolverMultistepScheduler
 
-from cinedub_diffusers import CineDubConditions
 from cinedub_diffusers.conversion import convert
-from cinedub_diffusers.models.transformer_cinedub import zero_time_ranges
-from cinedub_diffusers.pipelines.pipeline_cinedub import released_ode_scheduler_config
+from cinedub_diffusers.testing import relative_error
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 # The golden fixtures live in the repository (tests/fixtures/, each with its README), so a fresh clone runs alone.
@@ -36,15 +33,7 @@ TINY_TRANSFORMER = dict(
     sample_frames=50,
 )
 
-# Widths of the tiny encoders the fixture's checkpoint was built with (their configs say so too).
-TINY_T5_WIDTH, TINY_T5GEMMA_WIDTH = 24, 40
-
 PARITY_REPORT: dict[str, float] = {}
-
-
-def relative_error(actual: torch.Tensor, expected: torch.Tensor) -> float:
-    """max |actual - expected| / max |expected| (the fixture README's measure)."""
-    return ((actual.double() - expected.double()).abs().max() / expected.double().abs().max().clamp_min(1e-30)).item()
 
 
 def assert_parity(name: str, actual: torch.Tensor, expected: torch.Tensor, tol: float = 1e-4) -> None:
@@ -66,69 +55,6 @@ def convert_tiny(output: Path, **kwargs) -> Path:
     defaults = {"checkpoint": TINY_CHECKPOINT, "model_config": TINY_MODEL_CONFIG, "text_encoder": TINY_TEXT_ENCODER,
                 "audio_text_encoder": TINY_AUDIO_TEXT_ENCODER}  # fmt: skip
     return convert(output=output, **{**defaults, **kwargs})
-
-
-# ----------------------------------------------------------------------------------------------------------------------
-# The golden cases A and B (tests/fixtures/official_tiny)
-# ----------------------------------------------------------------------------------------------------------------------
-
-CLIP_RATE, SYNC_RATE = 8, 24
-
-
-def ode_sampler() -> EDMDPMSolverMultistepScheduler:
-    """The released sampler's deterministic equivalent (k-diffusion's sample_dpmpp_2m on the same sigmas)."""
-    return EDMDPMSolverMultistepScheduler(**released_ode_scheduler_config())
-
-
-AUDIO_PROMPT_NULL = [False, True, False]  # row 1 text_prompt is "clean speech"
-TRANSCRIPT_NULL = [True, False, False]  # row 0 trans_cap is "none_speech"
-
-
-def _full_batch(sub_batch: torch.Tensor, is_null: list[bool]) -> torch.Tensor:
-    """Scatter the encoder sub-batch (only the rows that were encoded) into a full batch; null rows are zero."""
-    full = torch.zeros(len(is_null), *sub_batch.shape[1:], dtype=sub_batch.dtype)
-    full[[i for i, null in enumerate(is_null) if not null]] = sub_batch
-    return full
-
-
-def golden_inputs(golden, golden_meta, case: str) -> dict:
-    """The fixture's raw encoder outputs and features of one case (row 1's requested mask range applied)."""
-    ranges = golden_meta["mask_ranges_snapped"]
-    clip = [golden[f"inputs.clip_raw.{i}"] for i in range(3)]
-    sync = [golden[f"inputs.sync_raw.{i}"] for i in range(3)]
-    clip[1], sync[1] = zero_time_ranges(clip[1], ranges, CLIP_RATE), zero_time_ranges(sync[1], ranges, SYNC_RATE)
-    return dict(
-        audio_prompt_embeds=_full_batch(golden[f"cond{case}.t5.last_hidden_state_fp16_as_fp32"], AUDIO_PROMPT_NULL),
-        audio_prompt_attention_mask=_full_batch(golden[f"cond{case}.t5.attention_mask"], AUDIO_PROMPT_NULL),
-        transcript_embeds=_full_batch(golden[f"cond{case}.gemma.last_hidden_state_bf16_as_fp32"], TRANSCRIPT_NULL),
-        transcript_attention_mask=_full_batch(golden[f"cond{case}.gemma.attention_mask"], TRANSCRIPT_NULL),
-        clip_embeds=clip,
-        sync_embeds=sync,
-    )
-
-
-def embed_golden_case(transformer, golden, golden_meta, case: str, reference_latents=None):
-    """Feed the fixture's raw inputs of one case through `embed_conditions`."""
-    seconds_total = torch.tensor([row["seconds_total"] for row in golden_meta["metadata"][case]])
-    return transformer.embed_conditions(
-        **golden_inputs(golden, golden_meta, case),
-        seconds_start=torch.zeros(3),
-        seconds_total=seconds_total,
-        reference_latents=reference_latents,
-        audio_prompt_is_null=torch.tensor(AUDIO_PROMPT_NULL),
-        transcript_is_null=torch.tensor(TRANSCRIPT_NULL),
-    )
-
-
-def golden_conditions(golden, case: str) -> CineDubConditions:
-    """The conditioning inputs exactly as the released conditioners handed them to the DiT."""
-    return CineDubConditions(
-        audio_context=golden[f"cond{case}.inputs.cross_attn_cond"],
-        transcript_context=golden[f"cond{case}.inputs.add_cross_attn_cond"],
-        global_embeds=golden[f"cond{case}.inputs.global_cond"],
-        sync_embeds=golden[f"cond{case}.inputs.additional_cond"],
-        reference_latents=golden.get(f"cond{case}.inputs.prepend_cond"),
-    )
 
 
 # ----------------------------------------------------------------------------------------------------------------------

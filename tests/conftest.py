@@ -13,8 +13,9 @@ import pytest  # noqa: E402
 import torch  # noqa: E402
 from safetensors.torch import load_file  # noqa: E402
 
-from _helpers import FIXTURES, PARITY_REPORT, TINY_T5_WIDTH, TINY_T5GEMMA_WIDTH  # noqa: E402
+from _helpers import FIXTURES, PARITY_REPORT  # noqa: E402
 from cinedub_diffusers.conversion import convert_state_dict, load_checkpoint  # noqa: E402
+from cinedub_diffusers.testing import TINY_T5_WIDTH, TINY_T5GEMMA_WIDTH  # noqa: E402
 
 
 def pytest_terminal_summary(terminalreporter):

@@ -14,11 +14,11 @@ import numpy as np
 import pytest
 from transformers import T5Config, T5EncoderModel
 
-from _helpers import FIXTURES, TINY_AUDIO_TEXT_ENCODER, TINY_CHECKPOINT, TINY_MODEL_CONFIG, TINY_T5_WIDTH
+from _helpers import FIXTURES, TINY_AUDIO_TEXT_ENCODER, TINY_CHECKPOINT, TINY_MODEL_CONFIG
 from cinedub_diffusers._files import check_output_folder, check_writable_folder, staged_folder
 from cinedub_diffusers.cli import main
 from cinedub_diffusers.conversion import ConversionError, convert_state_dict
-from cinedub_diffusers.testing import make_test_video
+from cinedub_diffusers.testing import TINY_T5_WIDTH, make_test_video
 
 LOADED = "random weights"  # what load_pipeline prints as it builds tiny-random: absent = the model never loaded
 TRANSCRIPT = "A man says: <S>Hello there.<E>"

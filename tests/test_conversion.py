@@ -17,7 +17,6 @@ from _helpers import (
     TINY_MODEL_CONFIG,
     TINY_TEXT_ENCODER,
     convert_tiny,
-    golden_conditions,
     tiny_open_clip_state_dict,
 )
 from cinedub_diffusers import (
@@ -34,6 +33,7 @@ from cinedub_diffusers.conversion import (
     load_checkpoint,
     synchformer_main,
 )
+from cinedub_diffusers.testing import golden_conditions
 
 
 @pytest.fixture(scope="module")

@@ -38,12 +38,11 @@ from diffusers import (
 )
 from diffusers.callbacks import MultiPipelineCallbacks, PipelineCallback
 
-from _helpers import ode_sampler, relative_error
 from cinedub_diffusers import CineDubPipeline
 from cinedub_diffusers.pipelines.pipeline_cinedub import (
     released_scheduler_config,
 )
-from cinedub_diffusers.testing import make_test_video, tiny_pipeline
+from cinedub_diffusers.testing import make_test_video, ode_sampler, relative_error, tiny_pipeline
 
 
 @pytest.fixture(scope="module")

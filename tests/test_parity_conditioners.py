@@ -3,7 +3,8 @@
 import pytest
 import torch
 
-from _helpers import assert_parity, embed_golden_case
+from _helpers import assert_parity
+from cinedub_diffusers.testing import embed_golden_case
 
 
 @pytest.mark.parametrize("case", ["A", "B"])

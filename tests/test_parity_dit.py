@@ -3,8 +3,9 @@
 import pytest
 import torch
 
-from _helpers import assert_parity, embed_golden_case, golden_conditions
+from _helpers import assert_parity
 from cinedub_diffusers import CineDubConditions
+from cinedub_diffusers.testing import embed_golden_case, golden_conditions
 
 CFG_SCALE = 7.0
 

@@ -12,9 +12,10 @@ from diffusers import (
     EDMDPMSolverMultistepScheduler,
 )
 
-from _helpers import FIXTURES, TRANSCRIPT_NULL, assert_parity, golden_inputs, ode_sampler
+from _helpers import FIXTURES, assert_parity
 from cinedub_diffusers import CineDubPipeline
 from cinedub_diffusers.pipelines.pipeline_cinedub import released_scheduler_config
+from cinedub_diffusers.testing import TRANSCRIPT_NULL, golden_inputs, ode_sampler
 
 
 @pytest.fixture(scope="module")

@@ -9,9 +9,10 @@ import torch
 from diffusers.hooks import FirstBlockCacheConfig, PyramidAttentionBroadcastConfig
 from peft import LoraConfig
 
-from _helpers import TINY_TRANSFORMER, relative_error
+from _helpers import TINY_TRANSFORMER
 from cinedub_diffusers import CineDubConditions, CineDubTransformer1DModel
 from cinedub_diffusers.models.transformer_cinedub import CineDubConditionCache
+from cinedub_diffusers.testing import relative_error
 
 LORA_TARGETS = ["to_q", "to_k", "to_v", "to_out.0"]
 

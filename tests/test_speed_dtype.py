@@ -3,9 +3,8 @@ and a video dubs end to end (visual encoders included) close to the float32 run.
 
 import torch
 
-from _helpers import relative_error
 from cinedub_diffusers.pipelines.loading import DTYPE_COMPONENTS, load_pipeline
-from cinedub_diffusers.testing import make_test_video
+from cinedub_diffusers.testing import make_test_video, relative_error
 
 
 def test_bfloat16_pipeline_dubs_a_video_close_to_float32(tmp_path):

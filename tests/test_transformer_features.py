@@ -6,9 +6,10 @@ import pytest
 import torch
 from peft import LoraConfig
 
-from _helpers import TINY_TRANSFORMER, golden_conditions
+from _helpers import TINY_TRANSFORMER
 from cinedub_diffusers import CineDubConditions, CineDubTransformer1DModel
 from cinedub_diffusers.models.transformer_cinedub import CineDubAttention, CineDubTransformerBlock
+from cinedub_diffusers.testing import golden_conditions
 
 TINY = {**TINY_TRANSFORMER, "embed_dim": 128}  # heads of 64, as released
 
