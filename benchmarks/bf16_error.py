@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """Error of bfloat16 against float32 on the golden fixtures (tests/fixtures), printed as a table.
 
-    python benchmarks/bf16_error.py
+    python -m benchmarks.bf16_error
 
 Each row runs the same inputs twice, float32 and bfloat16 (weights and compute), and reports
 max |bf16 - fp32| / max |fp32| (the fixtures' measure), with float32's own error against the authors' golden output
@@ -16,30 +16,31 @@ from __future__ import annotations
 
 import copy
 import json
-import sys
 import tempfile
 from pathlib import Path
 
 import torch
 from safetensors.torch import load_file
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-
-from _helpers import (  # noqa: E402
-    FIXTURES,
-    FIXTURES_10S,
+from cinedub_diffusers import CineDubConditions, CineDubPipeline
+from cinedub_diffusers.conversion import convert_state_dict, convert_synchformer_state_dict, load_checkpoint
+from cinedub_diffusers.pipelines.loading import DTYPE_COMPONENTS
+from cinedub_diffusers.testing import (
     TINY_T5_WIDTH,
     TINY_T5GEMMA_WIDTH,
     golden_conditions,
     golden_inputs,
+    make_test_video,
     ode_sampler,
     relative_error,
+    tiny_pipeline,
 )
-from cinedub_diffusers import CineDubConditions, CineDubPipeline  # noqa: E402
-from cinedub_diffusers.conversion import convert_state_dict, convert_synchformer_state_dict, load_checkpoint  # noqa: E402
-from cinedub_diffusers.pipelines.loading import DTYPE_COMPONENTS  # noqa: E402
+
+from .utils import REPO, machine, markdown_table
 
 BF16 = torch.bfloat16
+FIXTURES = REPO / "tests" / "fixtures" / "official_tiny"  # the golden fixtures (data only)
+FIXTURES_10S = REPO / "tests" / "fixtures" / "official_10s"
 
 
 def _cfg7(transformer, x, t, conditions: CineDubConditions) -> torch.Tensor:
@@ -163,8 +164,6 @@ def main() -> None:
                          golden_error))  # fmt: skip
 
     # cinedub dub's path on the tiny random pipeline, from a video file: the --dtype components in bf16
-    from cinedub_diffusers.testing import make_test_video, tiny_pipeline
-
     with tempfile.TemporaryDirectory() as tmp:
         video = str(make_test_video(Path(tmp) / "clip.mp4", seconds=2.0, size=(96, 64)))
         outs = []
@@ -180,10 +179,9 @@ def main() -> None:
         rows.append((f"tiny random pipeline, video in, 10 steps, audio ({', '.join(DTYPE_COMPONENTS)} in bf16)",
                      relative_error(outs[1], outs[0]), None))  # fmt: skip
 
-    print("\nbfloat16 against float32 (weights and compute), max |bf16 - fp32| / max |fp32|")
-    print("| what | bf16 vs fp32 | fp32 vs golden |\n|---|---|---|")
-    for name, error, reference in rows:
-        print(f"| {name} | {error:.1e} | {'-' if reference is None else f'{reference:.1e}'} |")
+    print(f"\nbfloat16 against float32 (weights and compute), max |bf16 - fp32| / max |fp32|\n{machine()}")
+    cells = [[name, f"{error:.1e}", "-" if vs is None else f"{vs:.1e}"] for name, error, vs in rows]
+    print(markdown_table(["what", "bf16 vs fp32", "fp32 vs golden"], cells))
 
 
 if __name__ == "__main__":

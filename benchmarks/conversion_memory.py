@@ -1,13 +1,13 @@
 #!/usr/bin/env python
 """Peak memory and time of converting a synthetic checkpoint of the released layout, current code vs a baseline.
 
-    python benchmarks/conversion_memory.py [--layers 6] [--repeats 2] [--baseline 6a50ea5]
+    python -m benchmarks.conversion_memory [--layers 6] [--repeats 2] [--baseline 6a50ea5]
 
 The checkpoint is a Lightning `.ckpt` (`torch.save` of `{"state_dict": ...}`) with the released key table
-(tests/test_full_size_structure.py: 1536 wide, the released conditioners and VAE) cut to `--layers` DiT blocks, the
+(`cinedub_diffusers.testing`: 1536 wide, the released conditioners and VAE) cut to `--layers` DiT blocks, the
 training tower and the EMA tower, random float32 values. Each conversion (`convert(checkpoint, model_config,
 output)`, the training tower) runs in a fresh process that reports its own peak RSS (`VmHWM`); runs alternate
-between the codes. `--baseline REV|DIR` runs that code as well (`git archive REV`, like benchmarks/dub_memory.py).
+between the codes. `--baseline REV|DIR` runs that code as well (`git archive REV`, like `benchmarks.dub_memory`).
 """
 
 from __future__ import annotations
@@ -19,32 +19,27 @@ import statistics
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import torch
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO / "tests"))
-sys.path.insert(0, str(REPO / "benchmarks"))
-
-from dub_memory import source_env  # noqa: E402
-from test_full_size_structure import (  # noqa: E402
+from cinedub_diffusers.testing import (
     RELEASED_CONFIG,
     released_conditioner_table,
     released_dit_table,
     released_vae_table,
 )
 
-# The peak is the child's VmHWM: `ru_maxrss` survives exec, so a child would report its parent's size at the fork
-# (this script holds the whole synthetic checkpoint while it writes it).
+from .utils import REPO, machine, markdown_table, source_env, timed
+
+# The peak is the child's own (`peak_rss_gib`, VmHWM): this script holds the whole synthetic checkpoint while it
+# writes it, and `ru_maxrss` would count that.
 CHILD = """
-import re, sys, time
+import sys
+from benchmarks.utils import peak_rss_gib, timed
 from cinedub_diffusers.conversion import convert
-start = time.perf_counter()
-convert(checkpoint=sys.argv[1], model_config=sys.argv[2], output=sys.argv[3], overwrite=True)
-peak_kib = int(re.search(r"VmHWM:\\s+(\\d+)", open("/proc/self/status").read()).group(1))
-print(time.perf_counter() - start, peak_kib / 2**20)
+seconds, _ = timed(convert, checkpoint=sys.argv[1], model_config=sys.argv[2], output=sys.argv[3], overwrite=True)
+print(seconds, peak_rss_gib())
 """
 
 
@@ -81,7 +76,7 @@ def synthetic_checkpoint(folder: Path, layers: int) -> tuple[Path, Path, float]:
 
 def run(env: dict, checkpoint: Path, model_config: Path, output: Path) -> tuple[float, float]:
     result = subprocess.run([sys.executable, "-c", CHILD, str(checkpoint), str(model_config), str(output)], env=env,
-                            capture_output=True, text=True, check=True)  # fmt: skip
+                            cwd=REPO, capture_output=True, text=True, check=True)  # fmt: skip
     seconds, peak_gib = map(float, result.stdout.split()[-2:])
     return seconds, peak_gib
 
@@ -95,9 +90,8 @@ def main() -> None:
     env = {**os.environ, "HF_HUB_OFFLINE": "1"}
     with tempfile.TemporaryDirectory(dir=REPO.parent if os.access(REPO.parent, os.W_OK) else None) as tmp:
         tmp = Path(tmp)
-        start = time.perf_counter()
-        checkpoint, model_config, tower_gib = synthetic_checkpoint(tmp, args.layers)
-        print(f"checkpoint {checkpoint.stat().st_size / 2**30:.2f} GiB written in {time.perf_counter() - start:.0f} s; "
+        took, (checkpoint, model_config, tower_gib) = timed(synthetic_checkpoint, tmp, args.layers)
+        print(f"checkpoint {checkpoint.stat().st_size / 2**30:.2f} GiB written in {took:.0f} s; "
               f"one DiT tower {tower_gib:.2f} GiB", file=sys.stderr)  # fmt: skip
         codes = {"current": source_env(None, REPO, tmp / "current", env)}
         if args.baseline:
@@ -111,12 +105,13 @@ def main() -> None:
         checkpoint_gib = checkpoint.stat().st_size / 2**30
 
     print(f"\nConverting a synthetic released-layout checkpoint ({args.layers} of 24 blocks, both towers, "
-          f"{checkpoint_gib:.2f} GiB), median of {args.repeats}")  # fmt: skip
-    print("| code | peak RSS GiB | peak / one tower | wall s |\n|---|---|---|---|")
+          f"{checkpoint_gib:.2f} GiB), median of {args.repeats}\n{machine()}")  # fmt: skip
+    rows = []
     for name, (_env, label) in codes.items():
         peak = statistics.median(r[1] for r in results[name])
         wall = statistics.median(r[0] for r in results[name])
-        print(f"| {name}: {label} | {peak:.2f} | {peak / tower_gib:.2f}x | {wall:.1f} |")
+        rows.append([f"{name}: {label}", f"{peak:.2f}", f"{peak / tower_gib:.2f}x", f"{wall:.1f}"])
+    print(markdown_table(["code", "peak RSS GiB", "peak / one tower", "wall s"], rows))
     print(f"\none DiT tower: {tower_gib:.2f} GiB; transformer files written: {', '.join(files)}")
 
 

@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """Peak RSS and wall time of `cinedub dub --model tiny-random` on 10 s clips at 360p, 720p, 1080p, 1080p60 and 4K.
 
-    python benchmarks/dub_memory.py [--repeats 3] [--sizes 360p,720p,1080p,1080p60,4k] [--baseline 0f19316]
+    python -m benchmarks.dub_memory [--repeats 3] [--sizes 360p,720p,1080p,1080p60,4k] [--baseline 0f19316]
                                     [--json results.json]
 
 Clips are written once with PyAV (libx264 `ultrafast`, yuv420p, CRF 23, video only) into `--clips-dir` (default: a
@@ -24,18 +24,18 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import signal
 import statistics
 import subprocess
 import sys
 import tempfile
-import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import av
 import numpy as np
+
+from .utils import REPO, machine, markdown_table, run_measured, source_env, timed
 
 SIZES: dict[str, tuple[int, int, int]] = {  # name: width, height, fps
     "360p": (640, 360, 25),
@@ -114,28 +114,24 @@ def run_once(clip: Path, out: Path, env: dict[str, str], max_rss_mb: float, step
     """One `cinedub dub` in a fresh process: (peak RSS MB, or None if killed for memory, wall seconds)."""
     command = [sys.executable, "-m", "cinedub_diffusers.cli", "dub", str(clip), "--model", "tiny-random",
                "--transcript", TRANSCRIPT, "--steps", str(steps), "--out", str(out), "--overwrite"]  # fmt: skip
-    log = open(out / "stderr.log", "w+b")  # a file, not a pipe: progress bars cannot fill it and stall the run
-    start = time.perf_counter()
-    child = subprocess.Popen(command, cwd=out, env=env, stdout=subprocess.DEVNULL, stderr=log, start_new_session=True)
-    killed = False
-    while True:
-        pid, status, usage = os.wait4(child.pid, os.WNOHANG)
-        if pid:
-            break
-        if not killed and _tree_rss_mb(child.pid) > max_rss_mb:
-            os.killpg(child.pid, signal.SIGKILL)
-            killed = True
-        time.sleep(0.05)
-    wall = time.perf_counter() - start
-    child.returncode = os.waitstatus_to_exitcode(status)
-    with log:
+    killed = []
+
+    def kill_above_limit(pid: int) -> None:
+        if not killed and _tree_rss_mb(pid) > max_rss_mb:
+            os.killpg(pid, signal.SIGKILL)
+            killed.append(pid)
+
+    with open(out / "stderr.log", "w+b") as log:  # a file, not a pipe: progress bars cannot fill it and stall the run
+        run = run_measured(
+            command, kill_above_limit, cwd=out, env=env, stdout=subprocess.DEVNULL, stderr=log, start_new_session=True
+        )
         log.seek(0)
         stderr = log.read().decode(errors="replace")
     if killed:
-        return None, wall
-    if child.returncode:
-        raise RuntimeError(f"{' '.join(command)} failed ({child.returncode}):\n{stderr[-2000:]}")
-    return usage.ru_maxrss / 1024, wall  # Linux: KiB
+        return None, run.wall_s
+    if run.returncode:
+        raise RuntimeError(f"{' '.join(command)} failed ({run.returncode}):\n{stderr[-2000:]}")
+    return run.peak_rss_mb, run.wall_s
 
 
 def measure(
@@ -168,43 +164,29 @@ def measure(
 def table(title: str, rows: list[Row]) -> str:
     """Markdown table of `rows`, with each peak RSS as a ratio to the 360p row's."""
     ref = next((r.peak_rss_mb for r in rows if r.size == REFERENCE), None)
-    lines = [title, "| resolution | fps | clip s | peak RSS MB | vs 360p | wall s | note |", "|---" * 7 + "|"]
+    cells = []
     for r in rows:
         peak = f"{r.peak_rss_mb:.0f}" if r.peak_rss_mb is not None else "-"
         ratio = f"{r.peak_rss_mb / ref:.2f}x" if ref and r.peak_rss_mb is not None else "-"
         wall = f"{r.wall_s:.1f}" if r.wall_s is not None else "-"
-        lines.append(f"| {r.width}x{r.height} | {r.fps} | {r.seconds:g} | {peak} | {ratio} | {wall} | {r.note} |")
-    return "\n".join(lines)
+        cells.append([f"{r.width}x{r.height}", r.fps, f"{r.seconds:g}", peak, ratio, wall, r.note])
+    columns = ["resolution", "fps", "clip s", "peak RSS MB", "vs 360p", "wall s", "note"]
+    return title + "\n" + markdown_table(columns, cells)
 
 
 def compare(current: list[Row], baseline: list[Row]) -> str:
     """Markdown table: the baseline's peak RSS and wall time over the current code's, for each clip both ran."""
-    lines = ["| resolution | fps | clip s | baseline / current peak RSS | baseline / current wall |", "|---" * 5 + "|"]
+    cells = []
     mine = {(r.size, r.seconds): r for r in current}
     for b in baseline:
         c = mine.get((b.size, b.seconds))
         if c is None or c.peak_rss_mb is None or b.peak_rss_mb is None or not c.wall_s or not b.wall_s:
-            lines.append(f"| {b.width}x{b.height} | {b.fps} | {b.seconds:g} | - | - |")
+            cells.append([f"{b.width}x{b.height}", b.fps, f"{b.seconds:g}", "-", "-"])
             continue
         rss, wall = b.peak_rss_mb / c.peak_rss_mb, b.wall_s / c.wall_s
-        lines.append(f"| {b.width}x{b.height} | {b.fps} | {b.seconds:g} | {rss:.2f}x | {wall:.2f}x |")
-    return "\n".join(lines)
-
-
-def source_env(spec: str | None, repo: Path, into: Path, env: dict[str, str]) -> tuple[dict[str, str], str]:
-    """The child environment that runs `spec`'s code, and its name: None, the working tree (the installed package);
-    a folder holding `src/cinedub_diffusers`, that `src`; else a git revision, `git archive`d into `into`."""
-    if spec is None:
-        rev = subprocess.run(["git", "-C", str(repo), "rev-parse", "--short", "HEAD"], capture_output=True, text=True)
-        dirty = subprocess.run(["git", "-C", str(repo), "status", "--porcelain", "src"], capture_output=True, text=True)
-        return env, f"working tree at {rev.stdout.strip()}{', src/ with local changes' if dirty.stdout.strip() else ''}"
-    if (Path(spec) / "src" / "cinedub_diffusers").is_dir():
-        return {**env, "PYTHONPATH": str(Path(spec).resolve() / "src")}, f"folder {spec}"
-    archive = subprocess.run(["git", "-C", str(repo), "archive", spec], check=True, capture_output=True).stdout
-    into.mkdir(parents=True)
-    subprocess.run(["tar", "-x", "-C", str(into)], input=archive, check=True)
-    sha = subprocess.run(["git", "-C", str(repo), "rev-parse", "--short", spec], capture_output=True, text=True)
-    return {**env, "PYTHONPATH": str(into / "src")}, f"revision {spec} = {sha.stdout.strip()}"
+        cells.append([f"{b.width}x{b.height}", b.fps, f"{b.seconds:g}", f"{rss:.2f}x", f"{wall:.2f}x"])
+    columns = ["resolution", "fps", "clip s", "baseline / current peak RSS", "baseline / current wall"]
+    return markdown_table(columns, cells)
 
 
 def main() -> None:
@@ -225,7 +207,6 @@ def main() -> None:
     unknown = [n for n in names if n not in SIZES]
     if unknown:
         parser.error(f"--sizes: unknown {', '.join(unknown)}; choose from {', '.join(SIZES)}")
-    repo = Path(__file__).resolve().parents[1]
     caps = {"4k": args.baseline_4k_seconds} if args.baseline_4k_seconds != 10.0 else {}
 
     args.clips_dir.mkdir(parents=True, exist_ok=True)
@@ -233,24 +214,21 @@ def main() -> None:
     for name in names:
         width, height, fps = SIZES[name]
         for seconds in {10.0, caps.get(name, 10.0) if args.baseline else 10.0}:
-            start = time.perf_counter()
             path = args.clips_dir / f"{name}_{seconds:g}s.mp4"
             existed = path.exists()
-            clips[f"{name}@{seconds:g}"] = make_clip(path, width, height, fps, seconds)
+            took, clips[f"{name}@{seconds:g}"] = timed(make_clip, path, width, height, fps, seconds)
             if not existed:
-                print(f"wrote {path} ({path.stat().st_size / 2**20:.1f} MiB) in {time.perf_counter() - start:.1f} s",
-                      file=sys.stderr)  # fmt: skip
+                print(f"wrote {path} ({path.stat().st_size / 2**20:.1f} MiB) in {took:.1f} s", file=sys.stderr)
 
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
     env.update(item.split("=", 1) for item in args.child_env)
     max_rss_mb = args.max_rss_gb * 1024
-    head = (f"`cinedub dub --model tiny-random --steps {args.steps}`, median of {args.repeats}, {platform.node()} "
-            f"({os.cpu_count()} cores, load {os.getloadavg()[0]:.1f} at the start)")  # fmt: skip
+    head = f"`cinedub dub --model tiny-random --steps {args.steps}`, median of {args.repeats}, {machine()} at the start"
     result: dict = {"command": sys.argv, "cores": os.cpu_count(), "load_before": os.getloadavg()}
     with tempfile.TemporaryDirectory(prefix="dub_memory_code_") as tmp:
-        current_env, current_name = source_env(args.current, repo, Path(tmp) / "current", env)
+        current_env, current_name = source_env(args.current, REPO, Path(tmp) / "current", env)
         if args.baseline:
-            baseline_env, baseline_name = source_env(args.baseline, repo, Path(tmp) / "baseline", env)
+            baseline_env, baseline_name = source_env(args.baseline, REPO, Path(tmp) / "baseline", env)
         current = measure(names, clips, current_env, args.repeats, max_rss_mb, args.steps, {}, "current")
         if args.baseline:  # the baseline's shorter clips too, to compare like with like
             short = [n for n in names if caps.get(n, 10.0) != 10.0]

@@ -16,7 +16,7 @@ mkdir -p "$OUT"
 export HF_HUB_OFFLINE=1
 nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$OUT/gpu.txt"
 
-timeout 400 python benchmarks/transformer_forward.py --device cuda --sizes released --repeats 5 \
+timeout 400 python -m benchmarks.transformer_forward --device cuda --sizes released --repeats 5 \
     --variants "cfg batch 2" cached bf16 "bf16 cached" "bf16 compiled cached" | tee "$OUT/transformer_forward.md"
 
 timeout 400 python - <<'EOF' | tee "$OUT/end_to_end.md"

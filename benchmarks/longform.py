@@ -1,11 +1,11 @@
 #!/usr/bin/env python
 """Wall time per second of video and peak RSS of `cinedub dub --model tiny-random` on long 720p clips.
 
-    python benchmarks/longform.py [--seconds 10,20,40,80] [--steps 25] [--repeats 1] [--window-batch 1]
+    python -m benchmarks.longform [--seconds 10,20,40,80] [--steps 25] [--repeats 1] [--window-batch 1]
                                   [--json results.json]
 
 Clips (1280x720, 25 fps, H.264 `ultrafast`, video only) are written once with PyAV into `--clips-dir` (the scene of
-`benchmarks/dub_memory.py`), each with a subtitle file: a line every 3 s, two speakers taking turns, so every window
+`benchmarks.dub_memory`), each with a subtitle file: a line every 3 s, two speakers taking turns, so every window
 has speech and the speakers' voices carry over. Each run is one
 `python -m cinedub_diffusers.cli dub CLIP --transcript-file CLIP.srt --model tiny-random --steps N` in its own process;
 its peak RSS is `ru_maxrss` from `os.wait4` on it, its time the wall clock around it (interpreter start and model
@@ -19,8 +19,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import re
 import subprocess
 import sys
@@ -28,8 +26,8 @@ import tempfile
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).parent))
-from dub_memory import make_clip  # noqa: E402  (the same 720p scene)
+from .dub_memory import make_clip  # the same 720p scene
+from .utils import machine, markdown_table, run_measured
 
 
 def subtitles(seconds: float) -> str:
@@ -50,24 +48,21 @@ def run(clip: Path, srt: Path, steps: int, window_batch: int) -> tuple[float, fl
         command = [sys.executable, "-m", "cinedub_diffusers.cli", "dub", str(clip), "--transcript-file", str(srt),
                    "--model", "tiny-random", "--steps", str(steps), "--window-batch", str(window_batch),
                    "--out", out, "--overwrite"]  # fmt: skip
+        windows_from = []
+
+        def watch(_pid: int) -> None:
+            if not windows_from and b"Windows" in Path(log.name).read_bytes():
+                windows_from.append(time.perf_counter())
+
         with open(Path(out) / "stderr.log", "w+b") as log:  # a file, not a pipe: progress bars cannot stall the run
-            start = time.perf_counter()
-            child = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=log)
-            windows_from = None
-            while True:
-                pid, status, usage = os.wait4(child.pid, os.WNOHANG)
-                if pid:
-                    break
-                if windows_from is None and b"Windows" in Path(log.name).read_bytes():
-                    windows_from = time.perf_counter()
-                time.sleep(0.05)
+            done = run_measured(command, watch, stdout=subprocess.DEVNULL, stderr=log)
             end = time.perf_counter()
             log.seek(0)
             text = log.read().decode(errors="replace")
             bars = re.findall(r"Windows: 100%[^\n\r]*?\| (\d+)/\1", text)
-            if os.waitstatus_to_exitcode(status) or windows_from is None or not bars:
+            if done.returncode or not windows_from or not bars:
                 raise RuntimeError(f"{' '.join(command)} failed:\n{text[-2000:]}")
-    return usage.ru_maxrss / 1024, end - start, end - windows_from, int(bars[-1])  # Linux: KiB
+    return done.peak_rss_mb, done.wall_s, end - windows_from[0], int(bars[-1])
 
 
 def main() -> None:
@@ -94,17 +89,25 @@ def main() -> None:
         print(f"  {seconds:g} s: {wall:.1f} s wall ({dubbing:.1f} s over the windows), {peak:.0f} MB", file=sys.stderr,
               flush=True)  # fmt: skip
     ref = next((r for r in rows if r["seconds"] == 20), rows[0])
-    machine = f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs"
     print(f"`cinedub dub --model tiny-random --steps {args.steps} --window-batch {args.window_batch}`, 720p25, "
-          f"{machine}, times the fastest of {args.repeats} runs, peak RSS the largest\n")  # fmt: skip
+          f"{machine()}, times the fastest of {args.repeats} runs, peak RSS the largest\n")  # fmt: skip
     vs = f"vs {ref['seconds']:g} s"
-    print(f"| clip s | windows | wall s | wall s / video s | {vs} | windows s / video s | {vs} | peak RSS MB | {vs} |")
-    print("|---" * 9 + "|")
-    for r in rows:
-        print(f"| {r['seconds']:g} | {r['windows']} | {r['wall_s']:.1f} | {r['wall_per_video_s']:.2f} | "
-              f"{r['wall_per_video_s'] / ref['wall_per_video_s']:.2f}x | {r['windows_per_video_s']:.2f} | "
-              f"{r['windows_per_video_s'] / ref['windows_per_video_s']:.2f}x | {r['peak_rss_mb']:.0f} | "
-              f"{r['peak_rss_mb'] / ref['peak_rss_mb']:.2f}x |")  # fmt: skip
+    columns = ["clip s", "windows", "wall s", "wall s / video s", vs, "windows s / video s", vs, "peak RSS MB", vs]
+    cells = [
+        [
+            f"{r['seconds']:g}",
+            r["windows"],
+            f"{r['wall_s']:.1f}",
+            f"{r['wall_per_video_s']:.2f}",
+            f"{r['wall_per_video_s'] / ref['wall_per_video_s']:.2f}x",
+            f"{r['windows_per_video_s']:.2f}",
+            f"{r['windows_per_video_s'] / ref['windows_per_video_s']:.2f}x",
+            f"{r['peak_rss_mb']:.0f}",
+            f"{r['peak_rss_mb'] / ref['peak_rss_mb']:.2f}x",
+        ]
+        for r in rows
+    ]
+    print(markdown_table(columns, cells))
     if args.json:
         args.json.write_text(json.dumps(rows, indent=2))
 

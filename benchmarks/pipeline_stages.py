@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """Time per stage of one CineDubPipeline call on a 10 s 1280x720 clip (float32, CPU by default), printed as a table.
 
-    python benchmarks/pipeline_stages.py [--steps 3] [--real-clip] [--device cpu]
+    python -m benchmarks.pipeline_stages [--steps 3] [--real-clip] [--device cpu]
 
 Models have random weights (timing only). Sizes: the DiT at a medium size (768 wide, 12 blocks); the released
 Synchformer (ViT-B/16), flan-t5-base encoder, a T5Gemma encoder of the released width (1152, 26 layers) and the
@@ -17,24 +17,12 @@ import argparse
 import copy
 import statistics
 import tempfile
-import time
 from pathlib import Path
 
 import av
 import torch
 
-
-def relative_error(actual: torch.Tensor, expected: torch.Tensor) -> float:
-    return ((actual.double() - expected.double()).abs().max() / expected.double().abs().max()).item()
-
-
-def timed(fn, repeats: int = 1):
-    times, result = [], None
-    for _ in range(repeats):
-        start = time.perf_counter()
-        result = fn()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times), result
+from .utils import machine, markdown_table, timed
 
 
 def main() -> None:
@@ -52,7 +40,7 @@ def main() -> None:
     from cinedub_diffusers import CineDubConditions, CineDubTransformer1DModel, SynchformerVisionModel
     from cinedub_diffusers.feature_cache import FeatureCache
     from cinedub_diffusers.media import mux_audio, read_frames
-    from cinedub_diffusers.testing import make_test_video
+    from cinedub_diffusers.testing import make_test_video, relative_error
     from cinedub_diffusers.video_processor import clip_pixel_values, synchformer_pixel_values
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -167,10 +155,8 @@ def main() -> None:
         t_mux, _ = timed(lambda: mux_audio(video, audio[0, 0].cpu().numpy(), Path(tmp) / "dub.mp4"))
         rows.append(("mux into a stream copy (AAC)", t_mux, ""))
 
-    print(f"\nCineDubPipeline stages, 10 s 1280x720 30 fps clip, {args.device}, float32, random weights")
-    print("| stage | seconds | note |\n|---|---|---|")
-    for name, seconds, note in rows:
-        print(f"| {name} | {seconds:.3f} | {note} |")
+    print(f"\nCineDubPipeline stages, 10 s 1280x720 30 fps clip, {args.device}, float32, random weights\n{machine()}")
+    print(markdown_table(["stage", "seconds", "note"], [[name, f"{s:.3f}", note] for name, s, note in rows]))
 
 
 if __name__ == "__main__":

@@ -5,14 +5,13 @@ From one initial noise and one request, without CFG, each scheduler (`cls.from_c
 of the deterministic EDM DPM-Solver++(2M) (the released sampler's ODE), and the std ratio to the reference (the
 stochastic samplers draw other samples: their std shows whether they keep the scale).
 
-    python benchmarks/schedulers.py                     # the tiny random pipeline at the released 10 s window
-    python benchmarks/schedulers.py --steps 50 --reference-steps 100
+    python -m benchmarks.schedulers                     # the tiny random pipeline at the released 10 s window
+    python -m benchmarks.schedulers --steps 50 --reference-steps 100
 """
 
 from __future__ import annotations
 
 import argparse
-import time
 
 import torch
 from diffusers import (
@@ -39,7 +38,9 @@ from cinedub_diffusers.pipelines.pipeline_cinedub import (
     released_ode_scheduler_config,
     released_scheduler_config,
 )
-from cinedub_diffusers.testing import tiny_pipeline
+from cinedub_diffusers.testing import relative_error, tiny_pipeline
+
+from .utils import machine, markdown_table, timed
 
 SCHEDULERS = [
     ("EDMDPMSolverMultistep", EDMDPMSolverMultistepScheduler, {}),
@@ -84,18 +85,24 @@ def main() -> None:
     pipe.scheduler = EDMDPMSolverMultistepScheduler(**released_ode_scheduler_config())
     reference = pipe(**request, latents=noise, num_inference_steps=args.reference_steps).audios
 
-    print(f"| scheduler ({args.steps} steps) | max rel. diff to {args.reference_steps}-step EDM DPM++(2M) "
-          "| std ratio | seconds |")  # fmt: skip
-    print("|---|---|---|---|")
+    rows = []
     for name, cls, overrides in SCHEDULERS:
         released = CosineDPMSolverMultistepScheduler(**released_scheduler_config())
         pipe.scheduler = cls.from_config(released.config, **overrides)
-        start = time.perf_counter()
-        x = pipe(**request, latents=noise, num_inference_steps=args.steps, generator=torch.Generator().manual_seed(1))
-        x = x.audios
-        seconds = time.perf_counter() - start
-        error = ((x - reference).abs().max() / reference.abs().max()).item()
-        print(f"| {name} | {error:.1e} | {(x.std() / reference.std()).item():.2f} | {seconds:.1f} |")
+        generator = torch.Generator().manual_seed(1)
+        seconds, out = timed(pipe, **request, latents=noise, num_inference_steps=args.steps, generator=generator)
+        x = out.audios
+        rows.append(
+            [name, f"{relative_error(x, reference):.1e}", f"{(x.std() / reference.std()).item():.2f}", f"{seconds:.1f}"]
+        )
+    print(machine())
+    columns = [
+        f"scheduler ({args.steps} steps)",
+        f"max rel. diff to {args.reference_steps}-step EDM DPM++(2M)",
+        "std ratio",
+        "seconds",
+    ]
+    print(markdown_table(columns, rows))
 
 
 if __name__ == "__main__":

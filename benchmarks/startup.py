@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """Startup of `cinedub dub`: time to the first denoising step, by phase, in fresh processes.
 
-    python benchmarks/startup.py [--repeats 3]
+    python -m benchmarks.startup [--repeats 3]
 
 Each run is `cinedub dub CLIP --model tiny-random --transcript ... --steps 2` in a new interpreter (a 2 s generated
 clip, so the model work is small and what is left is startup). The child wraps `pipelines.loading.load_pipeline`
@@ -15,12 +15,15 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import re
 import statistics
 import subprocess
 import sys
 import tempfile
 from pathlib import Path
+
+from .utils import machine, markdown_table
 
 CHILD = r"""
 import json, sys, time
@@ -77,19 +80,20 @@ def main() -> None:
             argv = ["dub", str(clip), "--model", "tiny-random", "--transcript", "A man says: <S>Hi.<E>", "--steps", "2",
                     "--out", str(Path(tmp) / f"out{i}")]  # fmt: skip
             result = subprocess.run([sys.executable, "-c", CHILD, *argv], capture_output=True, text=True, check=True,
-                                    env={"HF_HUB_OFFLINE": "1", **dict(__import__("os").environ)})  # fmt: skip
+                                    env={"HF_HUB_OFFLINE": "1", **os.environ})  # fmt: skip
             runs.append(json.loads(result.stdout.strip().splitlines()[-1]))
         imports = subprocess.run([sys.executable, "-X", "importtime", "-c",
                                   "import cinedub_diffusers.pipelines.pipeline_cinedub"],
                                  capture_output=True, text=True, check=True).stderr  # fmt: skip
 
-    print(f"\n`cinedub dub --model tiny-random` startup, median of {args.repeats} fresh processes")
-    print("| phase | seconds |\n|---|---|")
-    for name, begin, end in PHASES:
-        seconds = statistics.median(r[end] - (r[begin] if begin else 0.0) for r in runs)
-        print(f"| {name} | {seconds:.2f} |")
-    print(f"| **time to the first step done** | {statistics.median(r['first step done'] for r in runs):.2f} |")
-    print(f"| whole command (exit) | {statistics.median(r['exit'] for r in runs):.2f} |")
+    print(f"\n`cinedub dub --model tiny-random` startup, median of {args.repeats} fresh processes\n{machine()}")
+    rows = [
+        [name, f"{statistics.median(r[end] - (r[begin] if begin else 0.0) for r in runs):.2f}"]
+        for name, begin, end in PHASES
+    ]
+    rows.append(["**time to the first step done**", f"{statistics.median(r['first step done'] for r in runs):.2f}"])
+    rows.append(["whole command (exit)", f"{statistics.median(r['exit'] for r in runs):.2f}"])
+    print(markdown_table(["phase", "seconds"], rows))
 
     totals: dict[str, int] = {}
     for line in imports.splitlines():
@@ -98,9 +102,8 @@ def main() -> None:
             package = match.group(4).split(".")[0]
             totals[package] = totals.get(package, 0) + int(match.group(1))
     print("\nself time of the pipeline module's imports, by top-level package (`-X importtime`)")
-    print("| package | seconds |\n|---|---|")
-    for package, micros in sorted(totals.items(), key=lambda kv: -kv[1])[:10]:
-        print(f"| {package} | {micros / 1e6:.2f} |")
+    top = sorted(totals.items(), key=lambda kv: -kv[1])[:10]
+    print(markdown_table(["package", "seconds"], [[package, f"{micros / 1e6:.2f}"] for package, micros in top]))
 
 
 if __name__ == "__main__":

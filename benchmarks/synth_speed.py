@@ -1,16 +1,17 @@
 #!/usr/bin/env python
 """How fast CineDub-Synth writes a corpus: N five-second clips, one worker vs one per core, printed as a table.
 
-python benchmarks/synth_speed.py --clips 100
+python -m benchmarks.synth_speed --clips 100
 """
 
 import argparse
 import os
 import tempfile
-import time
 from pathlib import Path
 
 from cinedub_diffusers.synthetic import SynthOptions, generate_corpus
+
+from .utils import machine, markdown_table, timed
 
 
 def main() -> None:
@@ -22,20 +23,21 @@ def main() -> None:
     rows = []
     for workers in sorted({1, os.cpu_count() or 1}):
         with tempfile.TemporaryDirectory() as tmp:
-            start = time.perf_counter()
-            generate_corpus(Path(tmp) / "corpus", args.clips, seed=0, options=options, workers=workers)
-            elapsed = time.perf_counter() - start
+            elapsed, _ = timed(
+                generate_corpus, Path(tmp) / "corpus", args.clips, seed=0, options=options, workers=workers
+            )
             size_mb = sum(p.stat().st_size for p in Path(tmp).rglob("*") if p.is_file()) / 2**20
         rows.append((workers, elapsed, size_mb))
     print(
         f"\nCineDub-Synth: {args.clips} clips of {args.duration:g} s, {options.size[0]}x{options.size[1]} @ "
-        f"{options.fps} fps, all tasks"
+        f"{options.fps} fps, all tasks\n{machine()}"
     )
-    print("| workers | seconds | clips / s | audio-video seconds per second | corpus MiB |")
-    print("|---|---|---|---|---|")
+    cells = []
     for workers, elapsed, size_mb in rows:
         rate = args.clips / elapsed
-        print(f"| {workers} | {elapsed:.1f} | {rate:.2f} | {rate * args.duration:.1f} | {size_mb:.0f} |")
+        cells.append([workers, f"{elapsed:.1f}", f"{rate:.2f}", f"{rate * args.duration:.1f}", f"{size_mb:.0f}"])
+    columns = ["workers", "seconds", "clips / s", "audio-video seconds per second", "corpus MiB"]
+    print(markdown_table(columns, cells))
 
 
 if __name__ == "__main__":

@@ -1,8 +1,8 @@
 #!/usr/bin/env python
 """Training throughput and peak memory of CineDubTrainingObjective + AdamW, by model size and option.
 
-    python benchmarks/training_throughput.py                                  # CPU: tiny and medium, float32
-    python benchmarks/training_throughput.py --device cuda --sizes released --options bf16 bf16+checkpointing
+    python -m benchmarks.training_throughput                                  # CPU: tiny and medium, float32
+    python -m benchmarks.training_throughput --device cuda --sizes released --options bf16 bf16+checkpointing
 
 Each row runs in its own process, so its peak memory (RSS on the CPU; `torch.cuda.max_memory_allocated` on a GPU)
 is that row's alone. A step is one optimisation step of `--batch` rows of the released 10 s window (250 latent
@@ -16,11 +16,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import resource
 import statistics
 import subprocess
 import sys
-import time
+
+from .utils import machine, markdown_table, peak_rss_gib, timed
 
 SIZES = {
     "tiny": dict(in_channels=4, embed_dim=64, num_layers=2, num_attention_heads=1, cond_dim=32,
@@ -64,22 +64,18 @@ def run_row(size: str, option: str, batch: int, steps: int, device: str) -> dict
     autocast = torch.autocast(device_type=device.split(":")[0], dtype=torch.bfloat16, enabled="bf16" in option)
     if device.startswith("cuda"):
         torch.cuda.reset_peak_memory_stats()
-    times = []
-    for step in range(steps + 2):
-        start = time.perf_counter()
+
+    def step(epoch: int) -> None:
         with autocast:
-            loss, _, _ = objective(rows, epoch=step)
+            loss, _, _ = objective(rows, epoch=epoch)
         loss.backward()
         optimizer.step()
         optimizer.zero_grad(set_to_none=True)
         if device.startswith("cuda"):
             torch.cuda.synchronize()
-        times.append(time.perf_counter() - start)
-    peak = (
-        torch.cuda.max_memory_allocated() / 2**30
-        if device.startswith("cuda")
-        else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
-    )
+
+    times = [timed(step, epoch)[0] for epoch in range(steps + 2)]
+    peak = torch.cuda.max_memory_allocated() / 2**30 if device.startswith("cuda") else peak_rss_gib()
     step_time = statistics.median(times[2:])
     return {
         "size": size, "option": option, "parameters_M": sum(p.numel() for p in transformer.parameters()) / 1e6,
@@ -105,18 +101,28 @@ def main() -> None:
     results = []
     for size in args.sizes:
         for option in args.options:
-            command = [sys.executable, __file__, "--row", size, option, "--batch", str(args.batch), "--steps",
-                       str(args.steps), "--device", args.device]  # fmt: skip
+            command = [sys.executable, "-m", "benchmarks.training_throughput", "--row", size, option]
+            command += ["--batch", str(args.batch), "--steps", str(args.steps), "--device", args.device]
             out = subprocess.run(command, capture_output=True, text=True)
             if out.returncode:
                 print(f"{size} {option}: failed\n{out.stderr[-2000:]}", file=sys.stderr)
                 continue
             results.append(json.loads(out.stdout.strip().splitlines()[-1]))
-    print(f"| size | params (M) | option | batch | s / step | rows / s | peak GiB ({results[0]['memory']}) |")
-    print("|---|---|---|---|---|---|---|")
-    for r in results:
-        print(f"| {r['size']} | {r['parameters_M']:.1f} | {r['option']} | {r['batch']} | {r['step_s']:.3f} | "
-              f"{r['rows_per_s']:.2f} | {r['peak_GiB']:.2f} |")  # fmt: skip
+    print(machine())
+    columns = ["size", "params (M)", "option", "batch", "s / step", "rows / s", f"peak GiB ({results[0]['memory']})"]
+    cells = [
+        [
+            r["size"],
+            f"{r['parameters_M']:.1f}",
+            r["option"],
+            r["batch"],
+            f"{r['step_s']:.3f}",
+            f"{r['rows_per_s']:.2f}",
+            f"{r['peak_GiB']:.2f}",
+        ]
+        for r in results
+    ]
+    print(markdown_table(columns, cells))
     if args.json:
         with open(args.json, "w") as f:
             json.dump(results, f, indent=2)

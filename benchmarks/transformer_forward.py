@@ -1,8 +1,8 @@
 #!/usr/bin/env python
 """Speed and memory of one CineDubTransformer1DModel forward at 10 s of audio (250 latent frames), CFG batch of 2.
 
-    python benchmarks/transformer_forward.py                      # CPU, float32, released + medium size
-    python benchmarks/transformer_forward.py --device cuda --dtype bfloat16 --sizes released
+    python -m benchmarks.transformer_forward                      # CPU, float32, released + medium size
+    python -m benchmarks.transformer_forward --device cuda --dtype bfloat16 --sizes released
 
 Each row runs in its own process so that the peak memory is that row's alone. Every forward variant is timed
 interleaved with the baseline `cfg batch 2` (float32, uncached, one batched [cond; null] pass) in the same process,
@@ -38,12 +38,12 @@ import copy
 import json
 import math
 import os
-import resource
 import statistics
 import subprocess
 import sys
-import time
 from pathlib import Path
+
+from .utils import machine, markdown_table, peak_rss_gib, timed
 
 SIZES = {
     "released": dict(embed_dim=1536, num_layers=24, num_attention_heads=24),
@@ -136,7 +136,7 @@ def _peak_gib(device: str) -> float:
 
     if device == "cuda":
         return torch.cuda.max_memory_allocated() / 2**30
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # KiB on Linux
+    return peak_rss_gib()
 
 
 def run_forward_variant(size: str, variant: str, device: str, dtype: str, repeats: int, reference: bool) -> dict:
@@ -144,6 +144,7 @@ def run_forward_variant(size: str, variant: str, device: str, dtype: str, repeat
     import torch
 
     from cinedub_diffusers import CineDubConditions
+    from cinedub_diffusers.testing import relative_error
 
     torch.manual_seed(0)
     base = _random_model(size, device, torch.float32)
@@ -185,25 +186,23 @@ def run_forward_variant(size: str, variant: str, device: str, dtype: str, repeat
         expected = baseline_step()  # warm-up of the baseline
         if "compiled" in variant:
             model.compile_repeated_blocks(fullgraph=True)
-        start = time.perf_counter()
-        output = variant_step()  # warm-up: compiles, fills the cache
-        warmup_s = time.perf_counter() - start
+        warmup_s, output = timed(variant_step)  # warm-up: compiles, fills the cache
         fill_s = None
         if cache is not None:
-            start = time.perf_counter()
-            cache.clear()
-            model._cached_step_invariant(cache, variant_dtype, torch.device(device))
-            sync()
-            fill_s = time.perf_counter() - start
+
+            def fill():
+                cache.clear()
+                model._cached_step_invariant(cache, variant_dtype, torch.device(device))
+                sync()
+
+            fill_s, _ = timed(fill)
         if device == "cuda":
             torch.cuda.reset_peak_memory_stats()
         times, base_times = [], []
         for _ in range(repeats):
             for fn, sink in ((baseline_step, base_times), (variant_step, times)):
-                start = time.perf_counter()
-                fn()
-                sink.append(time.perf_counter() - start)
-        error = ((output.double() - expected.double()).abs().max() / expected.double().abs().max()).item()
+                sink.append(timed(fn)[0])
+        error = relative_error(output, expected)
     return {
         "size": size,
         "variant": variant,
@@ -258,9 +257,7 @@ def run_cache_variant(size: str, variant: str, device: str, dtype: str, repeats:
         guided_loop()  # warm-up
         times, blocks_run[0] = [], 0
         for _ in range(repeats):
-            start = time.perf_counter()
-            guided_loop()
-            times.append((time.perf_counter() - start) / CACHE_STEPS)
+            times.append(timed(guided_loop)[0] / CACHE_STEPS)
         blocks_share = blocks_run[0] / (repeats * CACHE_STEPS * len(model.transformer_blocks))
     return {
         "size": size,
@@ -280,18 +277,17 @@ def run_cache_variant(size: str, variant: str, device: str, dtype: str, repeats:
 AUTHORS_STEPS = ("authors", "ours uncached", "ours cached", "ours fused qkv cached", "ours compiled cached")
 
 
-def _authors_and_ours(size: str, authors_src: str):
-    """The authors' DiffusionTransformer at `size` with seeded random weights, and ours converted from them."""
+def _authors_and_ours(size: str):
+    """The authors' DiffusionTransformer at `size` with seeded random weights, and ours converted from them (the
+    authors' checkout is on this process's PYTHONPATH)."""
     import torch
 
-    sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tests"))
     from cinedub_diffusers import CineDubTransformer1DModel
     from cinedub_diffusers.conversion._source import _Source
     from cinedub_diffusers.conversion.cinedub import _convert_transformer, diffusers_configs, unwrap_state_dict
-    from test_full_size_structure import RELEASED_CONFIG, released_conditioner_table
+    from cinedub_diffusers.testing import RELEASED_CONFIG, released_conditioner_table
 
     os.environ["ENABLE_GRADIENT_CHECKPOINT"] = "0"  # as the authors' demo_infer.sh runs inference
-    sys.path.insert(0, authors_src)
     from stable_audio_tools.models.dit import DiffusionTransformer
 
     model_config = json.loads(json.dumps(RELEASED_CONFIG))
@@ -317,14 +313,15 @@ def _authors_and_ours(size: str, authors_src: str):
     return authors, ours.float().eval()
 
 
-def run_authors_comparison(size: str, authors_src: str, repeats: int, reference: bool, names: list[str]) -> list[dict]:
+def run_authors_comparison(size: str, repeats: int, reference: bool, names: list[str]) -> list[dict]:
     """One guided step (CFG 7, batched [cond; null]) of the authors' DiT and of ours (`names`), timed round-robin."""
     import torch
 
     from cinedub_diffusers import CineDubConditions
+    from cinedub_diffusers.testing import relative_error
 
     torch.manual_seed(0)
-    authors, ours = _authors_and_ours(size, authors_src)
+    authors, ours = _authors_and_ours(size)
     fused = copy.deepcopy(ours) if "ours fused qkv cached" in names else None
     compiled = copy.deepcopy(ours) if "ours compiled cached" in names else None
     if fused is not None:
@@ -363,19 +360,14 @@ def run_authors_comparison(size: str, authors_src: str, repeats: int, reference:
             steps["ours compiled cached"] = cached(compiled)
         outputs, warmup = {}, {}
         for name, step in steps.items():  # warm-up: fills the caches, compiles
-            start = time.perf_counter()
-            outputs[name] = step()
-            warmup[name] = time.perf_counter() - start
+            warmup[name], outputs[name] = timed(step)
         times: dict[str, list[float]] = {name: [] for name in steps}
         for _ in range(repeats):
             for name, step in steps.items():
-                start = time.perf_counter()
-                step()
-                times[name].append(time.perf_counter() - start)
-    expected = outputs["authors"].double()
+                times[name].append(timed(step)[0])
     rows = []
     for name in steps:
-        error = ((outputs[name].double() - expected).abs().max() / expected.abs().max()).item()
+        error = relative_error(outputs[name], outputs["authors"])
         ratio = statistics.median(a / b for a, b in zip(times[name], times["authors"]))  # per round
         rows.append({"size": size, "step": name, "median_s": statistics.median(times[name]), "ratio": ratio,
                      "max_rel_err": error, "warmup_s": warmup[name]})  # fmt: skip
@@ -385,21 +377,30 @@ def run_authors_comparison(size: str, authors_src: str, repeats: int, reference:
 def authors_table(args) -> None:
     """`--authors-src`: each size in its own process, then the table."""
     rows = []
+    path = os.pathsep.join(filter(None, [args.authors_src, os.environ.get("PYTHONPATH")]))
     for size in args.sizes:
-        cmd = [sys.executable, __file__, "--_authors", size, "--authors-src", args.authors_src,
-               "--repeats", str(args.repeats), "--authors-steps", *args.authors_steps]  # fmt: skip
+        cmd = [sys.executable, "-m", "benchmarks.transformer_forward", "--_authors", size]
+        cmd += ["--repeats", str(args.repeats), "--authors-steps", *args.authors_steps]
         cmd += ["--reference"] if args.reference else []
-        result = subprocess.run(cmd, capture_output=True, text=True, check=True)
+        result = subprocess.run(cmd, capture_output=True, text=True, check=True, env={**os.environ, "PYTHONPATH": path})
         rows += json.loads(result.stdout.strip().splitlines()[-1])
         print(f"  measured {size}", file=sys.stderr, flush=True)
     tokens = 250 + 1 + (75 if args.reference else 0)
     print(f"\nOne guided step (CFG 7, batched [cond; null]), 10 s ({tokens} tokens), cpu, float32, "
-          f"round-robin, median of {args.repeats}")  # fmt: skip
-    print("| size | step | median s | vs authors (per round) | max rel err vs authors | warm-up s |")
-    print("|---|---|---|---|---|---|")
-    for r in rows:
-        print(f"| {r['size']} | {r['step']} | {r['median_s']:.3f} | {r['ratio']:.2f}x | {r['max_rel_err']:.1e} "
-              f"| {r['warmup_s']:.1f} |")  # fmt: skip
+          f"round-robin, median of {args.repeats}\n{machine()}")  # fmt: skip
+    columns = ["size", "step", "median s", "vs authors (per round)", "max rel err vs authors", "warm-up s"]
+    cells = [
+        [
+            r["size"],
+            r["step"],
+            f"{r['median_s']:.3f}",
+            f"{r['ratio']:.2f}x",
+            f"{r['max_rel_err']:.1e}",
+            f"{r['warmup_s']:.1f}",
+        ]
+        for r in rows
+    ]
+    print(markdown_table(columns, cells))
 
 
 def run_one(size: str, variant: str, device: str, dtype: str, repeats: int, reference: bool) -> dict:
@@ -424,7 +425,7 @@ def main() -> None:
     args = parser.parse_args()
 
     if args._authors:
-        rows = run_authors_comparison(args._authors, args.authors_src, args.repeats, args.reference, args.authors_steps)
+        rows = run_authors_comparison(args._authors, args.repeats, args.reference, args.authors_steps)
         print(json.dumps(rows))
         return
     if args.authors_src:
@@ -444,7 +445,8 @@ def main() -> None:
         for variant in args.variants:
             cmd = [
                 sys.executable,
-                __file__,
+                "-m",
+                "benchmarks.transformer_forward",
                 "--_row",
                 size,
                 variant,
@@ -463,12 +465,12 @@ def main() -> None:
     memory = "peak GPU GiB" if args.device == "cuda" else "peak RSS GiB"
     print(
         f"\nCineDubTransformer1DModel forward, 10 s (250 latent frames, {tokens} tokens), {args.device}, {args.dtype}, "
-        f"median of {args.repeats}"
+        f"median of {args.repeats}\n{machine()}"
     )
-    print(f"| size | params (M) | variant | median s per forward | vs baseline | max rel err | blocks run | {memory} |")
-    print("|---|---|---|---|---|---|---|---|")
+    columns = ["size", "params (M)", "variant", "median s per forward", "vs baseline", "max rel err", "blocks run"]
     # forward variants: against the baseline timed interleaved in the same process; cache variants: `uncached loop`
     loop_base = {r["size"]: r["median_s"] for r in rows if r["variant"] == "uncached loop"}
+    table = []
     for r in rows:
         if r["baseline_s"] is not None:
             ratio = f"{r['ratio']:.2f}x (of {r['baseline_s']:.3f})"
@@ -477,7 +479,8 @@ def main() -> None:
         error = "-" if r["max_rel_err"] is None else f"{r['max_rel_err']:.1e}"
         cells = [r["size"], f"{r['params_m']:.0f}", r["variant"], f"{r['median_s']:.3f}", ratio, error]
         cells += [f"{r['blocks_run']:.0%}", f"{r['peak_gib']:.2f}"]
-        print("| " + " | ".join(cells) + " |")
+        table.append(cells)
+    print(markdown_table([*columns, memory], table))
     extras = [r for r in rows if r["fill_s"] is not None or (r["warmup_s"] or 0) > 2 * r["median_s"]]
     for r in extras:
         fill = "" if r["fill_s"] is None else f", cache fill {r['fill_s']:.3f} s"

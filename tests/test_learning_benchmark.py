@@ -7,14 +7,20 @@ import subprocess
 import sys
 
 from _helpers import REPO_ROOT
+from benchmarks.training_studies import learning_synth
 
 
 def test_quick_learning_benchmark_learns(tmp_path):
-    """`benchmarks/learning_synth.py --quick`: corpus, tokenizer, VAE, features, Stage 1 + Stage 2 and `cinedub
-    evaluate` end to end; it exits non-zero unless the held-out loss falls by its margin. The effect-onset F1 and its
-    shuffled-video control are measured and reported (the model does not learn effect timing at this budget)."""
-    done = subprocess.run([sys.executable, str(REPO_ROOT / "benchmarks" / "learning_synth.py"), "--quick",
-                           "--work", str(tmp_path)], capture_output=True, text=True)  # fmt: skip
+    """`python -m benchmarks.training_studies.learning_synth --quick`: corpus, tokenizer, VAE, features, Stage 1 +
+    Stage 2 and `cinedub evaluate` end to end; it exits non-zero unless the held-out loss falls by its margin. The
+    effect-onset F1 and its shuffled-video control are measured and reported (the model does not learn effect timing at
+    this budget)."""
+    done = subprocess.run(
+        [sys.executable, "-m", "benchmarks.training_studies.learning_synth", "--quick", "--work", str(tmp_path)],
+        cwd=REPO_ROOT,
+        capture_output=True,
+        text=True,
+    )
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     results = json.loads((tmp_path / "results.json").read_text())
     main = results["curricula"]["A->L"]
@@ -26,9 +32,6 @@ def test_quick_learning_benchmark_learns(tmp_path):
 
 
 def test_learning_benchmark_refuses_to_replace_a_users_folder_before_any_work(tmp_path, capsys):
-    sys.path.insert(0, str(REPO_ROOT / "benchmarks"))
-    import learning_synth
-
     (tmp_path / "work").mkdir()
     (tmp_path / "work" / "notes.txt").write_text("mine")
     (tmp_path / "ship").mkdir()

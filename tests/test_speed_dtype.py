@@ -20,4 +20,4 @@ def test_bfloat16_pipeline_dubs_a_video_close_to_float32(tmp_path):
                               generator=torch.Generator().manual_seed(0), output_type="pt").audios  # fmt: skip
     assert outputs["bfloat16"].dtype == torch.float32 and torch.isfinite(outputs["bfloat16"]).all()
     error = relative_error(outputs["bfloat16"], outputs["float32"])
-    assert 0 < error < 0.05, error  # measured 5e-3 (benchmarks/bf16_error.py)
+    assert 0 < error < 0.05, error  # measured 5e-3 (`python -m benchmarks.bf16_error`)

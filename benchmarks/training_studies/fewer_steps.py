@@ -2,8 +2,8 @@
 """Fewer steps: the deterministic DPM-Solver++(2M) at 25 / 50 / 100 steps against the released 200-step SDE sampler,
 on a trained model (synth-tiny) and held-out CineDub-Synth clips: latent distance and the clips' figures.
 
-    python benchmarks/fewer_steps.py --work WORK        # WORK: a benchmarks/learning_synth.py folder
-    python benchmarks/fewer_steps.py --work WORK --model PIPE --steps 10 25 50 100 --seeds 0 1
+    python -m benchmarks.training_studies.fewer_steps --work WORK  # WORK: a learning_synth work folder
+    python -m benchmarks.training_studies.fewer_steps --work WORK --model PIPE --steps 10 25 50 100 --seeds 0 1
 
 For each held-out clip (WORK/features_test, truth WORK/synth/test.jsonl) and seed, from the same initial noise: the
 latents of the released sampler (`CosineDPMSolverMultistepScheduler`, SDE, 200 steps) and of EDM DPM-Solver++(2M)
@@ -18,25 +18,26 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from learning_synth import evaluate, figures  # noqa: E402
+from ..utils import markdown_table, timed
+from .learning_synth import evaluate, figures
 
 
 def sample(pipe, rows: list[dict], steps: int, seed: int) -> tuple[list[torch.Tensor], float]:
     """Each row's latents with `pipe`'s scheduler at `steps` steps; and the mean seconds per row."""
     from cinedub_diffusers.training_utils import dub_feature_row
 
-    start, latents = time.perf_counter(), []
-    for row in rows:
-        latents.append(dub_feature_row(pipe, row, num_inference_steps=steps, seed=seed, output_type="latent")[1])
-    return latents, (time.perf_counter() - start) / len(rows)
+    def latents() -> list[torch.Tensor]:
+        return [
+            dub_feature_row(pipe, row, num_inference_steps=steps, seed=seed, output_type="latent")[1] for row in rows
+        ]
+
+    seconds, out = timed(latents)
+    return out, seconds / len(rows)
 
 
 def decode(pipe, rows: list[dict], latents: list[torch.Tensor], out: Path) -> Path:
@@ -57,7 +58,7 @@ def distance(a: list[torch.Tensor], b: list[torch.Tensor]) -> float:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--work", required=True, help="a benchmarks/learning_synth.py working folder")
+    parser.add_argument("--work", required=True, help="a benchmarks.training_studies.learning_synth work folder")
     parser.add_argument("--model", default="synth-tiny", help="pipeline folder or synth-tiny (default)")
     parser.add_argument("--steps", type=int, nargs="+", default=[25, 50, 100])
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
@@ -106,12 +107,14 @@ def main(argv: list[str] | None = None) -> int:
     (work / "fewer_steps.json").write_text(json.dumps(table, indent=2))
     print(f"{len(rows)} held-out clips x seeds {args.seeds}; model {args.model}; distance: relative L2 of the latents "
           "to the released 200-step SDE sample from the same noise")  # fmt: skip
-    print("| sampler | steps | rel. L2 distance | onset F1 | speech IoU (words) | WER | s / clip |")
-    print("|---|---:|---:|---:|---:|---:|---:|")
+    cells = []
     for r in table:
-        cells = [f"{r[k]:.3f}" if r.get(k) is not None else "" for k in ("distance", "onset_f1", "speech_iou_words",
-                                                                           "wer")]  # fmt: skip
-        print(f"| {r['sampler']} | {r['steps']} | {' | '.join(cells)} | {r['seconds_per_clip']:.2f} |")
+        scores = [
+            f"{r[k]:.3f}" if r.get(k) is not None else "" for k in ("distance", "onset_f1", "speech_iou_words", "wer")
+        ]
+        cells.append([r["sampler"], r["steps"], *scores, f"{r['seconds_per_clip']:.2f}"])
+    columns = ["sampler", "steps", "rel. L2 distance", "onset F1", "speech IoU (words)", "WER", "s / clip"]
+    print(markdown_table(columns, cells, "lrrrrrr"))
     print("(the SDE row's distance is between two of its own samples: the next seed's noise)")
     return 0
 

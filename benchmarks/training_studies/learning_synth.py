@@ -2,9 +2,10 @@
 """Does CineDub learn? Train the `synth-tiny` pipeline from scratch on CineDub-Synth with our own scripts and score
 it with `cinedub evaluate` on held-out clips (issue 12's learning benchmark).
 
-    python benchmarks/learning_synth.py                                 # the full run (about an hour on 2 CPU cores)
-    python benchmarks/learning_synth.py --quick                         # CI: a few minutes, asserts it learns
-    python benchmarks/learning_synth.py --work runs/synth --ship src/cinedub_diffusers/pretrained/synth-tiny
+    python -m benchmarks.training_studies.learning_synth          # the full run (about an hour on 2 CPU cores)
+    python -m benchmarks.training_studies.learning_synth --quick  # CI: a few minutes, asserts it learns
+    python -m benchmarks.training_studies.learning_synth --work runs/synth \\
+        --ship src/cinedub_diffusers/pretrained/synth-tiny
 
 1. `cinedub synth`: one corpus, split by clip into train and test; the splits share no sentence (checked).
 2. A BPE tokenizer (`tokenizers`) trained on the grammar, the descriptions and the training captions, for both text
@@ -44,8 +45,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from lora_speaker import script, v_loss  # noqa: E402
+from ..utils import script, timed
+from .lora_speaker import v_loss
 
 LOSS_MARGIN = 0.2  # --quick: the held-out loss must fall by at least this fraction of the random model's
 PRESETS = {
@@ -347,29 +348,28 @@ def main(argv: list[str] | None = None) -> int:
     if args.resume and (work / "seconds.json").is_file():  # a resumed run keeps the stages it does not redo
         seconds = json.loads((work / "seconds.json").read_text())
 
-    def timed(name: str, fn, *a):
-        t = time.perf_counter()
-        out = fn(*a)
-        seconds[name] = round(time.perf_counter() - t, 1)
+    def stage(name: str, fn, *a):
+        took, out = timed(fn, *a)
+        seconds[name] = round(took, 1)
         (work / "seconds.json").write_text(json.dumps(seconds))
         print(f"[{time.perf_counter() - started:6.0f} s] {name} done ({seconds[name]:.0f} s)", flush=True)
         return out
 
-    train_manifest, test_manifest, corpus = timed("corpus", make_corpus, args, work)
-    random_pipe, tokenizer = timed("tokenizer", make_pipeline, args, work, train_manifest)
+    train_manifest, test_manifest, corpus = stage("corpus", make_corpus, args, work)
+    random_pipe, tokenizer = stage("tokenizer", make_pipeline, args, work, train_manifest)
     vae_args = ["--train_data", str(train_manifest), "--manifest_keys", "mix_wav,speech_wav,sfx_wav",
                 "--pretrained_model_name_or_path", str(random_pipe), "--output_dir", str(work / "vae"),
                 "--into_pipeline", str(random_pipe), "--overwrite", "--max_train_steps", str(args.vae_steps),
                 "--train_batch_size", "8", "--segment_seconds", "0.5", "--holdout", "4", "--learning_rate", "1e-3",
                 "--seed", str(args.seed)]  # fmt: skip
     if not (args.resume and (work / "vae" / "metrics.json").is_file()):
-        timed("vae", script, "train_vae", *vae_args)
+        stage("vae", script, "train_vae", *vae_args)
     vae = json.loads((work / "vae" / "metrics.json").read_text())
 
     for split, manifest in (("train", train_manifest), ("test", test_manifest)):
         if args.resume and (work / f"features_{split}" / "index.jsonl").is_file():
             continue
-        timed(
+        stage(
             f"features_{split}",
             script,
             "precompute_features",
@@ -389,13 +389,12 @@ def main(argv: list[str] | None = None) -> int:
     trained_vae = CineDubPipeline.from_pretrained(random_pipe)
     random_loss = v_loss(trained_vae.transformer, test_rows, trained_vae.window_seconds)
     reconstructions = reconstruct_test(trained_vae, test_rows, work / "dubs" / "vae")
-    ceiling = timed("score VAE", lambda: figures(evaluate(reconstructions, test_manifest)))
+    ceiling = stage("score VAE", lambda: figures(evaluate(reconstructions, test_manifest)))
     curricula, models = {}, {}
     results: dict = {}
     for name in args.curricula:
-        models[name], train_seconds = timed(f"train {name}", train_curriculum, args, work, name, random_pipe)
-        curricula[name] = timed(f"score {name}", score_model, args, work, name, models[name], test_manifest,
-                                test_rows)  # fmt: skip
+        models[name], train_seconds = stage(f"train {name}", train_curriculum, args, work, name, random_pipe)
+        curricula[name] = stage(f"score {name}", score_model, args, work, name, models[name], test_manifest, test_rows)
         curricula[name]["train_seconds"] = round(train_seconds, 1)
         curricula[name]["train_loss"] = loss_curve(models[name])
         results = {

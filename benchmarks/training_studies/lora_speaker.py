@@ -2,9 +2,9 @@
 """Speaker adaptation with `training/train_lora.py` on CineDub-Synth: does a LoRA move generated speech towards a
 voice the base model never heard? (issue 13's proof)
 
-    python benchmarks/lora_speaker.py --quick                     # CPU, a few minutes: tiny models, 20 clips
-    python benchmarks/lora_speaker.py --work runs/lora --clips 400 --base_steps 20000 --lora_steps 2000 \\
-        --inference_steps 25 [--base PIPELINE]                    # a real run (a GPU)
+    python -m benchmarks.training_studies.lora_speaker --quick    # CPU, a few minutes: tiny models, 20 clips
+    python -m benchmarks.training_studies.lora_speaker --work runs/lora --clips 400 --base_steps 20000 \\
+        --lora_steps 2000 --inference_steps 25 [--base PIPELINE]  # a real run (a GPU)
 
 1. A single-speaker speech corpus (CineDub-Synth, `--clips` clips, five espeak-ng voices); `--held_out_voice`'s
    clips are kept out of the base model's data: `--lora_clips` of them train the LoRA, the rest are the test.
@@ -26,8 +26,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -35,7 +33,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-ROOT = Path(__file__).resolve().parents[1]
+from ..utils import markdown_table, script
+
 QUICK = {
     "clips": 20,
     "lora_clips": 3,
@@ -68,16 +67,6 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         for key, value in QUICK.items():
             setattr(args, key, value)
     return args
-
-
-def script(name: str, *argv: str) -> float:
-    """Run `training/<name>.py` in a subprocess (failing loudly); returns its wall time in seconds."""
-    start = time.perf_counter()
-    done = subprocess.run([sys.executable, str(ROOT / "training" / f"{name}.py"), *argv], capture_output=True,
-                          text=True)  # fmt: skip
-    if done.returncode:
-        raise RuntimeError(f"{name}.py failed:\n{done.stdout[-3000:]}\n{done.stderr[-3000:]}")
-    return time.perf_counter() - start
 
 
 def split_corpus(args: argparse.Namespace, manifest: Path) -> dict[str, list[dict]]:
@@ -237,17 +226,24 @@ def main(argv: list[str] | None = None) -> int:
 
 def report(results: dict) -> str:
     held, other = results["settings"]["held_out_voice"], results["settings"]["other_voice"]
-    lines = [f"Speaker similarity (Resemblyzer cosine) to the held-out voice {held} and to {other}:", "",
-             f"| audio | clips of | sim to {held} | sim to {other} | margin |", "|---|---|---:|---:|---:|"]  # fmt: skip
+    similarity = []
     for name, groups in results["similarity"].items():
         for group, s in groups.items():
             voice = held if group == "test_held" else other
-            lines.append(f"| {name} | {voice} ({s['clips']}) | {s['to_held_out']:.3f} | {s['to_other']:.3f} | "
-                         f"{s['to_held_out'] - s['to_other']:+.3f} |")  # fmt: skip
-    lines += ["", "v-objective loss of the test clips (8 fixed draws):", "", f"| model | {held} | {other} |",
-              "|---|---:|---:|"]  # fmt: skip
-    for name, groups in results["v_loss"].items():
-        lines.append(f"| {name} | {groups['test_held']:.4f} | {groups['test_other']:.4f} |")
+            margin = s["to_held_out"] - s["to_other"]
+            similarity.append(
+                [name, f"{voice} ({s['clips']})", f"{s['to_held_out']:.3f}", f"{s['to_other']:.3f}", f"{margin:+.3f}"]
+            )
+    losses = [[name, f"{g['test_held']:.4f}", f"{g['test_other']:.4f}"] for name, g in results["v_loss"].items()]
+    lines = [
+        f"Speaker similarity (Resemblyzer cosine) to the held-out voice {held} and to {other}:",
+        "",
+        markdown_table(["audio", "clips of", f"sim to {held}", f"sim to {other}", "margin"], similarity, "llrrr"),
+        "",
+        "v-objective loss of the test clips (8 fixed draws):",
+        "",
+        markdown_table(["model", held, other], losses, "lrr"),
+    ]
     size = sum(results["adapter"]["files"].values())
     t = results["training_seconds"]
     lines += [

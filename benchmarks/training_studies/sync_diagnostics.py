@@ -1,12 +1,13 @@
 #!/usr/bin/env python
 """Why synth-tiny does not learn V2A sync: the DiT trained on its own video features and on oracle features.
 
-    python benchmarks/sync_diagnostics.py --work WORK [--steps 900] [--rows features oracle_nominal oracle_tubelet]
+    python -m benchmarks.training_studies.sync_diagnostics --work WORK [--steps 900]
+        [--rows features oracle_nominal oracle_tubelet]
 
-WORK is a finished `benchmarks/learning_synth.py` work folder (its corpus, its random pipeline with the trained VAE,
-its stored features). Each row trains `training/train_cinedub.py --stage ambient` from that random pipeline with the
-benchmark's settings on one version of the training features, and scores the test clips with effects (v2a, v2sa)
-with `cinedub evaluate` (onset F1, +-40 ms), own video against the videos shuffled between clips:
+WORK is a finished `benchmarks.training_studies.learning_synth` work folder (its corpus, its random pipeline with
+the trained VAE, its stored features). Each row trains `training/train_cinedub.py --stage ambient` from that random
+pipeline with the benchmark's settings on one version of the training features, and scores the test clips with
+effects (v2a, v2sa) with `cinedub evaluate` (onset F1, +-40 ms), own video against the videos shuffled between clips:
 - `features`: the stored features (the random, frozen Synchformer's);
 - `oracle_nominal`: those plus a bump (`--bump` on the first 8 dims, a Gaussian one token wide) at each true effect
   onset, at the token's nominal time j / 24 s (how the DiT reads the Synchformer's 24/s sequence);
@@ -31,9 +32,8 @@ from safetensors.torch import load_file, save_file
 
 from cinedub_diffusers._files import check_output_folder
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from learning_synth import dub_test, evaluate  # noqa: E402
-from lora_speaker import script  # noqa: E402
+from ..utils import markdown_table, script
+from .learning_synth import dub_test, evaluate
 
 ROWS = ("features", "oracle_nominal", "oracle_tubelet")
 
@@ -168,10 +168,11 @@ def main(argv: list[str] | None = None) -> int:
         results["probe"] = probe(work, args.probe_epochs, args.seed)
     (work / "sync_diagnostics.json").write_text(json.dumps(results, indent=2))
     print(f"\nStage-1 (ambient) DiT, {args.steps} steps; onset F1 of the test clips with effects\n")
-    print("| features | clips | onset F1 | shuffled video |\n|---|---:|---:|---:|")
-    for row in args.rows:
-        r = results[row]
-        print(f"| {row} | {r['clips']} | {r['onset_f1']:.3f} | {r['onset_f1_shuffled']:.3f} |")
+    cells = [
+        [row, results[row]["clips"], f"{results[row]['onset_f1']:.3f}", f"{results[row]['onset_f1_shuffled']:.3f}"]
+        for row in args.rows
+    ]
+    print(markdown_table(["features", "clips", "onset F1", "shuffled video"], cells, "lrrr"))
     if "probe" in results:
         print(f"\nMLP probe of the stored features: ROC AUC train {results['probe']['train_auc']:.3f}, "
               f"test {results['probe']['test_auc']:.3f}")  # fmt: skip

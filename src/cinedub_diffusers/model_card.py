@@ -396,8 +396,9 @@ SYNTH_TINY_LICENSE = ("apache-2.0", "randomly initialised or trained from scratc
 
 
 def synth_tiny_model_card(results: dict) -> str:
-    """The README.md of `synth-tiny`: the learning benchmark's A->L model (`benchmarks/learning_synth.py`), with
-    its data, stages, steps, time and measured figures (`results` is the benchmark's results.json)."""
+    """The README.md of `synth-tiny`: the learning benchmark's A->L model
+    (`benchmarks.training_studies.learning_synth`), with its data, stages, steps, time and measured figures
+    (`results` is the benchmark's results.json)."""
     settings, main = results["settings"], results["curricula"]["A->L"]
     ceiling, seconds = results.get("vae_reconstruction") or {}, results["seconds"]
     figures = {
@@ -412,9 +413,9 @@ def synth_tiny_model_card(results: dict) -> str:
     return _render(
         title="synth-tiny: CineDub trained from scratch on CineDub-Synth",
         summary="A complete, tiny CineDub pipeline trained on CPU with this package's own scripts "
-        "(`benchmarks/learning_synth.py`): it knows only the CineDub-Synth world (espeak-ng voices saying "
-        "GRID commands and short conversational lines, and three sounding props: a bouncing ball, a beeping lamp "
-        "and a drum) and makes noise-like audio on anything else. It is the default model of `cinedub dub`, so "
+        "(`benchmarks.training_studies.learning_synth`): it knows only the CineDub-Synth world (espeak-ng voices "
+        "saying GRID commands and short conversational lines, and three sounding props: a bouncing ball, a beeping "
+        "lamp and a drum) and makes noise-like audio on anything else. It is the default model of `cinedub dub`, so "
         "that a new user hears the whole pipeline run; for real video, convert the released checkpoint.",
         facts=[
             (
@@ -442,7 +443,7 @@ def synth_tiny_model_card(results: dict) -> str:
         tags=["cinedub-synth", "synthetic-data", "from-scratch"],
         datasets=["cinedub-synth"],
         training=[
-            ("command", "`python benchmarks/learning_synth.py --ship DIR`"),
+            ("command", "`python -m benchmarks.training_studies.learning_synth --ship DIR`"),
             (
                 "time on 2 CPU cores",
                 f"VAE {minutes['vae']:.0f} min, features {minutes['features_train']:.0f} "

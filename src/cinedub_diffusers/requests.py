@@ -166,7 +166,8 @@ TINY_RANDOM = ModelInfo("tiny-random", 10.0, 32, 24, frozenset(COMPONENTS))
 
 
 BUNDLED_MODELS = {
-    "synth-tiny": "trained from scratch on CineDub-Synth (benchmarks/learning_synth.py): dubs that world only",
+    "synth-tiny": "trained from scratch on CineDub-Synth (benchmarks.training_studies.learning_synth): dubs that "
+    "world only",
 }
 DEFAULT_MODEL = "synth-tiny"
 

@@ -7,7 +7,7 @@ import sys
 from ..requests import BUNDLED_MODELS, resolve_model
 
 # The components --dtype sets. The VAE stays float32: it runs once per call, and in bfloat16 its decode is 1e-1 off
-# float32 on the fixture (benchmarks/bf16_error.py) where the transformer is 2e-2.
+# float32 on the fixture (`python -m benchmarks.bf16_error`) where the transformer is 2e-2.
 DTYPE_COMPONENTS = ("transformer", "image_encoder", "video_encoder")
 
 
