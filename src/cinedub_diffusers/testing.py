@@ -8,7 +8,6 @@ from fractions import Fraction
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-import av
 import numpy as np
 
 if TYPE_CHECKING:
@@ -32,6 +31,8 @@ def make_test_video(
 
     With `variable_frame_rate`, frame intervals alternate between 0.5x and 1.5x the nominal period.
     """
+    import av
+
     path = Path(path)
     width, height = size
     rng = np.random.default_rng(seed)
