@@ -11,9 +11,10 @@ from accelerate import cpu_offload
 from diffusers.hooks import FirstBlockCacheConfig, PyramidAttentionBroadcastConfig
 from peft import LoraConfig
 
-from _helpers import TINY_TRANSFORMER, relative_error
+from _helpers import TINY_TRANSFORMER
 from cinedub_diffusers import CineDubConditions, CineDubTransformer1DModel
 from cinedub_diffusers.models.transformers import CineDubPreparedConditions
+from cinedub_diffusers.testing import relative_error
 
 LORA_TARGETS = ["to_q", "to_k", "to_v", "to_out.0"]
 
