@@ -42,6 +42,7 @@ from peft.tuners.tuners_utils import BaseTunerLayer
 from _helpers import TINY_TRANSFORMER as TINY
 from cinedub_diffusers import CineDubConditions, CineDubTransformer1DModel
 from cinedub_diffusers.models.transformers.transformer_cinedub import CineDubAttention, CineDubAttnProcessor
+from cinedub_diffusers.testing import relative_error
 
 LORA_TARGETS = ["to_q", "to_k", "to_v", "to_out.0"]
 
@@ -85,10 +86,6 @@ def dummy_inputs(model: CineDubTransformer1DModel, batch: int = 2, reference: bo
         timestep=torch.rand(batch, generator=generator),
         conditions=conditions,
     )
-
-
-def relative_error(actual: torch.Tensor, expected: torch.Tensor) -> float:
-    return ((actual.double() - expected.double()).abs().max() / expected.double().abs().max()).item()
 
 
 # ----------------------------------------------------------------------------------------------------------------------
