@@ -14,7 +14,7 @@ from huggingface_hub import ModelCard
 from _helpers import run_training_script, training_script
 from cinedub_diffusers.media import write_wav
 from cinedub_diffusers.testing import tiny_pipeline
-from cinedub_diffusers.training_utils import mel_distance, multi_resolution_stft_loss, si_sdr
+from cinedub_diffusers.training_utils import STFT_RESOLUTIONS, mel_distance, multi_resolution_stft_loss, si_sdr
 
 
 def _main(argv: list[str]) -> int:
@@ -42,6 +42,28 @@ def test_reconstruction_losses_are_zero_only_for_the_same_audio():
     assert bool((mel_distance(other, wave, 16000) > 0.01).all())
     silent = torch.zeros(2, 8000)  # a silent target is no division by zero
     assert torch.isfinite(multi_resolution_stft_loss(other, silent))
+
+
+def test_auraloss_computes_the_mr_stft_loss_train_vae_trains_on():
+    """auraloss' `MultiResolutionSTFTLoss` at train_vae's resolutions (Hann windows of the FFT size, `eps=1e-14`:
+    magnitudes floored at 1e-7) gives our loss and its gradient, on 1 s crops (the default `--segment_seconds`) of
+    noise with a zero-padded tail (a clip shorter than the crop); at its default `eps` the loss is another."""
+    from auraloss.freq import MultiResolutionSTFTLoss
+
+    generator = torch.Generator().manual_seed(2)
+    target = 0.1 * torch.randn(4, 16000, generator=generator)
+    target[:, 12000:] = 0.0
+    prediction = (target + 0.05 * torch.randn(4, 16000, generator=generator)).requires_grad_(True)
+    sizes = {"fft_sizes": [n for n, _ in STFT_RESOLUTIONS], "hop_sizes": [h for _, h in STFT_RESOLUTIONS]}
+    auraloss = MultiResolutionSTFTLoss(**sizes, win_lengths=sizes["fft_sizes"], eps=1e-14)
+    ours = multi_resolution_stft_loss(prediction, target)
+    theirs = auraloss(prediction[:, None], target[:, None])
+    torch.testing.assert_close(theirs, ours, rtol=1e-6, atol=0)
+    (grad_ours,) = torch.autograd.grad(ours, prediction)
+    (grad_theirs,) = torch.autograd.grad(theirs, prediction)
+    torch.testing.assert_close(grad_theirs, grad_ours, rtol=1e-4, atol=1e-6 * float(grad_ours.abs().max()))
+    default = MultiResolutionSTFTLoss(**sizes, win_lengths=sizes["fft_sizes"])
+    assert abs(float(default(prediction[:, None], target[:, None])) - float(ours)) > 0.1 * float(ours)
 
 
 @pytest.fixture(scope="module")
