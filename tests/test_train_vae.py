@@ -14,7 +14,13 @@ from huggingface_hub import ModelCard
 from _helpers import run_training_script, training_script
 from cinedub_diffusers.media import write_wav
 from cinedub_diffusers.testing import tiny_pipeline
-from cinedub_diffusers.training_utils import STFT_RESOLUTIONS, mel_distance, multi_resolution_stft_loss, si_sdr
+from cinedub_diffusers.training_utils import (
+    STFT_RESOLUTIONS,
+    mel_distance,
+    multi_resolution_stft_loss,
+    si_sdr,
+    stft_magnitude,
+)
 
 
 def _main(argv: list[str]) -> int:
@@ -44,25 +50,36 @@ def test_reconstruction_losses_are_zero_only_for_the_same_audio():
     assert torch.isfinite(multi_resolution_stft_loss(other, silent))
 
 
+def _our_mr_stft_loss(prediction: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """The MR-STFT loss train_vae trained on before auraloss computed it: per resolution, spectral convergence over the
+    batch + log-magnitude L1 with the magnitudes floored at 1e-7; the mean over resolutions."""
+    losses = []
+    for n_fft, hop in STFT_RESOLUTIONS:
+        p, t = stft_magnitude(prediction, n_fft, hop), stft_magnitude(target, n_fft, hop)
+        convergence = torch.linalg.norm(t - p) / torch.linalg.norm(t).clamp_min(1e-7)
+        log_l1 = (torch.log(p.clamp_min(1e-7)) - torch.log(t.clamp_min(1e-7))).abs().mean()
+        losses.append(convergence + log_l1)
+    return torch.stack(losses).mean()
+
+
 def test_auraloss_computes_the_mr_stft_loss_train_vae_trains_on():
-    """auraloss' `MultiResolutionSTFTLoss` at train_vae's resolutions (Hann windows of the FFT size, `eps=1e-14`:
-    magnitudes floored at 1e-7) gives our loss and its gradient, on 1 s crops (the default `--segment_seconds`) of
-    noise with a zero-padded tail (a clip shorter than the crop); at its default `eps` the loss is another."""
+    """`multi_resolution_stft_loss` (auraloss' `MultiResolutionSTFTLoss` at train_vae's resolutions, `eps=1e-14`)
+    gives our former loss and its gradient, on 1 s crops (the default `--segment_seconds`) of noise with a zero-padded
+    tail (a clip shorter than the crop); at auraloss' default `eps` the loss is another."""
     from auraloss.freq import MultiResolutionSTFTLoss
 
     generator = torch.Generator().manual_seed(2)
     target = 0.1 * torch.randn(4, 16000, generator=generator)
     target[:, 12000:] = 0.0
     prediction = (target + 0.05 * torch.randn(4, 16000, generator=generator)).requires_grad_(True)
-    sizes = {"fft_sizes": [n for n, _ in STFT_RESOLUTIONS], "hop_sizes": [h for _, h in STFT_RESOLUTIONS]}
-    auraloss = MultiResolutionSTFTLoss(**sizes, win_lengths=sizes["fft_sizes"], eps=1e-14)
-    ours = multi_resolution_stft_loss(prediction, target)
-    theirs = auraloss(prediction[:, None], target[:, None])
-    torch.testing.assert_close(theirs, ours, rtol=1e-6, atol=0)
+    ours = _our_mr_stft_loss(prediction, target)
+    loss = multi_resolution_stft_loss(prediction, target)
+    torch.testing.assert_close(loss, ours, rtol=1e-6, atol=0)
     (grad_ours,) = torch.autograd.grad(ours, prediction)
-    (grad_theirs,) = torch.autograd.grad(theirs, prediction)
-    torch.testing.assert_close(grad_theirs, grad_ours, rtol=1e-4, atol=1e-6 * float(grad_ours.abs().max()))
-    default = MultiResolutionSTFTLoss(**sizes, win_lengths=sizes["fft_sizes"])
+    (grad,) = torch.autograd.grad(loss, prediction)
+    torch.testing.assert_close(grad, grad_ours, rtol=1e-4, atol=1e-6 * float(grad_ours.abs().max()))
+    sizes = [n_fft for n_fft, _ in STFT_RESOLUTIONS]
+    default = MultiResolutionSTFTLoss(fft_sizes=sizes, hop_sizes=[h for _, h in STFT_RESOLUTIONS], win_lengths=sizes)
     assert abs(float(default(prediction[:, None], target[:, None])) - float(ours)) > 0.1 * float(ours)
 
 

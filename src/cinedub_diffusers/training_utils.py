@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn.functional as F
+from auraloss.freq import MultiResolutionSTFTLoss
 from safetensors import safe_open
 
 from .models.transformers.conditioning_cinedub import CineDubConditions
@@ -472,14 +473,13 @@ def multi_resolution_stft_loss(
     prediction: torch.Tensor, target: torch.Tensor, resolutions: Sequence[tuple[int, int]] = STFT_RESOLUTIONS
 ) -> torch.Tensor:
     """Mean over resolutions of spectral convergence + log-magnitude L1 (Yamamoto et al., as stable-audio-tools'
-    `MultiResolutionSTFTLoss`), on `[B, N]` waveforms."""
-    losses = []
-    for n_fft, hop in resolutions:
-        p, t = stft_magnitude(prediction, n_fft, hop), stft_magnitude(target, n_fft, hop)
-        convergence = torch.linalg.norm(t - p) / torch.linalg.norm(t).clamp_min(1e-7)  # over the batch, as auraloss
-        log_l1 = (torch.log(p.clamp_min(1e-7)) - torch.log(t.clamp_min(1e-7))).abs().mean()
-        losses.append(convergence + log_l1)
-    return torch.stack(losses).mean()
+    `MultiResolutionSTFTLoss`), on `[B, N]` waveforms: auraloss' loss with Hann windows of the FFT size and
+    `eps=1e-14`, which floors the magnitudes at 1e-7 (its default floors them at 1e-4 and weighs quiet bins less)."""
+    sizes = [n_fft for n_fft, _ in resolutions]
+    loss = MultiResolutionSTFTLoss(
+        fft_sizes=sizes, hop_sizes=[hop for _, hop in resolutions], win_lengths=sizes, eps=1e-14
+    )
+    return loss(prediction[:, None], target[:, None])
 
 
 def si_sdr(estimate: torch.Tensor, reference: torch.Tensor) -> torch.Tensor:
