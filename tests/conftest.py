@@ -2,7 +2,11 @@
 the test modules share are in _helpers.py. Nothing here downloads."""
 
 import os
+import sys
+from pathlib import Path
 
+# training/ first on the path, as `python training/X.py` has it: the scripts import their sibling harness.py
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "training"))
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
 os.environ.setdefault("HF_HUB_DISABLE_TELEMETRY", "1")

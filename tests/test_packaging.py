@@ -30,6 +30,7 @@ ROOT = Path(__file__).resolve().parents[1]
 PACKAGE = ROOT / "src" / "cinedub_diffusers"
 PYPROJECT = tomllib.loads((ROOT / "pyproject.toml").read_text())
 OWN_MODULES = {"cinedub_diffusers", "benchmarks", "_helpers", "_media_corpus", "conftest"}
+OWN_MODULES |= {path.stem for path in (ROOT / "training").glob("*.py")}  # the scripts' sibling harness.py
 
 
 def _requirement_name(requirement: str) -> str:

@@ -34,9 +34,9 @@ from cinedub_diffusers.training_utils import (
     parse_probs,
     row_generator,
     stage_tasks,
-    usable_rows,
     v_objective,
 )
+from harness import usable_rows
 
 ROOT = Path(__file__).resolve().parents[1]
 

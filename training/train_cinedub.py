@@ -4,7 +4,8 @@
 Stage 1 (`--stage ambient`) learns video-to-audio on effects; stage 2 (`--stage linguistic`) adds speech (v2s) and
 speech + effects (v2sa) by `--task_probs`, starting from the stage 1 output (the paper's Ambient-to-Linguistic
 curriculum). The objective is the released model's v-objective on the continuous cosine schedule
-(`cinedub_diffusers.training_utils`), so the trained model samples with the pipeline's scheduler unchanged.
+(`cinedub_diffusers.training_utils`), so the trained model samples with the pipeline's scheduler unchanged; the
+flags, loop, checkpoints and validation are `harness.py`'s, beside this script.
 
     python training/precompute_features.py --manifest M.jsonl --pretrained_model_name_or_path PIPE --output_dir FEATS
     accelerate launch training/train_cinedub.py --pretrained_model_name_or_path PIPE --train_data_dir FEATS \\
@@ -29,20 +30,18 @@ from diffusers.training_utils import EMAModel
 from cinedub_diffusers import CineDubPipeline, CineDubTransformer1DModel
 from cinedub_diffusers.model_card import trained_model_card
 from cinedub_diffusers.pipelines.loading import load_pipeline
-from cinedub_diffusers.training_utils import (
-    EpochSampler,
-    FeatureDataset,
+from cinedub_diffusers.training_utils import EpochSampler, FeatureDataset, feature_loader
+from cinedub_diffusers.utils.import_utils import run_script
+from harness import (
     add_training_arguments,
     check_training_arguments,
-    feature_loader,
     make_accelerator,
     make_optimizer,
-    train_loop,
+    train_features,
     training_objective,
     usable_rows,
     validation_wavs,
 )
-from cinedub_diffusers.utils.import_utils import run_script
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -89,7 +88,7 @@ def build_transformer(args: argparse.Namespace, base: CineDubPipeline) -> CineDu
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     output_dir = Path(args.output_dir)
-    accelerator = make_accelerator(args)
+    accelerator = make_accelerator(args, find_unused_parameters=True)  # v2a rows skip the transcript
     set_seed(args.seed)  # random initial weights (--transformer_config) are the same on every process
 
     # 1. Model, data, optimiser
@@ -110,8 +109,12 @@ def main(argv: list[str] | None = None) -> int:
     optimizer, lr_scheduler = make_optimizer(args, transformer, accelerator.num_processes)
     ema = None
     if args.use_ema:
-        ema = EMAModel(transformer.parameters(), decay=args.ema_decay, model_cls=CineDubTransformer1DModel,
-                       model_config=transformer.config)  # fmt: skip
+        ema = EMAModel(
+            transformer.parameters(),
+            decay=args.ema_decay,
+            model_cls=CineDubTransformer1DModel,
+            model_config=transformer.config,
+        )
     objective, optimizer, dataloader, lr_scheduler = accelerator.prepare(objective, optimizer, dataloader, lr_scheduler)
     if ema is not None:
         ema.to(accelerator.device)
@@ -127,8 +130,18 @@ def main(argv: list[str] | None = None) -> int:
     def validate(step: int) -> None:
         run_validation(args, accelerator, objective, ema, vae, scheduler, validation_rows, step)
 
-    global_step = train_loop(accelerator, args, objective, optimizer, dataloader, lr_scheduler, sampler,
-                             project_name="cinedub", on_step=on_step, validate=validate)  # fmt: skip
+    global_step = train_features(
+        accelerator,
+        args,
+        objective,
+        optimizer,
+        dataloader,
+        lr_scheduler,
+        sampler,
+        project_name="cinedub",
+        on_step=on_step,
+        validate=validate,
+    )
 
     # 3. Save the pipeline (EMA weights with --use_ema) and its model card
     accelerator.wait_for_everyone()
@@ -164,9 +177,13 @@ def save_pipeline(args, transformer: CineDubTransformer1DModel, output_dir: Path
     base_model = None if args.transformer_config or args.shared_cross_attention else args.pretrained_model_name_or_path
     components = [name for name, value in pipe.components.items() if value is not None]
     card = trained_model_card(
-        base_model=base_model, stage=args.stage, hyperparameters=hyperparameters, num_train_rows=num_rows,
-        num_steps=steps, components=components,
-    )  # fmt: skip
+        base_model=base_model,
+        stage=args.stage,
+        hyperparameters=hyperparameters,
+        num_train_rows=num_rows,
+        num_steps=steps,
+        components=components,
+    )
     (output_dir / "README.md").write_text(card)
 
 

@@ -3,8 +3,9 @@
 
 A peft LoRA on the transformer's attention projections (`--target_modules`, default `to_q,to_k,to_v,to_out.0` of
 every self- and cross-attention), the base weights frozen; optionally the condition embedder's meta tokens too
-(`--train_meta_tokens`). The data, objective and loop are `train_cinedub.py`'s (`cinedub_diffusers.training_utils`);
-a speaker's clips may be audio-only (a manifest row with `dur` and no `video_path`: the visual condition is masked).
+(`--train_meta_tokens`). The data, objective and loop are `train_cinedub.py`'s (`cinedub_diffusers.training_utils` and
+`harness.py`); a speaker's clips may be audio-only (a manifest row with `dur` and no `video_path`: the visual condition
+is masked).
 `--prior_data_dir` mixes generic rows into every micro-batch against forgetting (DreamBooth's prior preservation).
 
     python training/precompute_features.py --manifest alice.jsonl --pretrained_model_name_or_path PIPE \\
@@ -40,17 +41,19 @@ from cinedub_diffusers.training_utils import (
     FeatureDataset,
     PriorPreservationDataset,
     PriorPreservationSampler,
+    feature_loader,
+)
+from cinedub_diffusers.utils.import_utils import run_script
+from harness import (
     add_training_arguments,
     check_training_arguments,
-    feature_loader,
     make_accelerator,
     make_optimizer,
-    train_loop,
+    train_features,
     training_objective,
     usable_rows,
     validation_wavs,
 )
-from cinedub_diffusers.utils.import_utils import run_script
 
 logger = get_logger(__name__)
 ADAPTER = "default"
@@ -160,7 +163,7 @@ def load_adapter(transformer: CineDubTransformer1DModel, folder: str | Path) -> 
 def train(args: argparse.Namespace) -> CineDubTransformer1DModel:
     """Train the adapter and write the LoRA folder; returns the trained transformer (with its adapter attached)."""
     output_dir = Path(args.output_dir)
-    accelerator = make_accelerator(args)
+    accelerator = make_accelerator(args, find_unused_parameters=True)  # v2a rows skip the transcript
     weight_dtype = {"fp16": torch.float16, "bf16": torch.bfloat16}.get(accelerator.mixed_precision, torch.float32)
 
     # 1. The frozen base with its adapter, the data, the optimiser
@@ -208,11 +211,21 @@ def train(args: argparse.Namespace) -> CineDubTransformer1DModel:
     # 2. Resume and train
     def validate(step: int) -> None:
         with accelerator.autocast():  # float32 LoRA layers on a half-precision base
-            validation_wavs(args, accelerator, accelerator.unwrap_model(objective).transformer, vae, scheduler,
-                            validation_rows, step)  # fmt: skip
+            transformer = accelerator.unwrap_model(objective).transformer
+            validation_wavs(args, accelerator, transformer, vae, scheduler, validation_rows, step)
 
-    global_step = train_loop(accelerator, args, objective, optimizer, dataloader, lr_scheduler, sampler,
-                             project_name="cinedub-lora", validate=validate, sources=sources)  # fmt: skip
+    global_step = train_features(
+        accelerator,
+        args,
+        objective,
+        optimizer,
+        dataloader,
+        lr_scheduler,
+        sampler,
+        project_name="cinedub-lora",
+        sources=sources,
+        validate=validate,
+    )
 
     # 3. The LoRA folder: adapter, meta tokens, model card
     accelerator.wait_for_everyone()
@@ -223,10 +236,14 @@ def train(args: argparse.Namespace) -> CineDubTransformer1DModel:
         save_adapter(transformer, output_dir, args.train_meta_tokens)
         hyperparameters = {k: v for k, v in vars(args).items() if isinstance(v, int | float | str | bool | type(None))}
         card = lora_model_card(
-            base_model=args.pretrained_model_name_or_path, hyperparameters=hyperparameters,
-            num_train_rows=len(instance), num_steps=global_step, rank=args.rank, lora_alpha=args.lora_alpha,
+            base_model=args.pretrained_model_name_or_path,
+            hyperparameters=hyperparameters,
+            num_train_rows=len(instance),
+            num_steps=global_step,
+            rank=args.rank,
+            lora_alpha=args.lora_alpha,
             target_modules=args.target_modules,
-        )  # fmt: skip
+        )
         (output_dir / "README.md").write_text(card)
         size = sum(p.stat().st_size for p in output_dir.glob("*.safetensors"))
         trainable = sum(p.numel() for p in transformer.parameters() if p.requires_grad)

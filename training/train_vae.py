@@ -25,11 +25,8 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn.functional as F
-from accelerate import Accelerator
-from accelerate.utils import ProjectConfiguration, set_seed
+from accelerate.utils import set_seed
 from diffusers import AutoencoderOobleck
-from diffusers.optimization import get_scheduler
-from tqdm.auto import tqdm
 
 from cinedub_diffusers import CineDubAutoencoderOobleck
 from cinedub_diffusers._files import staged_folder, write_atomic
@@ -43,12 +40,12 @@ from cinedub_diffusers.training_utils import (
     VAETrainingObjective,
     mel_distance,
     random_crop,
-    resume_training,
     row_generator,
     si_sdr,
     stft_magnitude,
 )
-from cinedub_diffusers.utils.import_utils import require_tracker, run_script
+from cinedub_diffusers.utils.import_utils import run_script
+from harness import check_loop_arguments, make_accelerator, make_lr_scheduler, train_loop
 
 AUDIO_SUFFIXES = (".wav", ".flac", ".ogg", ".mp3", ".m4a")
 MANIFEST_KEYS = ("wav", "mix_wav", "speech_wav", "sfx_wav")
@@ -80,14 +77,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--adversarial_weight", type=float, default=0.0, help="0 (default): no discriminator")
     parser.add_argument("--mixed_precision", choices=("no", "fp16", "bf16"), default=None)
     parser.add_argument("--checkpointing_steps", type=int, default=500)
+    parser.add_argument("--checkpoints_total_limit", type=int, default=None)
     parser.add_argument("--resume_from_checkpoint", default=None, help="a checkpoint folder, or 'latest'")
     parser.add_argument("--report_to", choices=("tensorboard", "wandb", "none"), default="none")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--overwrite", action="store_true", help="replace a non-empty --into_pipeline vae")
     args = parser.parse_args(argv)
-    for name in ("max_train_steps", "train_batch_size", "gradient_accumulation_steps", "checkpointing_steps"):
-        if getattr(args, name) < 1:
-            parser.error(f"--{name} must be at least 1")
+    check_loop_arguments(parser, args)
     if args.segment_seconds <= 0:
         parser.error("--segment_seconds must be positive")
     return args
@@ -111,18 +107,19 @@ def audio_files(source: Path, keys: list[str]) -> list[Path]:
 
 
 class CropDataset(torch.utils.data.Dataset):
-    """Clips in memory; item i of epoch e is a crop drawn from `row_generator(seed, e, i)` (set `.epoch`)."""
+    """Clips in memory; item i of epoch e (`sampler.epoch`, set by the loop) is a crop drawn from
+    `row_generator(seed, e, i)`."""
 
-    def __init__(self, clips: list[np.ndarray], samples: int, seed: int):
-        self.clips, self.samples, self.seed, self.epoch = clips, samples, seed, 0
+    def __init__(self, clips: list[np.ndarray], samples: int, seed: int, sampler: EpochSampler):
+        self.clips, self.samples, self.seed, self.sampler = clips, samples, seed, sampler
 
     def __len__(self) -> int:
         return len(self.clips)
 
     def __getitem__(self, i: int) -> dict:
-        generator = row_generator(self.seed, self.epoch, i)
+        generator = row_generator(self.seed, self.sampler.epoch, i)
         crop = random_crop(self.clips[i], self.samples, generator)
-        return {"wave": torch.from_numpy(np.ascontiguousarray(crop))[None], "index": i, "epoch": self.epoch}
+        return {"wave": torch.from_numpy(np.ascontiguousarray(crop))[None], "index": i}
 
 
 class STFTDiscriminator(torch.nn.Module):
@@ -168,8 +165,13 @@ def score(vae: AutoencoderOobleck, clips: list[np.ndarray], device) -> dict:
         decoded = vae.decode(vae.encode(wave).latent_dist.mean).sample[..., : wave.shape[-1]]
         sdr.append(float(si_sdr(decoded[:, 0].float(), wave[:, 0])[0]))
         mel.append(float(mel_distance(decoded[:, 0].float(), wave[:, 0], vae.config.sampling_rate)[0]))
-    return {"si_sdr_db": float(np.mean(sdr)), "mel_distance": float(np.mean(mel)), "clips": len(clips),
-            "si_sdr_db_per_clip": sdr, "mel_distance_per_clip": mel}  # fmt: skip
+    return {
+        "si_sdr_db": float(np.mean(sdr)),
+        "mel_distance": float(np.mean(mel)),
+        "clips": len(clips),
+        "si_sdr_db_per_clip": sdr,
+        "mel_distance_per_clip": mel,
+    }
 
 
 def vae_class(config: dict) -> type[AutoencoderOobleck]:
@@ -221,13 +223,7 @@ def place_into_pipeline(vae_dir: Path, pipeline: Path) -> None:
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     output_dir = Path(args.output_dir)
-    require_tracker(args.report_to)
-    accelerator = Accelerator(
-        gradient_accumulation_steps=args.gradient_accumulation_steps,
-        mixed_precision=args.mixed_precision,
-        log_with=None if args.report_to == "none" else args.report_to,
-        project_config=ProjectConfiguration(project_dir=str(output_dir), logging_dir=str(output_dir / "logs")),
-    )
+    accelerator = make_accelerator(args)
     set_seed(args.seed)
     files = audio_files(Path(args.train_data), args.manifest_keys.split(","))
     clips = [
@@ -244,17 +240,15 @@ def main(argv: list[str] | None = None) -> int:
     if args.into_pipeline:
         check_pipeline_target(Path(args.into_pipeline), vae.config.decoder_input_channels, args.overwrite)
 
+    # 1. The objective, the data, the optimisers (the discriminator's with --adversarial_weight)
     objective = VAETrainingObjective(vae, args.stft_weight, args.l1_weight, args.kl_weight)
     hop = int(np.prod(vae.config.downsampling_ratios))
     crop = math.ceil(args.segment_seconds * SAMPLE_RATE / hop) * hop  # whole latent frames
-    dataset = CropDataset(train, crop, args.seed)
-    sampler = EpochSampler(len(dataset), args.seed, global_batch_size=args.train_batch_size * accelerator.num_processes)
+    sampler = EpochSampler(len(train), args.seed, global_batch_size=args.train_batch_size * accelerator.num_processes)
+    dataset = CropDataset(train, crop, args.seed, sampler)
     dataloader = torch.utils.data.DataLoader(dataset, batch_size=args.train_batch_size, sampler=sampler)
     optimizer = torch.optim.AdamW(vae.parameters(), lr=args.learning_rate, betas=(0.8, 0.99))
-    lr_scheduler = get_scheduler(
-        args.lr_scheduler, optimizer, num_warmup_steps=args.lr_warmup_steps * accelerator.num_processes,
-        num_training_steps=args.max_train_steps * accelerator.num_processes,
-    )  # fmt: skip
+    lr_scheduler = make_lr_scheduler(args, optimizer, accelerator.num_processes)
     models = [objective, optimizer, dataloader, lr_scheduler]
     discriminator = None
     if args.adversarial_weight > 0:
@@ -265,66 +259,63 @@ def main(argv: list[str] | None = None) -> int:
     objective, optimizer, dataloader, lr_scheduler = prepared[:4]
     if discriminator is not None:
         discriminator, disc_optimizer = prepared[4:]
-    if accelerator.is_main_process:
-        accelerator.init_trackers("cinedub-vae", config={k: v for k, v in vars(args).items() if v is not None})
 
-    global_step = resume_training(accelerator, args)  # the checkpoint, and train_log.jsonl cut to it
-    log_path = output_dir / "train_log.jsonl"
-
-    steps_per_epoch = math.ceil(len(dataloader) / args.gradient_accumulation_steps)
-    epoch, skip = global_step // steps_per_epoch, (global_step % steps_per_epoch) * args.gradient_accumulation_steps
-    bar = tqdm(total=args.max_train_steps, initial=global_step, desc="VAE steps",
-               disable=not accelerator.is_local_main_process)  # fmt: skip
+    # 2. Resume and train: per micro-batch the VAE's loss (and the generator's adversarial term), then the
+    # discriminator's step on the same reconstruction
     latent_frames = crop // hop
-    while global_step < args.max_train_steps:
-        sampler.epoch = dataset.epoch = epoch
-        batches = accelerator.skip_first_batches(dataloader, skip) if skip else dataloader
-        skip = 0
-        for batch in batches:
-            waves = batch["wave"]
-            noise = torch.stack([torch.randn(vae.config.decoder_input_channels, latent_frames,
-                                             generator=row_generator(args.seed + 1, epoch, int(i)))
-                                 for i in batch["index"]]).to(waves)  # fmt: skip
-            with accelerator.accumulate(objective):
-                loss, parts, decoded = objective(waves, noise)
-                if discriminator is not None:
-                    fake, real = discriminator(decoded[:, 0]), discriminator(waves[:, 0])
-                    adversarial = sum(F.relu(1 - f[-1]).mean() for f in fake) / len(fake)
-                    matching = sum(F.l1_loss(a, b.detach()) for fr, rr in zip(fake, real) for a, b in zip(fr, rr))
-                    loss = loss + args.adversarial_weight * (adversarial + matching / len(fake))
-                    parts["adversarial"] = adversarial.detach()
-                accelerator.backward(loss)
-                if accelerator.sync_gradients and args.max_grad_norm > 0:
-                    accelerator.clip_grad_norm_(objective.parameters(), args.max_grad_norm)
-                optimizer.step()
-                lr_scheduler.step()
-                optimizer.zero_grad()
-                if discriminator is not None:
-                    disc_optimizer.zero_grad()  # drop what the generator's adversarial term left on it
-                    fake, real = discriminator(decoded[:, 0].detach()), discriminator(waves[:, 0])
-                    disc_loss = sum(F.relu(1 + f[-1]).mean() + F.relu(1 - r[-1]).mean() for f, r in zip(fake, real))
-                    accelerator.backward(disc_loss / len(fake))
-                    disc_optimizer.step()
-                    disc_optimizer.zero_grad()
-            if not accelerator.sync_gradients:
-                continue
-            global_step += 1
-            bar.update()
-            values = accelerator.reduce(torch.stack([loss.detach(), *parts.values()]), reduction="mean")
-            record = {"step": global_step, **dict(zip(["loss", *parts], map(float, values)))}
-            record["lr"] = lr_scheduler.get_last_lr()[0]
-            accelerator.log(record, step=global_step)
-            bar.set_postfix(loss=f"{record['loss']:.4f}")
-            if accelerator.is_main_process:
-                with log_path.open("a") as log:
-                    log.write(json.dumps(record) + "\n")
-            if global_step % args.checkpointing_steps == 0 or global_step == args.max_train_steps:
-                accelerator.save_state(str(output_dir / f"checkpoint-{global_step}"))
-            if global_step >= args.max_train_steps:
-                break
-        epoch += 1
-    bar.close()
+    last = {}  # the micro-batch's loss, its parts and its waves
 
+    def compute_loss(batch: dict, epoch: int) -> torch.Tensor:
+        waves = batch["wave"]
+        noise = torch.stack(
+            [
+                torch.randn(
+                    vae.config.decoder_input_channels,
+                    latent_frames,
+                    generator=row_generator(args.seed + 1, epoch, int(i)),
+                )
+                for i in batch["index"]
+            ]
+        ).to(waves)
+        loss, parts, decoded = objective(waves, noise)
+        if discriminator is not None:
+            fake, real = discriminator(decoded[:, 0]), discriminator(waves[:, 0])
+            adversarial = sum(F.relu(1 - f[-1]).mean() for f in fake) / len(fake)
+            matching = sum(F.l1_loss(a, b.detach()) for fr, rr in zip(fake, real) for a, b in zip(fr, rr))
+            loss = loss + args.adversarial_weight * (adversarial + matching / len(fake))
+            parts["adversarial"] = adversarial.detach()
+        last.update(loss=loss, parts=parts, waves=waves, decoded=decoded)
+        return loss
+
+    def train_discriminator() -> None:
+        disc_optimizer.zero_grad()  # drop what the generator's adversarial term left on it
+        fake, real = discriminator(last["decoded"][:, 0].detach()), discriminator(last["waves"][:, 0])
+        disc_loss = sum(F.relu(1 + f[-1]).mean() + F.relu(1 - r[-1]).mean() for f, r in zip(fake, real))
+        accelerator.backward(disc_loss / len(fake))
+        disc_optimizer.step()
+        disc_optimizer.zero_grad()
+
+    def step_record(epoch: int) -> dict:
+        """The last micro-batch's loss and parts (the mean over processes) and the learning rate."""
+        parts = last["parts"]
+        values = accelerator.reduce(torch.stack([last["loss"].detach(), *parts.values()]), reduction="mean")
+        return {**dict(zip(["loss", *parts], map(float, values))), "lr": lr_scheduler.get_last_lr()[0]}
+
+    global_step = train_loop(
+        accelerator,
+        args,
+        objective,
+        optimizer,
+        dataloader,
+        lr_scheduler,
+        sampler,
+        project_name="cinedub-vae",
+        compute_loss=compute_loss,
+        metrics=step_record,
+        after_step=train_discriminator if discriminator is not None else None,
+    )
+
+    # 3. The VAE folder: weights, held-out figures, model card; then into the pipeline
     accelerator.wait_for_everyone()
     if accelerator.is_main_process:
         trained = accelerator.unwrap_model(objective).vae.eval()
@@ -332,8 +323,10 @@ def main(argv: list[str] | None = None) -> int:
         metrics["train_sample"] = score(trained, train[: args.holdout], accelerator.device)
         trained.save_pretrained(str(output_dir))
         (output_dir / "metrics.json").write_text(json.dumps(metrics, indent=2))
-        results = {"held-out SI-SDR (dB)": round(metrics["holdout"]["si_sdr_db"], 2),
-                   "held-out log-mel distance": round(metrics["holdout"]["mel_distance"], 4)}  # fmt: skip
+        results = {
+            "held-out SI-SDR (dB)": round(metrics["holdout"]["si_sdr_db"], 2),
+            "held-out log-mel distance": round(metrics["holdout"]["mel_distance"], 4),
+        }
         hyperparameters = {k: v for k, v in vars(args).items() if isinstance(v, int | float | str | bool | type(None))}
         (output_dir / "README.md").write_text(
             vae_model_card(
@@ -342,10 +335,12 @@ def main(argv: list[str] | None = None) -> int:
                 num_train_clips=len(train),
                 num_steps=global_step,
                 results=results,
-            )  # fmt: skip
+            )
         )
-        accelerator.print(f"held-out: SI-SDR {results['held-out SI-SDR (dB)']} dB, "
-                          f"log-mel distance {results['held-out log-mel distance']}")  # fmt: skip
+        accelerator.print(
+            f"held-out: SI-SDR {results['held-out SI-SDR (dB)']} dB, "
+            f"log-mel distance {results['held-out log-mel distance']}"
+        )
         if args.into_pipeline:
             place_into_pipeline(output_dir, Path(args.into_pipeline))
     accelerator.end_training()

@@ -1,5 +1,7 @@
 # Copyright 2026 The cinedub-diffusers authors. Licensed under the Apache License, Version 2.0.
-"""What the training scripts share: the v-objective, task routing, condition dropout, mixing, and the feature shards.
+"""CineDub's training objective, data and losses: the v-objective, task routing, condition dropout, mixing, the feature
+shards and their samplers, and the VAE's reconstruction losses and figures. The scripts' harness (flags, accelerator,
+the loop, checkpoints, validation) is `training/harness.py`, beside the scripts.
 
 The objective is the released model's (stable-audio-tools' `DiffusionCondTrainingWrapper` with `diffusion_objective
 ="v"`): for t in [0, 1], alpha = cos(t pi / 2), sigma = sin(t pi / 2), the model sees `alpha x + sigma noise` at time
@@ -13,12 +15,10 @@ the same weights however its batches are split across processes, and a resumed r
 
 from __future__ import annotations
 
-import argparse
 import hashlib
 import json
 import math
-import shutil
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -30,7 +30,6 @@ from safetensors import safe_open
 
 from .models.transformers.conditioning_cinedub import CineDubConditions
 from .models.transformers.transformer_cinedub import CineDubTransformer1DModel
-from .utils.import_utils import import_optional, require_tracker
 
 TASKS = ("v2a", "v2s", "v2sa")
 CONDITION_GROUPS = ("audio", "transcript", "sync", "reference")  # what `--condition_dropout_prob` drops, per row
@@ -313,6 +312,62 @@ def collate_rows(rows: list[dict]) -> list[dict]:
     return rows
 
 
+def feature_loader(dataset: torch.utils.data.Dataset, sampler, batch_size: int, num_workers: int):
+    """A DataLoader of shard rows (lists of dicts, see `collate_rows`) in `sampler`'s order."""
+    return torch.utils.data.DataLoader(
+        dataset,
+        batch_size=batch_size,
+        sampler=sampler,
+        collate_fn=collate_rows,
+        num_workers=num_workers,
+        drop_last=False,
+    )
+
+
+class PriorPreservationDataset(torch.utils.data.Dataset):
+    """The rows of a speaker's feature folder (`source` "instance") followed by generic rows of another (`source`
+    "prior", `loss_weight` `prior_loss_weight`, drawn from `row_generator` keys `"prior/<row>"`), against forgetting.
+
+    Pair it with `PriorPreservationSampler` and twice the batch size: each micro-batch then holds as many prior rows
+    as speaker rows, and its loss is `(instance loss + prior_loss_weight * prior loss) / 2` (DreamBooth's sum, halved).
+    """
+
+    def __init__(self, instance: FeatureDataset, prior: FeatureDataset, prior_loss_weight: float):
+        self.instance, self.prior, self.prior_loss_weight = instance, prior, float(prior_loss_weight)
+
+    def __len__(self) -> int:
+        return len(self.instance) + len(self.prior)
+
+    def __getitem__(self, i: int) -> dict:
+        if i < len(self.instance):
+            return {**self.instance[i], "source": "instance"}
+        item = self.prior[i - len(self.instance)]
+        return {
+            **item,
+            "source": "prior",
+            "loss_weight": self.prior_loss_weight,
+            "generator_key": f"prior/{item['meta']['row']}",
+        }
+
+
+class PriorPreservationSampler(torch.utils.data.Sampler):
+    """Per epoch, each speaker row (shuffled) followed by one prior row: `[i0, p0, i1, p1, ...]` of a
+    `PriorPreservationDataset`, a function of (seed, epoch) alone like `EpochSampler` (set `.epoch`). The prior rows
+    of an epoch are a shuffle of the prior folder, cut or repeated to the number of speaker rows."""
+
+    def __init__(self, num_instance: int, num_prior: int, seed: int):
+        self.num_instance, self.num_prior, self.seed, self.epoch = num_instance, num_prior, seed, 0
+
+    def __len__(self) -> int:
+        return 2 * self.num_instance
+
+    def __iter__(self):
+        instance = torch.randperm(self.num_instance, generator=row_generator(self.seed, self.epoch, -1))
+        prior = torch.randperm(self.num_prior, generator=row_generator(self.seed, self.epoch, -2))
+        prior = prior.repeat(math.ceil(self.num_instance / self.num_prior))[: self.num_instance] + self.num_instance
+        return iter(torch.stack([instance, prior], dim=1).flatten().tolist())
+
+
 # ----------------------------------------------------------------------------------------------------------------------
 # One training loss
 # ----------------------------------------------------------------------------------------------------------------------
@@ -550,363 +605,8 @@ def random_crop(audio: np.ndarray, samples: int, generator: torch.Generator) -> 
 
 
 # ----------------------------------------------------------------------------------------------------------------------
-# What the scripts share around the objective: flags, accelerator, data, optimiser, the loop, checkpoints, validation
+# Dubbing a stored row (validation, benchmarks)
 # ----------------------------------------------------------------------------------------------------------------------
-
-LEARNED_TOKENS = ("audio_meta_token", "transcript_meta_token", "clip_mask_token", "sync_mask_token")
-
-
-def add_training_arguments(parser: argparse.ArgumentParser, learning_rate: float) -> dict[str, argparse._ArgumentGroup]:
-    """The data, optimisation, checkpoint, tracker and validation flags of `train_cinedub.py` and `train_lora.py`;
-    returns the groups ("model and data", "optimisation", "checkpoints, logs and validation") for a script's own."""
-    data = parser.add_argument_group("model and data")
-    data.add_argument(
-        "--pretrained_model_name_or_path",
-        required=True,
-        help="pipeline folder (a converted model or a stage 1 output), hub repo id, or tiny-random",
-    )
-    data.add_argument("--train_data_dir", required=True, help="folder written by training/precompute_features.py")
-    data.add_argument("--output_dir", required=True, help="where the output, checkpoints and logs go")
-    data.add_argument(
-        "--task_probs",
-        default="v2a=0.3,v2s=0.4,v2sa=0.3",
-        help="stage 2 task probabilities, renormalised over the tasks each row supports",
-    )
-    data.add_argument(
-        "--mix_snr_db",
-        default="-5,10",
-        help="LOW,HIGH speech-to-effects ratio (dB) of the synthetic v2sa mixtures to draw from (those "
-        "precomputed with --mix_snr_db_grid; the natural mixture is always eligible)",
-    )
-    data.add_argument(
-        "--condition_dropout_prob",
-        default="0.1",
-        help="per-row probability of replacing a condition group by the CFG null: one number, or "
-        f"{','.join(g + '=P' for g in CONDITION_GROUPS)}",
-    )
-    data.add_argument("--timestep_sampling", choices=("uniform", "logit_normal"), default="uniform")
-    data.add_argument("--num_workers", type=int, default=0, help="DataLoader worker processes")
-
-    optim = parser.add_argument_group("optimisation")
-    optim.add_argument("--max_train_steps", type=int, required=True, help="optimisation steps")
-    optim.add_argument("--train_batch_size", type=int, default=4, help="rows per process per micro-batch")
-    optim.add_argument("--gradient_accumulation_steps", type=int, default=1)
-    optim.add_argument("--learning_rate", type=float, default=learning_rate)
-    optim.add_argument(
-        "--meta_token_learning_rate",
-        type=float,
-        default=None,
-        help="learning rate of the meta and mask tokens (default: --learning_rate); no weight decay",
-    )
-    optim.add_argument("--adam_beta1", type=float, default=0.9)
-    optim.add_argument("--adam_beta2", type=float, default=0.999)
-    optim.add_argument("--adam_weight_decay", type=float, default=1e-3)
-    optim.add_argument("--adam_epsilon", type=float, default=1e-8)
-    optim.add_argument("--max_grad_norm", type=float, default=1.0)
-    optim.add_argument(
-        "--lr_scheduler",
-        default="constant_with_warmup",
-        help="diffusers' get_scheduler: constant, constant_with_warmup, linear, cosine, ...",
-    )
-    optim.add_argument("--lr_warmup_steps", type=int, default=0)
-    optim.add_argument(
-        "--mixed_precision", choices=("no", "fp16", "bf16"), default=None, help="default: accelerate's config"
-    )
-    optim.add_argument("--gradient_checkpointing", action="store_true")
-    optim.add_argument("--seed", type=int, default=0)
-
-    run = parser.add_argument_group("checkpoints, logs and validation")
-    run.add_argument("--checkpointing_steps", type=int, default=500)
-    run.add_argument("--checkpoints_total_limit", type=int, default=None)
-    run.add_argument("--resume_from_checkpoint", default=None, help="a checkpoint folder, or 'latest'")
-    run.add_argument("--validation_steps", type=int, default=0, help="every N steps (0: only at the end)")
-    run.add_argument("--num_validation_rows", type=int, default=2)
-    run.add_argument("--validation_inference_steps", type=int, default=25)
-    run.add_argument("--report_to", choices=("tensorboard", "wandb", "none"), default="none")
-    return {"data": data, "optim": optim, "run": run}
-
-
-def check_training_arguments(parser: argparse.ArgumentParser, args: argparse.Namespace) -> argparse.Namespace:
-    """Refuse bad values of `add_training_arguments`' flags (`parser.error`) and parse them: `task_probs_dict`,
-    `dropout_dict`, `snr_range`. Needs `args.stage`."""
-    for name in ("max_train_steps", "train_batch_size", "gradient_accumulation_steps", "checkpointing_steps"):
-        if getattr(args, name) < 1:
-            parser.error(f"--{name} must be at least 1")
-    try:
-        args.task_probs_dict = parse_probs(args.task_probs, TASKS, "--task_probs")
-        args.dropout_dict = parse_probs(args.condition_dropout_prob, CONDITION_GROUPS, "--condition_dropout_prob")
-        args.snr_range = parse_range(args.mix_snr_db, "--mix_snr_db")
-    except ValueError as error:
-        parser.error(str(error))
-    if args.stage == "linguistic" and not any(args.task_probs_dict.values()):
-        parser.error("--task_probs: give at least one task a positive probability")
-    return args
-
-
-def make_accelerator(args: argparse.Namespace):
-    """The scripts' `Accelerator`: gradient accumulation, mixed precision, tracker and project folder from `args`."""
-    from accelerate import Accelerator
-    from accelerate.utils import DistributedDataParallelKwargs, ProjectConfiguration
-
-    require_tracker(args.report_to)
-    output_dir = Path(args.output_dir)
-    return Accelerator(
-        gradient_accumulation_steps=args.gradient_accumulation_steps,
-        mixed_precision=args.mixed_precision,
-        log_with=None if args.report_to == "none" else args.report_to,
-        project_config=ProjectConfiguration(project_dir=str(output_dir), logging_dir=str(output_dir / "logs")),
-        kwargs_handlers=[DistributedDataParallelKwargs(find_unused_parameters=True)],  # v2a rows skip the transcript
-    )
-
-
-def usable_rows(feature_dir: str | Path, args: argparse.Namespace, flag: str = "--train_data_dir") -> list[str]:
-    """The ids of a feature folder's rows that support a task of `args.stage` (a ValueError if none does)."""
-    index = [row for row in read_index(feature_dir) if row.get("status") == "ok"]
-    usable = [r["id"] for r in index if stage_tasks(r, args.stage, args.task_probs_dict, args.snr_range)]
-    if not usable:
-        raise ValueError(f"{flag}: no row supports the {args.stage} stage's tasks")
-    return usable
-
-
-def feature_loader(dataset: torch.utils.data.Dataset, sampler, batch_size: int, num_workers: int):
-    """A DataLoader of shard rows (lists of dicts, see `collate_rows`) in `sampler`'s order."""
-    return torch.utils.data.DataLoader(
-        dataset,
-        batch_size=batch_size,
-        sampler=sampler,
-        collate_fn=collate_rows,
-        num_workers=num_workers,
-        drop_last=False,
-    )
-
-
-class PriorPreservationDataset(torch.utils.data.Dataset):
-    """The rows of a speaker's feature folder (`source` "instance") followed by generic rows of another (`source`
-    "prior", `loss_weight` `prior_loss_weight`, drawn from `row_generator` keys `"prior/<row>"`), against forgetting.
-
-    Pair it with `PriorPreservationSampler` and twice the batch size: each micro-batch then holds as many prior rows
-    as speaker rows, and its loss is `(instance loss + prior_loss_weight * prior loss) / 2` (DreamBooth's sum, halved).
-    """
-
-    def __init__(self, instance: FeatureDataset, prior: FeatureDataset, prior_loss_weight: float):
-        self.instance, self.prior, self.prior_loss_weight = instance, prior, float(prior_loss_weight)
-
-    def __len__(self) -> int:
-        return len(self.instance) + len(self.prior)
-
-    def __getitem__(self, i: int) -> dict:
-        if i < len(self.instance):
-            return {**self.instance[i], "source": "instance"}
-        item = self.prior[i - len(self.instance)]
-        return {
-            **item,
-            "source": "prior",
-            "loss_weight": self.prior_loss_weight,
-            "generator_key": f"prior/{item['meta']['row']}",
-        }
-
-
-class PriorPreservationSampler(torch.utils.data.Sampler):
-    """Per epoch, each speaker row (shuffled) followed by one prior row: `[i0, p0, i1, p1, ...]` of a
-    `PriorPreservationDataset`, a function of (seed, epoch) alone like `EpochSampler` (set `.epoch`). The prior rows
-    of an epoch are a shuffle of the prior folder, cut or repeated to the number of speaker rows."""
-
-    def __init__(self, num_instance: int, num_prior: int, seed: int):
-        self.num_instance, self.num_prior, self.seed, self.epoch = num_instance, num_prior, seed, 0
-
-    def __len__(self) -> int:
-        return 2 * self.num_instance
-
-    def __iter__(self):
-        instance = torch.randperm(self.num_instance, generator=row_generator(self.seed, self.epoch, -1))
-        prior = torch.randperm(self.num_prior, generator=row_generator(self.seed, self.epoch, -2))
-        prior = prior.repeat(math.ceil(self.num_instance / self.num_prior))[: self.num_instance] + self.num_instance
-        return iter(torch.stack([instance, prior], dim=1).flatten().tolist())
-
-
-def training_objective(
-    transformer: CineDubTransformer1DModel, args: argparse.Namespace, window_seconds: float
-) -> CineDubTrainingObjective:
-    """`CineDubTrainingObjective` with the `ObjectiveConfig` of the scripts' flags."""
-    config = ObjectiveConfig(
-        stage=args.stage,
-        task_probs=args.task_probs_dict,
-        dropout_probs=args.dropout_dict,
-        snr_range=args.snr_range,
-        timestep_sampling=args.timestep_sampling,
-        seed=args.seed,
-    )
-    return CineDubTrainingObjective(transformer, config, window_seconds)
-
-
-def parameter_groups(model: torch.nn.Module, args: argparse.Namespace) -> list[dict]:
-    """AdamW groups of the trainable parameters: everything else, then the learned tokens (own learning rate, no
-    weight decay)."""
-    tokens, others = [], []
-    for name, parameter in model.named_parameters():
-        if parameter.requires_grad:
-            (tokens if name.rsplit(".", 1)[-1] in LEARNED_TOKENS else others).append(parameter)
-    token_lr = args.meta_token_learning_rate or args.learning_rate
-    return [
-        {"params": others, "lr": args.learning_rate, "weight_decay": args.adam_weight_decay},
-        {"params": tokens, "lr": token_lr, "weight_decay": 0.0},
-    ]
-
-
-def make_optimizer(args: argparse.Namespace, model: torch.nn.Module, num_processes: int):
-    """AdamW over `parameter_groups(model)` and diffusers' `get_scheduler` of `--lr_scheduler`."""
-    from diffusers.optimization import get_scheduler
-
-    optimizer = torch.optim.AdamW(
-        parameter_groups(model, args), betas=(args.adam_beta1, args.adam_beta2), eps=args.adam_epsilon
-    )
-    lr_scheduler = get_scheduler(
-        args.lr_scheduler,
-        optimizer,
-        num_warmup_steps=args.lr_warmup_steps * num_processes,
-        num_training_steps=args.max_train_steps * num_processes,
-    )
-    return optimizer, lr_scheduler
-
-
-def find_checkpoint(output_dir: Path, value: str) -> Path | None:
-    """`--resume_from_checkpoint`: the folder given, or the highest `checkpoint-<step>` of `output_dir` ('latest')."""
-    if value != "latest":
-        path = Path(value)
-        if not path.is_dir():
-            raise FileNotFoundError(f"--resume_from_checkpoint: no such checkpoint folder: {path}")
-        return path
-    found = sorted(output_dir.glob("checkpoint-*"), key=lambda p: int(p.name.split("-")[1]))
-    return found[-1] if found else None
-
-
-def save_checkpoint(accelerator, args: argparse.Namespace, step: int) -> None:
-    """`OUTPUT_DIR/checkpoint-<step>` (accelerate's state: weights, optimiser, scheduler, EMA, RNG), the oldest
-    removed beyond `--checkpoints_total_limit`."""
-    output_dir = Path(args.output_dir)
-    if accelerator.is_main_process and args.checkpoints_total_limit is not None:
-        found = sorted(output_dir.glob("checkpoint-*"), key=lambda p: int(p.name.split("-")[1]))
-        for old in found[: max(0, len(found) - args.checkpoints_total_limit + 1)]:
-            shutil.rmtree(old)
-    accelerator.wait_for_everyone()
-    accelerator.save_state(str(output_dir / f"checkpoint-{step}"))
-
-
-def resume_training(accelerator, args: argparse.Namespace) -> int:
-    """Load the state of `--resume_from_checkpoint` (a folder, or 'latest') if any; `OUTPUT_DIR/train_log.jsonl` is
-    cut to the steps before it (emptied for a new run). Returns the step to continue from (0: a new run)."""
-    output_dir = Path(args.output_dir)
-    global_step = 0
-    if args.resume_from_checkpoint:
-        checkpoint = find_checkpoint(output_dir, args.resume_from_checkpoint)
-        if checkpoint is None:
-            accelerator.print("no checkpoint found: starting a new run")
-        else:
-            accelerator.load_state(str(checkpoint))
-            global_step = int(checkpoint.name.split("-")[1])
-            accelerator.print(f"resumed from {checkpoint} at step {global_step}")
-    log_path = output_dir / "train_log.jsonl"
-    if accelerator.is_main_process:
-        output_dir.mkdir(parents=True, exist_ok=True)
-        kept = (
-            [line for line in log_path.read_text().splitlines() if json.loads(line)["step"] <= global_step]
-            if log_path.is_file() and global_step
-            else []
-        )
-        log_path.write_text("".join(line + "\n" for line in kept))
-    return global_step
-
-
-def train_loop(
-    accelerator,
-    args: argparse.Namespace,
-    objective: torch.nn.Module,
-    optimizer,
-    dataloader,
-    lr_scheduler,
-    sampler,
-    *,
-    project_name: str,
-    on_step: Callable[[], None] | None = None,
-    validate: Callable[[int], None] | None = None,
-    sources: Sequence[str] = (),
-) -> int:
-    """Resume (`resume_training`), then train the prepared `objective` to `--max_train_steps`; returns the last step.
-
-    Per optimisation step: `on_step()` (e.g. an EMA update), one line of `OUTPUT_DIR/train_log.jsonl` and the tracker
-    (the mean loss, the loss per task and, for rows with a `source` among `sources`, per source), a checkpoint every
-    `--checkpointing_steps` and at the end, and `validate(step)` on the main process every `--validation_steps`.
-    Batches resume mid-epoch where the checkpoint stopped, so a resumed run continues bit for bit.
-    """
-    steps_per_epoch = math.ceil(len(dataloader) / args.gradient_accumulation_steps)
-    if accelerator.is_main_process:
-        tracked = {k: v for k, v in vars(args).items() if isinstance(v, int | float | str | bool)}
-        accelerator.init_trackers(project_name, config=tracked)
-    global_step = resume_training(accelerator, args)
-    log_path = Path(args.output_dir) / "train_log.jsonl"
-
-    from tqdm.auto import tqdm
-
-    labels = [*TASKS, *sources]
-    first_epoch = global_step // steps_per_epoch
-    skip_batches = (global_step % steps_per_epoch) * args.gradient_accumulation_steps
-    bar = tqdm(
-        total=args.max_train_steps, initial=global_step, desc="steps", disable=not accelerator.is_local_main_process
-    )
-    sums = torch.zeros(2, len(labels), device=accelerator.device)  # loss sums and row counts per task (and source)
-    epoch = first_epoch
-    while global_step < args.max_train_steps:
-        sampler.epoch = epoch
-        batches = accelerator.skip_first_batches(dataloader, skip_batches) if skip_batches else dataloader
-        skip_batches = 0
-        for rows in batches:
-            with accelerator.accumulate(objective):
-                loss, row_losses, tasks = objective(rows, epoch)
-                accelerator.backward(loss)
-                if accelerator.sync_gradients and args.max_grad_norm > 0:
-                    accelerator.clip_grad_norm_(objective.parameters(), args.max_grad_norm)
-                optimizer.step()
-                lr_scheduler.step()
-                optimizer.zero_grad()
-            for value, task in zip(row_losses, tasks):
-                sums[0, TASKS.index(task)] += value
-                sums[1, TASKS.index(task)] += 1
-            if sources:  # every row is used: the scripts keep only rows with a task of the stage
-                for value, row in zip(row_losses, rows, strict=True):
-                    if row.get("source") in sources:
-                        sums[0, labels.index(row["source"])] += value
-                        sums[1, labels.index(row["source"])] += 1
-            if not accelerator.sync_gradients:
-                continue
-            global_step += 1
-            bar.update()
-            if on_step is not None:
-                on_step()
-            totals = accelerator.reduce(sums, reduction="sum").cpu()
-            sums.zero_()
-            record = {
-                "step": global_step,
-                "loss": float(totals[0, : len(TASKS)].sum() / totals[1, : len(TASKS)].sum().clamp_min(1)),
-            }
-            record.update(
-                {f"loss_{t}": float(totals[0, i] / totals[1, i]) for i, t in enumerate(labels) if totals[1, i]}
-            )
-            record.update(lr=lr_scheduler.get_last_lr()[0], stage=args.stage, epoch=epoch)
-            accelerator.log({k: v for k, v in record.items() if k != "stage"}, step=global_step)
-            bar.set_postfix(loss=f"{record['loss']:.4f}")
-            if accelerator.is_main_process:
-                with log_path.open("a") as log:
-                    log.write(json.dumps(record) + "\n")
-            if global_step % args.checkpointing_steps == 0 or global_step == args.max_train_steps:
-                save_checkpoint(accelerator, args, global_step)
-            if validate is not None and args.validation_steps and global_step % args.validation_steps == 0:
-                if accelerator.is_main_process:
-                    validate(global_step)
-            if global_step >= args.max_train_steps:
-                break
-        epoch += 1
-    bar.close()
-    return global_step
 
 
 def dub_feature_row(
@@ -952,36 +652,3 @@ def dub_feature_row(
         **pipe_kwargs,
     ).audios[0]
     return task, audio if pipe_kwargs.get("output_type") == "latent" else audio[0]
-
-
-def validation_wavs(args: argparse.Namespace, accelerator, transformer, vae, scheduler, rows: list[dict], step: int):
-    """Dub `rows` from their features (`dub_feature_row`); wavs go to
-    `OUTPUT_DIR/validation/step-<step>_<id>_<task>.wav` and to the tensorboard / wandb tracker."""
-    from .media import write_wav
-    from .pipelines.pipeline_cinedub import CineDubPipeline
-
-    pipe = CineDubPipeline(vae=vae, transformer=transformer, scheduler=scheduler)
-    pipe.set_progress_bar_config(disable=True)
-    folder = Path(args.output_dir) / "validation"
-    folder.mkdir(parents=True, exist_ok=True)
-    transformer.eval()
-    for row in rows:
-        meta = row["meta"]
-        task, audio = dub_feature_row(
-            pipe,
-            row,
-            stage=args.stage,
-            task_probs=args.task_probs_dict,
-            snr_range=args.snr_range,
-            num_inference_steps=args.validation_inference_steps,
-            seed=args.seed,
-        )
-        write_wav(folder / f"step-{step:06d}_{meta['id']}_{task}.wav", audio, pipe.sample_rate)
-        for tracker in accelerator.trackers:
-            if tracker.name == "tensorboard":
-                tracker.writer.add_audio(f"validation/{meta['id']}", audio, step, sample_rate=pipe.sample_rate)
-            elif tracker.name == "wandb":
-                wandb = import_optional("wandb", why="--report_to wandb")
-
-                tracker.log({f"validation/{meta['id']}": wandb.Audio(audio, sample_rate=pipe.sample_rate)}, step=step)
-    transformer.train()
