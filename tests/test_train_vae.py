@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -131,6 +133,14 @@ def test_train_vae_refuses_missing_or_silent_data(tmp_path):
     write_wav(tmp_path / "quiet" / "a.wav", np.zeros(4000, np.float32), 16000)
     with pytest.raises(ValueError, match="every audio file .* is silent"):
         _main(["--train_data", str(tmp_path / "quiet"), "--output_dir", str(tmp_path / "o"), "--max_train_steps", "1"])
+
+
+def test_a_missing_train_data_is_one_error_line_not_a_traceback(tmp_path):
+    script = Path(__file__).resolve().parents[1] / "training" / "train_vae.py"
+    argv = ["--train_data", str(tmp_path / "none"), "--output_dir", str(tmp_path / "o"), "--max_train_steps", "1"]
+    run = subprocess.run([sys.executable, str(script), *argv], capture_output=True, text=True)
+    assert run.returncode == 2, run.stderr
+    assert run.stderr.strip().splitlines() == [f"error: --train_data: no such folder or manifest: {tmp_path / 'none'}"]
 
 
 def test_train_vae_resumes_bit_for_bit(clips, tmp_path):

@@ -542,6 +542,29 @@ def test_bad_arguments_fail_clearly(data, tmp_path):
         )
 
 
+def test_a_bad_train_data_dir_is_one_error_line_not_a_traceback(data, tmp_path):
+    """`python training/train_X.py` with a folder that has no features, or features no row of the stage can use: one
+    `error:` line naming the flag (`run_script`), exit status 2."""
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    (empty / "index.jsonl").write_text(json.dumps({"id": "a", "status": "failed", "reason": "no video"}) + "\n")
+    common = ["--pretrained_model_name_or_path", str(data["pipe"]), "--output_dir", str(tmp_path / "out")]
+    common += ["--max_train_steps", "1"]
+    for script, folder, message in (
+        ("train_cinedub", tmp_path / "nothing", f"--train_data_dir: {tmp_path / 'nothing' / 'index.jsonl'} not found"),
+        ("train_lora", empty, "--train_data_dir: no row supports the linguistic stage's tasks"),
+    ):
+        stage = ["--stage", "ambient"] if script == "train_cinedub" else []
+        run = subprocess.run(
+            [sys.executable, str(ROOT / "training" / f"{script}.py"), *common, "--train_data_dir", str(folder), *stage],
+            capture_output=True,
+            text=True,
+            env={**os.environ, "OMP_NUM_THREADS": "1"},
+        )
+        assert run.returncode == 2 and "Traceback" not in run.stderr, run.stderr[-3000:]
+        assert run.stderr.strip().splitlines()[-1].startswith(f"error: {message}")
+
+
 def test_an_audio_only_row_gets_masked_video_features(data, tmp_path):
     """A recording without video (e.g. a LoRA speaker's audio book) trains with every visual frame masked."""
     row = json.loads(data["manifest"].read_text().splitlines()[1])

@@ -3,7 +3,7 @@
 The base install (`pip install cinedub-diffusers`) runs `dub`, `batch`, `convert`, `synth` and `lora`. Everything else
 imports its packages through `import_optional` (or checks them up front with `require_extra`), so a missing package
 is one `MissingExtraError` naming it and the pip line that installs it; the `cinedub` command and the training
-scripts print that as one `error:` line and exit 1.
+scripts print that as one `error:` line and exit 1 (the scripts print a bad flag value as one line too: `run_script`).
 """
 
 from __future__ import annotations
@@ -88,9 +88,16 @@ def require_tracker(report_to: str) -> None:
 
 
 def run_script(main: Callable[[], int]) -> int:
-    """A script's `main()`, with a `MissingExtraError` printed as one `error:` line and exit status 1."""
+    """A script's `main()`, with a `MissingExtraError` printed as one `error:` line and exit status 1, and a bad value
+    of a flag (a `FileNotFoundError` or `ValueError` whose message starts with the flag: `--train_data_dir: ...`) as
+    one `error:` line and exit status 2, argparse's for a usage error. Any other error keeps its traceback."""
     try:
         return main()
     except MissingExtraError as error:
         print(f"error: {error}", file=sys.stderr)
         return 1
+    except (FileNotFoundError, ValueError) as error:
+        if not str(error).startswith("--"):
+            raise
+        print(f"error: {error}", file=sys.stderr)
+        return 2
