@@ -107,7 +107,9 @@ def add_training_arguments(parser: argparse.ArgumentParser, learning_rate: float
 
     run = parser.add_argument_group("checkpoints, logs and validation")
     run.add_argument("--checkpointing_steps", type=int, default=500)
-    run.add_argument("--checkpoints_total_limit", type=int, default=None)
+    run.add_argument(
+        "--checkpoints_total_limit", type=int, default=None, help="keep the newest N checkpoint folders (default: all)"
+    )
     run.add_argument("--resume_from_checkpoint", default=None, help="a checkpoint folder, or 'latest'")
     run.add_argument("--validation_steps", type=int, default=0, help="every N steps (0: only at the end)")
     run.add_argument("--num_validation_rows", type=int, default=2)

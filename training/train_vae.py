@@ -9,7 +9,8 @@ The loss is multi-resolution STFT + waveform L1 + KL (weights `--stft_weight`, `
 an optional adversarial term (`--adversarial_weight`, off by default: a multi-resolution STFT discriminator with
 hinge losses and feature matching). Training crops `--segment_seconds` windows at random; `--holdout` clips (whole)
 are kept out and scored at the end: SI-SDR (dB) and log-mel distance of the posterior-mean reconstruction, in
-`OUT/metrics.json` and the model card. `OUT` is a VAE folder (`AutoencoderOobleck.from_pretrained(OUT)`);
+`OUT/metrics.json` and the model card. `OUT` is a VAE folder (`AutoencoderOobleck.from_pretrained(OUT)`) beside
+`checkpoint-<step>/` folders and `train_log.jsonl` (the loop of `harness.py`, as `train_cinedub.py`'s);
 `--into_pipeline` then puts it into a pipeline folder as its `vae` (the transformer's latent channels must match).
 The released model keeps its own VAE: this is for a new audio domain (and the CineDub-Synth demo).
 """
@@ -77,7 +78,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--adversarial_weight", type=float, default=0.0, help="0 (default): no discriminator")
     parser.add_argument("--mixed_precision", choices=("no", "fp16", "bf16"), default=None)
     parser.add_argument("--checkpointing_steps", type=int, default=500)
-    parser.add_argument("--checkpoints_total_limit", type=int, default=None)
+    parser.add_argument(
+        "--checkpoints_total_limit", type=int, default=None, help="keep the newest N checkpoint folders (default: all)"
+    )
     parser.add_argument("--resume_from_checkpoint", default=None, help="a checkpoint folder, or 'latest'")
     parser.add_argument("--report_to", choices=("tensorboard", "wandb", "none"), default="none")
     parser.add_argument("--seed", type=int, default=0)
