@@ -51,7 +51,7 @@ def released(tmp_path_factory) -> Path:
 
 def test_the_released_example_rows_run_unchanged(capsys, released, monkeypatch, tmp_path):
     """examples/v2sa.jsonl's first row (narration after its last utterance) and examples/v2s_ap.jsonl's (a ref_wav),
-    from the released repository's root as its scripts run; every released row is validated in test_requests."""
+    from the released repository's root as its scripts run; every released row is validated in test_validation."""
     monkeypatch.chdir(released)
     rows = [RELEASED_ROWS["v2sa"][0], RELEASED_ROWS["v2s_ap"][0]]
     requests = _rows(released / "examples" / "two.jsonl", rows)

@@ -132,7 +132,7 @@ def test_cinedub_batch_runs_released_rows_and_reports_bad_ones(tmp_path):
 
 
 def test_released_mask_range_snapping_matches_the_fixture(golden_meta):
-    from cinedub_diffusers.requests import snap_mask_ranges
+    from cinedub_diffusers.validation import snap_mask_ranges
 
     assert [list(r) for r in snap_mask_ranges(golden_meta["mask_ranges_raw"])] == golden_meta["mask_ranges_snapped"]
 

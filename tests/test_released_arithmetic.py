@@ -33,8 +33,8 @@ from cinedub_diffusers.reference_audio import (
     resample_as_released,
     resampled_length,
 )
-from cinedub_diffusers.requests import snap_mask_ranges
 from cinedub_diffusers.testing import make_test_video
+from cinedub_diffusers.validation import snap_mask_ranges
 from cinedub_diffusers.video_processor import synchformer_pixel_values
 
 SAMPLE_RATE = 16000  # model_config.json sample_rate

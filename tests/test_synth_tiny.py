@@ -11,8 +11,8 @@ import pytest
 from huggingface_hub import ModelCard
 
 from cinedub_diffusers.evaluation.audio import load_audio
-from cinedub_diffusers.requests import DEFAULT_MODEL, resolve_model
 from cinedub_diffusers.synthetic import SynthOptions, generate_corpus
+from cinedub_diffusers.validation import DEFAULT_MODEL, resolve_model
 
 FOLDER = Path(resolve_model("synth-tiny"))
 COMPONENTS = {"vae", "transformer", "scheduler", "text_encoder", "tokenizer", "audio_text_encoder", "audio_tokenizer",

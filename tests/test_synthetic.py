@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 import soundfile as sf
 
-from cinedub_diffusers.requests import validate_request
 from cinedub_diffusers.synthetic import SynthOptions, generate_clip, generate_corpus
 from cinedub_diffusers.synthetic.render import MOUTH_RGB, VOWEL_STARTS
 from cinedub_diffusers.synthetic.speech import SAMPLE_RATE, Espeak
 from cinedub_diffusers.transcript import BundledTranscript
+from cinedub_diffusers.validation import validate_request
 
 SEED, CLIPS = 7, 6
 

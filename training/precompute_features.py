@@ -38,10 +38,10 @@ from tqdm.auto import tqdm
 from cinedub_diffusers.media import SAMPLE_RATE, load_audio, probed_duration
 from cinedub_diffusers.pipelines.loading import load_pipeline
 from cinedub_diffusers.reference_audio import pack_multi, pack_single
-from cinedub_diffusers.requests import resolve_path
 from cinedub_diffusers.training_utils import INDEX_NAME, SILENCE_PEAK, mix_at_snr
 from cinedub_diffusers.transcript import is_no_sound_prompt, is_no_transcript
 from cinedub_diffusers.utils.import_utils import run_script
+from cinedub_diffusers.validation import resolve_path
 from cinedub_diffusers.video_processor import SEGMENT_FRAMES, SEGMENT_STRIDE
 
 STEMS = {"wav": ("wav", "mix_wav"), "speech": ("speech_wav",), "sfx": ("sfx_wav",)}

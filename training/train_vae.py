@@ -33,7 +33,6 @@ from cinedub_diffusers import CineDubAutoencoderOobleck
 from cinedub_diffusers._files import staged_folder, write_atomic
 from cinedub_diffusers.media import SAMPLE_RATE, load_audio
 from cinedub_diffusers.model_card import vae_model_card
-from cinedub_diffusers.requests import resolve_path
 from cinedub_diffusers.training_utils import (
     SILENCE_PEAK,
     STFT_RESOLUTIONS,
@@ -46,6 +45,7 @@ from cinedub_diffusers.training_utils import (
     stft_magnitude,
 )
 from cinedub_diffusers.utils.import_utils import run_script
+from cinedub_diffusers.validation import resolve_path
 from harness import check_loop_arguments, make_accelerator, make_lr_scheduler, train_loop
 
 AUDIO_SUFFIXES = (".wav", ".flac", ".ogg", ".mp3", ".m4a")

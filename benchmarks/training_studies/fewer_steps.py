@@ -70,8 +70,8 @@ def main(argv: list[str] | None = None) -> int:
 
     from cinedub_diffusers import CineDubPipeline
     from cinedub_diffusers.pipelines.pipeline_cinedub import released_ode_scheduler_config, released_scheduler_config
-    from cinedub_diffusers.requests import resolve_model
     from cinedub_diffusers.training_utils import FeatureDataset
+    from cinedub_diffusers.validation import resolve_model
 
     diffusers_logging.disable_progress_bar()
     work = Path(args.work)

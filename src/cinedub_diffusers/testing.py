@@ -192,7 +192,7 @@ def _full_batch(sub_batch: torch.Tensor, is_null: list[bool]) -> torch.Tensor:
 def golden_inputs(golden, golden_meta, case: str) -> dict:
     """The fixture's raw encoder outputs and features of one case (row 1's requested mask range applied)."""
     from .models.transformers.conditioning_cinedub import zero_time_ranges
-    from .requests import CLIP_RATE, SYNC_RATE
+    from .validation import CLIP_RATE, SYNC_RATE
 
     ranges = golden_meta["mask_ranges_snapped"]
     clip = [golden[f"inputs.clip_raw.{i}"] for i in range(3)]

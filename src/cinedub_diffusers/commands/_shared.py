@@ -6,7 +6,7 @@ import argparse
 import contextlib
 import math
 
-from ..requests import DEFAULT_MODEL
+from ..validation import DEFAULT_MODEL
 
 
 def at_least(minimum: int):

@@ -43,7 +43,7 @@ def register(commands) -> None:
 
 def _ref_entries(ref, base) -> list:
     """A row's `ref_wav` as a list of paths / (path, start_s, end_s), resolved like the row's other paths."""
-    from ..requests import _is_ref_entry, resolve_path
+    from ..validation import _is_ref_entry, resolve_path
 
     def resolve(entry):
         if isinstance(entry, str):
@@ -58,7 +58,7 @@ def _feature_source(value, video_path: str):
     released way, `feature` defaulting to the video's own path), or (None, None, None) when absent."""
     from pathlib import Path
 
-    from ..requests import VIDEO_SUFFIXES
+    from ..validation import VIDEO_SUFFIXES
 
     if value is None or value == "":
         return None, None, None
@@ -75,7 +75,8 @@ def _plan_row(line: str, number: int, base, out_dir, info, args, seen: dict, don
     """
     import json
 
-    from ..requests import (
+    from ..transcript import is_no_sound_prompt, is_no_transcript
+    from ..validation import (
         CLIP_RATE,
         SYNC_RATE,
         check_duration,
@@ -87,7 +88,6 @@ def _plan_row(line: str, number: int, base, out_dir, info, args, seen: dict, don
         row_duration,
         validate_request,
     )
-    from ..transcript import is_no_sound_prompt, is_no_transcript
 
     try:
         row = json.loads(line)
@@ -196,7 +196,7 @@ def _run_row(pipe, plan: dict, args) -> dict:
         clip_embeds, sync_embeds = [plan["clip"].load()], [plan["sync"].load()]
     elif plan["masks"]:  # released `[video, ranges]`: encode the frames, then mask those ranges
         from ..models.transformers.conditioning_cinedub import zero_time_ranges
-        from ..requests import snap_mask_ranges
+        from ..validation import snap_mask_ranges
 
         clip_embeds, sync_embeds = pipe.encode_video(
             [str(plan["video"])], pipe._execution_device, crop=args.crop, **feature_options(args, prefix="")
@@ -235,7 +235,7 @@ def run(args: argparse.Namespace) -> int:
     from tqdm.auto import tqdm
 
     from .._files import check_writable_folder, write_atomic
-    from ..requests import model_info
+    from ..validation import model_info
 
     # 1. The run as a whole: requests file, --out, model, device
     requests, out_dir = Path(args.requests), Path(args.out)

@@ -120,7 +120,8 @@ def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from .._files import check_writable_folder
-    from ..requests import (
+    from ..transcript import BundledTranscript, is_no_sound_prompt, is_no_transcript
+    from ..validation import (
         CLIP_RATE,
         SYNC_RATE,
         check_duration,
@@ -130,7 +131,6 @@ def run(args: argparse.Namespace) -> int:
         model_info,
         resolve_task,
     )
-    from ..transcript import BundledTranscript, is_no_sound_prompt, is_no_transcript
 
     long_form = {
         "window_batch": args.window_batch,

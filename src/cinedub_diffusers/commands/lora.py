@@ -35,7 +35,7 @@ def run_fuse(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from .._files import check_output_folder
-    from ..requests import model_info
+    from ..validation import model_info
 
     try:
         check_output_folder(Path(args.out), args.overwrite, flag="OUT")

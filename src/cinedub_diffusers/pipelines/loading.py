@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import sys
 
-from ..requests import BUNDLED_MODELS, resolve_model
+from ..validation import BUNDLED_MODELS, resolve_model
 
 # The components --dtype sets. The VAE stays float32: it runs once per call, and in bfloat16 its decode is 1e-1 off
 # float32 on the fixture (`python -m benchmarks.bf16_error`) where the transformer is 2e-2.
@@ -22,7 +22,7 @@ def load_pipeline(model: str, device: str = "cpu", dtype: str = "float32", loras
     from transformers.utils import logging as transformers_logging
 
     from ..pipelines.pipeline_cinedub import CineDubPipeline
-    from ..requests import model_info
+    from ..validation import model_info
 
     transformers_logging.disable_progress_bar()  # one "Loading pipeline components" bar, not one more per encoder
     if model == "tiny-random":

@@ -26,8 +26,8 @@ from ..models.synchformer import SynchformerVisionModel
 from ..models.transformers.conditioning_cinedub import CineDubConditions
 from ..models.transformers.transformer_cinedub import CineDubTransformer1DModel
 from ..reference_audio import pack_multi, pack_single
-from ..requests import resolve_task
 from ..transcript import BundledTranscript, has_timed_segments, is_no_sound_prompt, is_no_transcript
+from ..validation import resolve_task
 from ..video_processor import (
     check_crop,
     clip_pixel_values,

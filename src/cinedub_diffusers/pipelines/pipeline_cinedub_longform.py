@@ -26,8 +26,8 @@ from ..longform import (
     window_references,
 )
 from ..media import probed_duration, read_frame_windows
-from ..requests import resolve_task
 from ..transcript import TranscriptSegment, is_no_sound_prompt, to_segments
+from ..validation import resolve_task
 from ..video_processor import clip_pixel_values, synchformer_pixel_values
 from .pipeline_cinedub import CineDubPipeline
 from .pipeline_output import CineDubPipelineOutput

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from _helpers import RELEASED_ROWS
-from cinedub_diffusers.requests import (
+from cinedub_diffusers.testing import make_test_video
+from cinedub_diffusers.validation import (
     TINY_RANDOM,
     check_duration,
     check_features,
@@ -18,7 +19,6 @@ from cinedub_diffusers.requests import (
     row_duration,
     validate_request,
 )
-from cinedub_diffusers.testing import make_test_video
 
 
 @pytest.mark.parametrize("name", sorted(RELEASED_ROWS))
