@@ -35,7 +35,7 @@ from safetensors import safe_open
 from safetensors.torch import save_file
 from tqdm.auto import tqdm
 
-from cinedub_diffusers.media import SAMPLE_RATE, load_audio, probed_duration
+from cinedub_diffusers.media import load_audio, probed_duration
 from cinedub_diffusers.pipelines.loading import load_pipeline
 from cinedub_diffusers.reference_audio import pack_multi, pack_single
 from cinedub_diffusers.training_utils import INDEX_NAME, SILENCE_PEAK, mix_at_snr
@@ -143,13 +143,13 @@ def encode_row(pipe, row: dict, base: Path, snr_grid: list[float], device) -> tu
         raise ValueError("`video_path` is required (an audio-only row needs `dur` instead)")
     trans_cap, text_prompt = row.get("trans_cap"), row.get("text_prompt")
     has_transcript, has_prompt = not is_no_transcript(trans_cap), not is_no_sound_prompt(text_prompt)
-    window = int(pipe.window_seconds * SAMPLE_RATE)
+    window = int(pipe.window_seconds * pipe.sample_rate)
 
     waves: dict[str, np.ndarray] = {}
     for name, keys in STEMS.items():
         key = next((k for k in keys if row.get(k)), None)
         if key is not None:
-            audio = load_audio(resolve_path(row[key], base, key), argument=key)[:window]
+            audio = load_audio(resolve_path(row[key], base, key), pipe.sample_rate, argument=key)[:window]
             if np.abs(audio).max(initial=0.0) >= SILENCE_PEAK:  # a silent stem is no target
                 waves[name] = audio
     if not waves:
@@ -187,7 +187,7 @@ def encode_row(pipe, row: dict, base: Path, snr_grid: list[float], device) -> tu
 
     duration = float(row.get("dur") or row.get("duration") or probed_duration(video, "video_path"))
     if video is None:
-        duration = min(duration, len(next(iter(waves.values()))) / SAMPLE_RATE)
+        duration = min(duration, len(next(iter(waves.values()))) / pipe.sample_rate)
     meta = {
         "id": row["id"],
         "row": row["row"],
