@@ -72,9 +72,11 @@ def main() -> None:
     meta = json.loads((FIXTURES / "golden_meta.json").read_text())
     config = json.loads((FIXTURES / "model_config.json").read_text())
     transformer, vae = convert_state_dict(
-        load_checkpoint(FIXTURES / "official_tiny.ckpt"), config, audio_prompt_embed_dim=TINY_T5_WIDTH,
+        load_checkpoint(FIXTURES / "official_tiny.ckpt"),
+        config,
+        audio_prompt_embed_dim=TINY_T5_WIDTH,
         transcript_embed_dim=TINY_T5GEMMA_WIDTH,
-    )  # fmt: skip
+    )
     transformer.eval()
     transformer_bf16, vae_bf16 = copy.deepcopy(transformer).to(BF16), copy.deepcopy(vae).to(BF16)
 
@@ -93,23 +95,32 @@ def main() -> None:
     bench = load_file(str(FIXTURES_10S / "bench_inputs.safetensors"))
     bench_meta = json.loads((FIXTURES_10S / "bench_meta.json").read_text())["params"]
     big, _ = convert_state_dict(
-        load_checkpoint(FIXTURES_10S / "official.ckpt"), json.loads((FIXTURES_10S / "model_config.json").read_text()),
-        audio_prompt_embed_dim=bench_meta["t5_dim"], transcript_embed_dim=bench_meta["gemma_hidden"],
-    )  # fmt: skip
+        load_checkpoint(FIXTURES_10S / "official.ckpt"),
+        json.loads((FIXTURES_10S / "model_config.json").read_text()),
+        audio_prompt_embed_dim=bench_meta["t5_dim"],
+        transcript_embed_dim=bench_meta["gemma_hidden"],
+    )
     big.eval()
     conditions = big.embed_conditions(
         audio_prompt_embeds=bench["raw.t5.last_hidden_state_fp16_as_fp32"],
         audio_prompt_attention_mask=bench["raw.t5.attention_mask"].long(),
         transcript_embeds=bench["raw.gemma.last_hidden_state_bf16_as_fp32"],
         transcript_attention_mask=bench["raw.gemma.attention_mask"].long(),
-        clip_embeds=[bench["raw.clip_feature"]], sync_embeds=[bench["raw.sync_feature"]],
-        seconds_start=bench["raw.seconds_start"], seconds_total=bench["raw.seconds_total"],
+        clip_embeds=[bench["raw.clip_feature"]],
+        sync_embeds=[bench["raw.sync_feature"]],
+        seconds_start=bench["raw.seconds_start"],
+        seconds_total=bench["raw.seconds_total"],
         reference_latents=bench["raw.prompt_latents"],
-    )  # fmt: skip
+    )
     fp32 = _cfg7(big, bench["dit.x"], bench["dit.t"], conditions)
     bf16 = _cfg7(big.to(BF16), bench["dit.x"], bench["dit.t"], conditions)
-    rows.append(("DiT forward, CFG 7 (official_10s, 10 s V2SA)", relative_error(bf16, fp32),
-                 relative_error(fp32, bench["out.v_cfg"])))  # fmt: skip
+    rows.append(
+        (
+            "DiT forward, CFG 7 (official_10s, 10 s V2SA)",
+            relative_error(bf16, fp32),
+            relative_error(fp32, bench["out.v_cfg"]),
+        )
+    )
 
     # VAE
     fp32 = vae.decode(golden["vae.z_in"]).sample
@@ -128,8 +139,13 @@ def main() -> None:
     io = load_file(str(FIXTURES / "synchformer_io.safetensors"))
     fp32 = synch(io["synch.video_in"])
     bf16 = synch.to(BF16)(io["synch.video_in"].to(BF16)).float()
-    rows.append(("Synchformer features (official_tiny tower)", relative_error(bf16, fp32),
-                 relative_error(fp32, io["synch.features"])))  # fmt: skip
+    rows.append(
+        (
+            "Synchformer features (official_tiny tower)",
+            relative_error(bf16, fp32),
+            relative_error(fp32, io["synch.features"]),
+        )
+    )
 
     # Sampling runs through the pipeline: float32, then the transformer in bf16 with the VAE in float32 (what
     # `--dtype bfloat16` loads), then the VAE in bf16 too
@@ -160,8 +176,9 @@ def main() -> None:
         what = "8 CFG-7 steps, final latents" if case == "A" else "seeded, reference voices, decoded audio"
         golden_error = relative_error(outs["fp32"], reference)
         for label in (label for label in outs if label != "fp32"):
-            rows.append((f"sampling case {case} ({label}): {what}", relative_error(outs[label], outs["fp32"]),
-                         golden_error))  # fmt: skip
+            rows.append(
+                (f"sampling case {case} ({label}): {what}", relative_error(outs[label], outs["fp32"]), golden_error)
+            )
 
     # cinedub dub's path on the tiny random pipeline, from a video file: the --dtype components in bf16
     with tempfile.TemporaryDirectory() as tmp:
@@ -173,11 +190,21 @@ def main() -> None:
             for component in DTYPE_COMPONENTS:
                 torch.nn.Module.to(getattr(pipe, component), dtype)
             pipe.scheduler = ode_sampler()
-            out = pipe(video=video, transcript="A man says: <S>Hello there.<E>", audio_prompt="Rain.",
-                       num_inference_steps=10, output_type="pt").audios  # fmt: skip
+            out = pipe(
+                video=video,
+                transcript="A man says: <S>Hello there.<E>",
+                audio_prompt="Rain.",
+                num_inference_steps=10,
+                output_type="pt",
+            ).audios
             outs.append(out.float())
-        rows.append((f"tiny random pipeline, video in, 10 steps, audio ({', '.join(DTYPE_COMPONENTS)} in bf16)",
-                     relative_error(outs[1], outs[0]), None))  # fmt: skip
+        rows.append(
+            (
+                f"tiny random pipeline, video in, 10 steps, audio ({', '.join(DTYPE_COMPONENTS)} in bf16)",
+                relative_error(outs[1], outs[0]),
+                None,
+            )
+        )
 
     print(f"\nbfloat16 against float32 (weights and compute), max |bf16 - fp32| / max |fp32|\n{machine()}")
     cells = [[name, f"{error:.1e}", "-" if vs is None else f"{vs:.1e}"] for name, error, vs in rows]

@@ -75,8 +75,14 @@ def synthetic_checkpoint(folder: Path, layers: int) -> tuple[Path, Path, float]:
 
 
 def run(env: dict, checkpoint: Path, model_config: Path, output: Path) -> tuple[float, float]:
-    result = subprocess.run([sys.executable, "-c", CHILD, str(checkpoint), str(model_config), str(output)], env=env,
-                            cwd=REPO, capture_output=True, text=True, check=True)  # fmt: skip
+    result = subprocess.run(
+        [sys.executable, "-c", CHILD, str(checkpoint), str(model_config), str(output)],
+        env=env,
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        check=True,
+    )
     seconds, peak_gib = map(float, result.stdout.split()[-2:])
     return seconds, peak_gib
 
@@ -91,8 +97,11 @@ def main() -> None:
     with tempfile.TemporaryDirectory(dir=REPO.parent if os.access(REPO.parent, os.W_OK) else None) as tmp:
         tmp = Path(tmp)
         took, (checkpoint, model_config, tower_gib) = timed(synthetic_checkpoint, tmp, args.layers)
-        print(f"checkpoint {checkpoint.stat().st_size / 2**30:.2f} GiB written in {took:.0f} s; "
-              f"one DiT tower {tower_gib:.2f} GiB", file=sys.stderr)  # fmt: skip
+        print(
+            f"checkpoint {checkpoint.stat().st_size / 2**30:.2f} GiB written in {took:.0f} s; "
+            f"one DiT tower {tower_gib:.2f} GiB",
+            file=sys.stderr,
+        )
         codes = {"current": source_env(None, REPO, tmp / "current", env)}
         if args.baseline:
             codes["baseline"] = source_env(args.baseline, REPO, tmp / "baseline", env)
@@ -104,8 +113,10 @@ def main() -> None:
         files = sorted(p.name for p in (tmp / "out-current" / "transformer").iterdir())
         checkpoint_gib = checkpoint.stat().st_size / 2**30
 
-    print(f"\nConverting a synthetic released-layout checkpoint ({args.layers} of 24 blocks, both towers, "
-          f"{checkpoint_gib:.2f} GiB), median of {args.repeats}\n{machine()}")  # fmt: skip
+    print(
+        f"\nConverting a synthetic released-layout checkpoint ({args.layers} of 24 blocks, both towers, "
+        f"{checkpoint_gib:.2f} GiB), median of {args.repeats}\n{machine()}"
+    )
     rows = []
     for name, (_env, label) in codes.items():
         peak = statistics.median(r[1] for r in results[name])

@@ -112,8 +112,22 @@ def _tree_rss_mb(pid: int) -> float:
 
 def run_once(clip: Path, out: Path, env: dict[str, str], max_rss_mb: float, steps: int) -> tuple[float | None, float]:
     """One `cinedub dub` in a fresh process: (peak RSS MB, or None if killed for memory, wall seconds)."""
-    command = [sys.executable, "-m", "cinedub_diffusers.cli", "dub", str(clip), "--model", "tiny-random",
-               "--transcript", TRANSCRIPT, "--steps", str(steps), "--out", str(out), "--overwrite"]  # fmt: skip
+    command = [
+        sys.executable,
+        "-m",
+        "cinedub_diffusers.cli",
+        "dub",
+        str(clip),
+        "--model",
+        "tiny-random",
+        "--transcript",
+        TRANSCRIPT,
+        "--steps",
+        str(steps),
+        "--out",
+        str(out),
+        "--overwrite",
+    ]
     killed = []
 
     def kill_above_limit(pid: int) -> None:
@@ -135,9 +149,15 @@ def run_once(clip: Path, out: Path, env: dict[str, str], max_rss_mb: float, step
 
 
 def measure(
-    names: list[str], clips: dict[str, Path], env: dict[str, str], repeats: int, max_rss_mb: float, steps: int,
-    caps: dict[str, float], label: str,
-) -> list[Row]:  # fmt: skip
+    names: list[str],
+    clips: dict[str, Path],
+    env: dict[str, str],
+    repeats: int,
+    max_rss_mb: float,
+    steps: int,
+    caps: dict[str, float],
+    label: str,
+) -> list[Row]:
     """Median peak RSS and wall time of each clip, `repeats` runs each (a run killed for memory ends that clip)."""
     rows = []
     for name in names:
@@ -190,8 +210,11 @@ def compare(current: list[Row], baseline: list[Row]) -> str:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], epilog=__doc__.split("\n\n", 2)[2],
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
+    parser = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0],
+        epilog=__doc__.split("\n\n", 2)[2],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     parser.add_argument("--repeats", type=int, default=3, help="runs per clip; the median is reported (default 3)")
     parser.add_argument("--sizes", default=",".join(SIZES), help=f"comma-separated subset of {', '.join(SIZES)}")
     parser.add_argument("--steps", type=int, default=2, help="denoising steps (default 2)")

@@ -34,8 +34,10 @@ def subtitles(seconds: float) -> str:
     """A cue every 3 s (2 s long), ANNA and MARK taking turns."""
     cues, t, k = [], 0.5, 0
     while t + 2 <= seconds:
-        start, end = (f"{int(x // 3600):02d}:{int(x // 60 % 60):02d}:{int(x % 60):02d},{int(x * 1000 % 1000):03d}"
-                      for x in (t, t + 2))  # fmt: skip
+        start, end = (
+            f"{int(x // 3600):02d}:{int(x // 60 % 60):02d}:{int(x % 60):02d},{int(x * 1000 % 1000):03d}"
+            for x in (t, t + 2)
+        )
         cues.append(f"{k + 1}\n{start} --> {end}\n{'ANNA' if k % 2 == 0 else 'MARK'}: Line number {k + 1}, said.\n")
         t, k = t + 3, k + 1
     return "\n".join(cues)
@@ -45,9 +47,24 @@ def run(clip: Path, srt: Path, steps: int, window_batch: int) -> tuple[float, fl
     """One `cinedub dub` in a fresh process: (peak RSS MB, wall seconds, seconds from its "Windows" progress bar's
     first line, i.e. once the model is built, to its end, and the number of windows)."""
     with tempfile.TemporaryDirectory(prefix="longform_out_") as out:
-        command = [sys.executable, "-m", "cinedub_diffusers.cli", "dub", str(clip), "--transcript-file", str(srt),
-                   "--model", "tiny-random", "--steps", str(steps), "--window-batch", str(window_batch),
-                   "--out", out, "--overwrite"]  # fmt: skip
+        command = [
+            sys.executable,
+            "-m",
+            "cinedub_diffusers.cli",
+            "dub",
+            str(clip),
+            "--transcript-file",
+            str(srt),
+            "--model",
+            "tiny-random",
+            "--steps",
+            str(steps),
+            "--window-batch",
+            str(window_batch),
+            "--out",
+            out,
+            "--overwrite",
+        ]
         windows_from = []
 
         def watch(_pid: int) -> None:
@@ -83,14 +100,28 @@ def main() -> None:
         runs = [run(clip, srt, args.steps, args.window_batch) for _ in range(args.repeats)]
         # the machine may be shared: a run is only ever slowed by others, so the fastest is the cost; memory, the most
         peak, wall, dubbing = max(r[0] for r in runs), min(r[1] for r in runs), min(r[2] for r in runs)
-        rows.append({"seconds": seconds, "windows": runs[0][3], "peak_rss_mb": peak, "wall_s": wall,
-                     "wall_per_video_s": wall / seconds, "windows_s": dubbing, "windows_per_video_s": dubbing / seconds,
-                     "runs": runs})  # fmt: skip
-        print(f"  {seconds:g} s: {wall:.1f} s wall ({dubbing:.1f} s over the windows), {peak:.0f} MB", file=sys.stderr,
-              flush=True)  # fmt: skip
+        rows.append(
+            {
+                "seconds": seconds,
+                "windows": runs[0][3],
+                "peak_rss_mb": peak,
+                "wall_s": wall,
+                "wall_per_video_s": wall / seconds,
+                "windows_s": dubbing,
+                "windows_per_video_s": dubbing / seconds,
+                "runs": runs,
+            }
+        )
+        print(
+            f"  {seconds:g} s: {wall:.1f} s wall ({dubbing:.1f} s over the windows), {peak:.0f} MB",
+            file=sys.stderr,
+            flush=True,
+        )
     ref = next((r for r in rows if r["seconds"] == 20), rows[0])
-    print(f"`cinedub dub --model tiny-random --steps {args.steps} --window-batch {args.window_batch}`, 720p25, "
-          f"{machine()}, times the fastest of {args.repeats} runs, peak RSS the largest\n")  # fmt: skip
+    print(
+        f"`cinedub dub --model tiny-random --steps {args.steps} --window-batch {args.window_batch}`, 720p25, "
+        f"{machine()}, times the fastest of {args.repeats} runs, peak RSS the largest\n"
+    )
     vs = f"vs {ref['seconds']:g} s"
     columns = ["clip s", "windows", "wall s", "wall s / video s", vs, "windows s / video s", vs, "peak RSS MB", vs]
     cells = [

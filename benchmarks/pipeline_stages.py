@@ -74,16 +74,37 @@ def main() -> None:
         rows.append(("Synchformer (ViT-B/16, released)", t_sync, f"{tuple(sync.shape)}"))
         synch = synch.to(torch.bfloat16)
         t_sync16, sync16 = timed(lambda: synch(sync_px[None].to(device, torch.bfloat16)).float())
-        rows.append(("after: Synchformer in bf16 (--dtype bfloat16)", t_sync16,
-                     f"{t_sync16 / t_sync:.2f}x; max rel err {relative_error(sync16, sync):.1e}"))  # fmt: skip
+        rows.append(
+            (
+                "after: Synchformer in bf16 (--dtype bfloat16)",
+                t_sync16,
+                f"{t_sync16 / t_sync:.2f}x; max rel err {relative_error(sync16, sync):.1e}",
+            )
+        )
         synch = None
         clip_cfg = (
-            CLIPVisionConfig(hidden_size=1280, intermediate_size=5120, num_hidden_layers=32, num_attention_heads=16,
-                             image_size=384, patch_size=14, projection_dim=1024, hidden_act="quick_gelu")
+            CLIPVisionConfig(
+                hidden_size=1280,
+                intermediate_size=5120,
+                num_hidden_layers=32,
+                num_attention_heads=16,
+                image_size=384,
+                patch_size=14,
+                projection_dim=1024,
+                hidden_act="quick_gelu",
+            )
             if args.real_clip
-            else CLIPVisionConfig(hidden_size=768, intermediate_size=3072, num_hidden_layers=12, num_attention_heads=12,
-                                  image_size=384, patch_size=16, projection_dim=1024, hidden_act="quick_gelu")
-        )  # fmt: skip
+            else CLIPVisionConfig(
+                hidden_size=768,
+                intermediate_size=3072,
+                num_hidden_layers=12,
+                num_attention_heads=12,
+                image_size=384,
+                patch_size=16,
+                projection_dim=1024,
+                hidden_act="quick_gelu",
+            )
+        )
         clip = CLIPVisionModelWithProjection(clip_cfg).to(device).eval()
         t_clip, image = timed(lambda: clip(pixel_values=clip_px.to(device)).image_embeds)
         rows.append(
@@ -91,22 +112,37 @@ def main() -> None:
         )
         clip = clip.to(torch.bfloat16)
         t_clip16, image16 = timed(lambda: clip(pixel_values=clip_px.to(device, torch.bfloat16)).image_embeds.float())
-        rows.append(("after: CLIP in bf16 (--dtype bfloat16)", t_clip16,
-                     f"{t_clip16 / t_clip:.2f}x; max rel err {relative_error(image16, image):.1e}"))  # fmt: skip
+        rows.append(
+            (
+                "after: CLIP in bf16 (--dtype bfloat16)",
+                t_clip16,
+                f"{t_clip16 / t_clip:.2f}x; max rel err {relative_error(image16, image):.1e}",
+            )
+        )
         cache = FeatureCache(Path(tmp) / "features")
         key = cache.key(video, "center_crop", "encoders")
         cache.save(key, image.float(), sync[0].flatten(0, 1).float(), source=video)
         t_hit, _ = timed(lambda: cache.load(cache.key(video, "center_crop", "encoders")), repeats=3)
         skipped = t_read + t_pre + t_sync + t_clip
-        rows.append(("after: --feature-cache hit (hash the file, read the features; median of 3)", t_hit,
-                     f"instead of decode + resize + both encoders ({skipped:.1f} s)"))  # fmt: skip
+        rows.append(
+            (
+                "after: --feature-cache hit (hash the file, read the features; median of 3)",
+                t_hit,
+                f"instead of decode + resize + both encoders ({skipped:.1f} s)",
+            )
+        )
 
         ids = torch.randint(0, 1000, (1, 196), device=device)
         # a 32k vocabulary instead of the real one: the embedding lookup costs nothing, its size only memory
         gemma = T5GemmaModuleConfig(
-            hidden_size=1152, intermediate_size=6912, num_hidden_layers=26, num_attention_heads=4,
-            num_key_value_heads=1, head_dim=256, vocab_size=32000,
-        )  # fmt: skip
+            hidden_size=1152,
+            intermediate_size=6912,
+            num_hidden_layers=26,
+            num_attention_heads=4,
+            num_key_value_heads=1,
+            head_dim=256,
+            vocab_size=32000,
+        )
         t5gemma = (
             T5GemmaEncoderModel(
                 T5GemmaConfig(encoder=gemma, decoder=gemma.to_dict(), is_encoder_decoder=False, vocab_size=32000)
@@ -116,23 +152,34 @@ def main() -> None:
         )
         t_gemma, _ = timed(lambda: t5gemma(input_ids=ids).last_hidden_state, repeats=2)
         rows.append(("T5Gemma encoder (1152 wide, 26 layers), 196 tokens", t_gemma, ""))
-        t5 = T5EncoderModel(T5Config(d_model=768, d_kv=64, d_ff=2048, num_layers=12, num_heads=12,
-                                     feed_forward_proj="gated-gelu")).to(device).eval()  # fmt: skip
+        t5 = (
+            T5EncoderModel(
+                T5Config(d_model=768, d_kv=64, d_ff=2048, num_layers=12, num_heads=12, feed_forward_proj="gated-gelu")
+            )
+            .to(device)
+            .eval()
+        )
         t_t5, _ = timed(lambda: t5(input_ids=ids[:, :128]).last_hidden_state, repeats=2)
         rows.append(("flan-t5-base encoder, 128 tokens", t_t5, ""))
         t5gemma = clip = None  # free the memory before the DiT
 
         dit = CineDubTransformer1DModel(embed_dim=768, num_layers=12, num_attention_heads=12).to(device).eval()
         conditions = dit.embed_conditions(
-            audio_prompt_embeds=torch.randn(1, 128, 768), transcript_embeds=torch.randn(1, 196, 1152),
-            clip_embeds=torch.randn(1, 80, 1024), sync_embeds=torch.randn(1, 240, 768), seconds_total=10.0,
-        ).to(device)  # fmt: skip
+            audio_prompt_embeds=torch.randn(1, 128, 768),
+            transcript_embeds=torch.randn(1, 196, 1152),
+            clip_embeds=torch.randn(1, 80, 1024),
+            sync_embeds=torch.randn(1, 240, 768),
+            seconds_total=10.0,
+        ).to(device)
         batched = CineDubConditions.cat([conditions, conditions.null()])
         x, t = torch.randn(2, 64, 250, device=device), torch.full((2,), 0.5, device=device)
         cache, dit16 = dit.prepare_conditions(batched), copy.deepcopy(dit).to(torch.bfloat16)
         cache16 = dit16.prepare_conditions(batched.to(dtype=torch.bfloat16))
-        variants = {"uncached": lambda: dit(x, t, batched).sample, "cached": lambda: dit(x, t, cache).sample,
-                    "bf16 cached": lambda: dit16(x.bfloat16(), t, cache16).sample.float()}  # fmt: skip
+        variants = {
+            "uncached": lambda: dit(x, t, batched).sample,
+            "cached": lambda: dit(x, t, cache).sample,
+            "bf16 cached": lambda: dit16(x.bfloat16(), t, cache16).sample.float(),
+        }
         outputs = {name: fn() for name, fn in variants.items()}  # warm-up, fills the caches
         times = {name: [] for name in variants}
         for _ in range(args.steps):  # interleaved
@@ -143,13 +190,28 @@ def main() -> None:
         for name in ("cached", "bf16 cached"):
             ratio = statistics.median(a / b for a, b in zip(times[name], times["uncached"]))
             error = relative_error(outputs[name], outputs["uncached"])
-            rows.append((f"after: denoising step, {name} (condition cache)", statistics.median(times[name]),
-                         f"{ratio:.2f}x (interleaved); max rel err {error:.1e}"))  # fmt: skip
+            rows.append(
+                (
+                    f"after: denoising step, {name} (condition cache)",
+                    statistics.median(times[name]),
+                    f"{ratio:.2f}x (interleaved); max rel err {error:.1e}",
+                )
+            )
         dit = dit16 = cache = cache16 = None
 
-        vae = AutoencoderOobleck(encoder_hidden_size=128, downsampling_ratios=[2, 2, 4, 4, 10],
-                                 channel_multiples=[1, 2, 4, 8, 16], decoder_channels=128, decoder_input_channels=64,
-                                 audio_channels=1, sampling_rate=16000).to(device).eval()  # fmt: skip
+        vae = (
+            AutoencoderOobleck(
+                encoder_hidden_size=128,
+                downsampling_ratios=[2, 2, 4, 4, 10],
+                channel_multiples=[1, 2, 4, 8, 16],
+                decoder_channels=128,
+                decoder_input_channels=64,
+                audio_channels=1,
+                sampling_rate=16000,
+            )
+            .to(device)
+            .eval()
+        )
         t_vae, audio = timed(lambda: vae.decode(torch.randn(1, 64, 250, device=device)).sample)
         rows.append(("VAE decode (released), 10 s", t_vae, f"{tuple(audio.shape)}"))
         t_mux, _ = timed(lambda: mux_audio(video, audio[0, 0].cpu().numpy(), Path(tmp) / "dub.mp4"))

@@ -79,8 +79,10 @@ def main() -> None:
         sync_embeds=torch.randn(1, 240, cfg.sync_embed_dim, generator=g),
         transcript_embeds=torch.randn(1, cfg.transcript_max_length, cfg.transcript_embed_dim, generator=g),
         transcript_attention_mask=torch.ones(1, cfg.transcript_max_length, dtype=torch.long),
-        duration=10.0, guidance_scale=1.0, output_type="latent",
-    )  # fmt: skip
+        duration=10.0,
+        guidance_scale=1.0,
+        output_type="latent",
+    )
     noise = torch.randn(1, cfg.in_channels, cfg.sample_frames, generator=g)
     pipe.scheduler = EDMDPMSolverMultistepScheduler(**released_ode_scheduler_config())
     reference = pipe(**request, latents=noise, num_inference_steps=args.reference_steps).audios

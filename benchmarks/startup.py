@@ -77,14 +77,32 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         clip = make_test_video(Path(tmp) / "clip.mp4", seconds=2.0, size=(96, 64))
         for i in range(args.repeats):
-            argv = ["dub", str(clip), "--model", "tiny-random", "--transcript", "A man says: <S>Hi.<E>", "--steps", "2",
-                    "--out", str(Path(tmp) / f"out{i}")]  # fmt: skip
-            result = subprocess.run([sys.executable, "-c", CHILD, *argv], capture_output=True, text=True, check=True,
-                                    env={"HF_HUB_OFFLINE": "1", **os.environ})  # fmt: skip
+            argv = [
+                "dub",
+                str(clip),
+                "--model",
+                "tiny-random",
+                "--transcript",
+                "A man says: <S>Hi.<E>",
+                "--steps",
+                "2",
+                "--out",
+                str(Path(tmp) / f"out{i}"),
+            ]
+            result = subprocess.run(
+                [sys.executable, "-c", CHILD, *argv],
+                capture_output=True,
+                text=True,
+                check=True,
+                env={"HF_HUB_OFFLINE": "1", **os.environ},
+            )
             runs.append(json.loads(result.stdout.strip().splitlines()[-1]))
-        imports = subprocess.run([sys.executable, "-X", "importtime", "-c",
-                                  "import cinedub_diffusers.pipelines.pipeline_cinedub"],
-                                 capture_output=True, text=True, check=True).stderr  # fmt: skip
+        imports = subprocess.run(
+            [sys.executable, "-X", "importtime", "-c", "import cinedub_diffusers.pipelines.pipeline_cinedub"],
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stderr
 
     print(f"\n`cinedub dub --model tiny-random` startup, median of {args.repeats} fresh processes\n{machine()}")
     rows = [

@@ -23,11 +23,20 @@ import sys
 from .utils import machine, markdown_table, peak_rss_gib, timed
 
 SIZES = {
-    "tiny": dict(in_channels=4, embed_dim=64, num_layers=2, num_attention_heads=1, cond_dim=32,
-                 audio_prompt_embed_dim=16, transcript_embed_dim=16, clip_embed_dim=32, sync_embed_dim=24),
+    "tiny": dict(
+        in_channels=4,
+        embed_dim=64,
+        num_layers=2,
+        num_attention_heads=1,
+        cond_dim=32,
+        audio_prompt_embed_dim=16,
+        transcript_embed_dim=16,
+        clip_embed_dim=32,
+        sync_embed_dim=24,
+    ),
     "medium": dict(embed_dim=768, num_layers=12, num_attention_heads=12),
     "released": dict(),
-}  # fmt: skip
+}
 
 
 def run_row(size: str, option: str, batch: int, steps: int, device: str) -> dict:
@@ -46,15 +55,20 @@ def run_row(size: str, option: str, batch: int, steps: int, device: str) -> dict
     rows = []
     for i in range(batch):
         row = {
-            "meta": {"row": i, "dur": 10.0, "has_transcript": True, "has_prompt": True,
-                     "latents": ["wav", "sfx", "speech"]},
+            "meta": {
+                "row": i,
+                "dur": 10.0,
+                "has_transcript": True,
+                "has_prompt": True,
+                "latents": ["wav", "sfx", "speech"],
+            },
             "clip_embeds": torch.randn(80, cfg.clip_embed_dim),
             "sync_embeds": torch.randn(240, cfg.sync_embed_dim),
             "transcript_embeds": torch.randn(196, cfg.transcript_embed_dim),
             "audio_prompt_embeds": torch.randn(128, cfg.audio_prompt_embed_dim),
             "reference_mean": torch.randn(cfg.in_channels, 75),
             "reference_std": torch.rand(cfg.in_channels, 75),
-        }  # fmt: skip
+        }
         for name in ("wav", "sfx", "speech"):
             row[f"{name}_mean"], row[f"{name}_std"] = (
                 torch.randn(cfg.in_channels, 250),
@@ -78,17 +92,24 @@ def run_row(size: str, option: str, batch: int, steps: int, device: str) -> dict
     peak = torch.cuda.max_memory_allocated() / 2**30 if device.startswith("cuda") else peak_rss_gib()
     step_time = statistics.median(times[2:])
     return {
-        "size": size, "option": option, "parameters_M": sum(p.numel() for p in transformer.parameters()) / 1e6,
-        "batch": batch, "step_s": step_time, "steps_per_s": 1 / step_time, "rows_per_s": batch / step_time,
-        "peak_GiB": peak, "memory": "max_memory_allocated" if device.startswith("cuda") else "peak RSS",
-    }  # fmt: skip
+        "size": size,
+        "option": option,
+        "parameters_M": sum(p.numel() for p in transformer.parameters()) / 1e6,
+        "batch": batch,
+        "step_s": step_time,
+        "steps_per_s": 1 / step_time,
+        "rows_per_s": batch / step_time,
+        "peak_GiB": peak,
+        "memory": "max_memory_allocated" if device.startswith("cuda") else "peak RSS",
+    }
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--sizes", nargs="+", default=["tiny", "medium"], choices=sorted(SIZES))
-    parser.add_argument("--options", nargs="+", default=["fp32", "checkpointing"],
-                        help="fp32, bf16, checkpointing, bf16+checkpointing")  # fmt: skip
+    parser.add_argument(
+        "--options", nargs="+", default=["fp32", "checkpointing"], help="fp32, bf16, checkpointing, bf16+checkpointing"
+    )
     parser.add_argument("--batch", type=int, default=2)
     parser.add_argument("--steps", type=int, default=3)
     parser.add_argument("--device", default="cpu")

@@ -149,8 +149,9 @@ def run_forward_variant(size: str, variant: str, device: str, dtype: str, repeat
     torch.manual_seed(0)
     base = _random_model(size, device, torch.float32)
     variant_dtype = torch.bfloat16 if "bf16" in variant else getattr(torch, dtype)
-    needs_copy = variant != "cfg batch 2" and (variant_dtype != torch.float32 or "compiled" in variant
-                                               or "fused" in variant or "math" in variant)  # fmt: skip
+    needs_copy = variant != "cfg batch 2" and (
+        variant_dtype != torch.float32 or "compiled" in variant or "fused" in variant or "math" in variant
+    )
     model = _random_model(size, device, variant_dtype) if needs_copy else base
     if variant == "math attention":
         model.set_attention_backend("_native_math")
@@ -292,8 +293,11 @@ def _authors_and_ours(size: str):
     model_config = json.loads(json.dumps(RELEASED_CONFIG))
     dit = model_config["model"]["diffusion"]["config"]
     size_config = SIZES[size]
-    dit.update(embed_dim=size_config["embed_dim"], depth=size_config["num_layers"],
-               num_heads=size_config["num_attention_heads"])  # fmt: skip
+    dit.update(
+        embed_dim=size_config["embed_dim"],
+        depth=size_config["num_layers"],
+        num_heads=size_config["num_attention_heads"],
+    )
     # as the authors' factory builds it (create_diffusion_cond_from_config): the transcript branch is cond_dim wide
     cond_dim = model_config["model"]["conditioning"]["cond_dim"]
     authors = DiffusionTransformer(**dit, add_cond_token_dim=cond_dim, diffusion_objective="v").eval()
@@ -368,8 +372,16 @@ def run_authors_comparison(size: str, repeats: int, reference: bool, names: list
     for name in steps:
         error = relative_error(outputs[name], outputs["authors"])
         ratio = statistics.median(a / b for a, b in zip(times[name], times["authors"]))  # per round
-        rows.append({"size": size, "step": name, "median_s": statistics.median(times[name]), "ratio": ratio,
-                     "max_rel_err": error, "warmup_s": warmup[name]})  # fmt: skip
+        rows.append(
+            {
+                "size": size,
+                "step": name,
+                "median_s": statistics.median(times[name]),
+                "ratio": ratio,
+                "max_rel_err": error,
+                "warmup_s": warmup[name],
+            }
+        )
     return rows
 
 
@@ -385,8 +397,10 @@ def authors_table(args) -> None:
         rows += json.loads(result.stdout.strip().splitlines()[-1])
         print(f"  measured {size}", file=sys.stderr, flush=True)
     tokens = 250 + 1 + (75 if args.reference else 0)
-    print(f"\nOne guided step (CFG 7, batched [cond; null]), 10 s ({tokens} tokens), cpu, float32, "
-          f"round-robin, median of {args.repeats}\n{machine()}")  # fmt: skip
+    print(
+        f"\nOne guided step (CFG 7, batched [cond; null]), 10 s ({tokens} tokens), cpu, float32, "
+        f"round-robin, median of {args.repeats}\n{machine()}"
+    )
     columns = ["size", "step", "median s", "vs authors (per round)", "max rel err vs authors", "warm-up s"]
     cells = [
         [
@@ -416,9 +430,14 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3, help="timed runs per row (median reported)")
     parser.add_argument("--reference", action="store_true", help="include 75 reference-voice tokens")
     parser.add_argument("--authors-src", metavar="DIR", help="time against the authors' DiT from this checkout")
-    parser.add_argument("--authors-steps", nargs="+", default=list(AUTHORS_STEPS[2:]), choices=AUTHORS_STEPS[2:],
-                        help="our steps timed against the authors' (besides `ours uncached`); each model copy costs "
-                             "its size in memory (at the released size, pick one)")  # fmt: skip
+    parser.add_argument(
+        "--authors-steps",
+        nargs="+",
+        default=list(AUTHORS_STEPS[2:]),
+        choices=AUTHORS_STEPS[2:],
+        help="our steps timed against the authors' (besides `ours uncached`); each model copy costs "
+        "its size in memory (at the released size, pick one)",
+    )
     parser.add_argument("--_row", nargs=2, help=argparse.SUPPRESS)
     parser.add_argument("--_authors", help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -429,8 +448,10 @@ def main() -> None:
         return
     if args.authors_src:
         if not (Path(args.authors_src) / "stable_audio_tools" / "models" / "dit.py").is_file():
-            parser.error(f"--authors-src: {args.authors_src} has no stable_audio_tools/models/dit.py (a checkout of "
-                         "the authors' inference code, with upstream's models/blocks.py beside it)")  # fmt: skip
+            parser.error(
+                f"--authors-src: {args.authors_src} has no stable_audio_tools/models/dit.py (a checkout of "
+                "the authors' inference code, with upstream's models/blocks.py beside it)"
+            )
         if args.device != "cpu" or args.dtype != "float32":
             parser.error("--authors-src compares on the CPU in float32 only (drop --device / --dtype)")
         authors_table(args)

@@ -52,8 +52,12 @@ TINY_AUDIO_TEXT_ENCODER = str(FIXTURES / "weights/google/flan-t5-base")
 
 def convert_tiny(output: Path, **kwargs) -> Path:
     """`convert` on the official tiny fixture with its two tiny text encoders (`kwargs` override any argument)."""
-    defaults = {"checkpoint": TINY_CHECKPOINT, "model_config": TINY_MODEL_CONFIG, "text_encoder": TINY_TEXT_ENCODER,
-                "audio_text_encoder": TINY_AUDIO_TEXT_ENCODER}  # fmt: skip
+    defaults = {
+        "checkpoint": TINY_CHECKPOINT,
+        "model_config": TINY_MODEL_CONFIG,
+        "text_encoder": TINY_TEXT_ENCODER,
+        "audio_text_encoder": TINY_AUDIO_TEXT_ENCODER,
+    }
     return convert(output=output, **{**defaults, **kwargs})
 
 
@@ -123,21 +127,35 @@ def tiny_open_clip_state_dict(seed: int = 0) -> dict[str, torch.Tensor]:
         return torch.randn(*shape, generator=g) * 0.2
 
     sd = {
-        "visual.class_embedding": r(WIDTH), "visual.positional_embedding": r((IMAGE // PATCH) ** 2 + 1, WIDTH),
-        "visual.conv1.weight": r(WIDTH, 3, PATCH, PATCH), "visual.ln_pre.weight": 1 + r(WIDTH),
-        "visual.ln_pre.bias": r(WIDTH), "visual.ln_post.weight": 1 + r(WIDTH), "visual.ln_post.bias": r(WIDTH),
-        "visual.proj": r(WIDTH, EMBED), "logit_scale": torch.tensor(4.6), "token_embedding.weight": r(10, WIDTH),
-    }  # fmt: skip
+        "visual.class_embedding": r(WIDTH),
+        "visual.positional_embedding": r((IMAGE // PATCH) ** 2 + 1, WIDTH),
+        "visual.conv1.weight": r(WIDTH, 3, PATCH, PATCH),
+        "visual.ln_pre.weight": 1 + r(WIDTH),
+        "visual.ln_pre.bias": r(WIDTH),
+        "visual.ln_post.weight": 1 + r(WIDTH),
+        "visual.ln_post.bias": r(WIDTH),
+        "visual.proj": r(WIDTH, EMBED),
+        "logit_scale": torch.tensor(4.6),
+        "token_embedding.weight": r(10, WIDTH),
+    }
     for i in range(LAYERS):
         p = f"visual.transformer.resblocks.{i}."
-        sd.update({
-            p + "ln_1.weight": 1 + r(WIDTH), p + "ln_1.bias": r(WIDTH), p + "ln_2.weight": 1 + r(WIDTH),
-            p + "ln_2.bias": r(WIDTH), p + "attn.in_proj_weight": r(3 * WIDTH, WIDTH),
-            p + "attn.in_proj_bias": r(3 * WIDTH),
-            p + "attn.out_proj.weight": r(WIDTH, WIDTH), p + "attn.out_proj.bias": r(WIDTH),
-            p + "mlp.c_fc.weight": r(4 * WIDTH, WIDTH), p + "mlp.c_fc.bias": r(4 * WIDTH),
-            p + "mlp.c_proj.weight": r(WIDTH, 4 * WIDTH), p + "mlp.c_proj.bias": r(WIDTH),
-        })  # fmt: skip
+        sd.update(
+            {
+                p + "ln_1.weight": 1 + r(WIDTH),
+                p + "ln_1.bias": r(WIDTH),
+                p + "ln_2.weight": 1 + r(WIDTH),
+                p + "ln_2.bias": r(WIDTH),
+                p + "attn.in_proj_weight": r(3 * WIDTH, WIDTH),
+                p + "attn.in_proj_bias": r(3 * WIDTH),
+                p + "attn.out_proj.weight": r(WIDTH, WIDTH),
+                p + "attn.out_proj.bias": r(WIDTH),
+                p + "mlp.c_fc.weight": r(4 * WIDTH, WIDTH),
+                p + "mlp.c_fc.bias": r(4 * WIDTH),
+                p + "mlp.c_proj.weight": r(WIDTH, 4 * WIDTH),
+                p + "mlp.c_proj.bias": r(WIDTH),
+            }
+        )
     return sd
 
 

@@ -27,9 +27,17 @@ def has_encoder(name: str) -> bool:
 
 
 def write_clip(
-    path: Path, muxer: str, video_codec: str, audio_codec: str | None = None, seconds: float = 2.0, fps: int = FPS,
-    start: float = 0.0, pix_fmt: str = "yuv420p", b_frames: int | None = None, audio_rate: int = 48000,
-) -> Path:  # fmt: skip
+    path: Path,
+    muxer: str,
+    video_codec: str,
+    audio_codec: str | None = None,
+    seconds: float = 2.0,
+    fps: int = FPS,
+    start: float = 0.0,
+    pix_fmt: str = "yuv420p",
+    b_frames: int | None = None,
+    audio_rate: int = 48000,
+) -> Path:
     """Write a clip with PyAV: `seconds * fps` frames of the moving column (first pts at `start` seconds), and a 440 Hz
     tone of the same length starting at the same time when `audio_codec` is given."""
     path = Path(path)
@@ -117,21 +125,57 @@ class Case:
 CASES: dict[str, Case] = {
     c.name: c
     for c in [
-        Case("mkv_h264", ".mkv", "matroska", "libx264", "aac",
-             note="x264 B-frames: Matroska gives the first packets (the IDR keyframe among them) no dts"),
+        Case(
+            "mkv_h264",
+            ".mkv",
+            "matroska",
+            "libx264",
+            "aac",
+            note="x264 B-frames: Matroska gives the first packets (the IDR keyframe among them) no dts",
+        ),
         Case("webm_vp8_opus", ".webm", "webm", "libvpx", "libopus", container="webm", note="mp4 cannot hold VP8"),
         Case("webm_vp9_opus", ".webm", "webm", "libvpx-vp9", "libopus", note="VP9 fits mp4"),
-        Case("avi_mpeg4_bframes", ".avi", "avi", "mpeg4", "mp2", {"b_frames": 2},
-             note="B-frames: packets in decode order, pts out of order; the first frame at 1/25 s"),
+        Case(
+            "avi_mpeg4_bframes",
+            ".avi",
+            "avi",
+            "mpeg4",
+            "mp2",
+            {"b_frames": 2},
+            note="B-frames: packets in decode order, pts out of order; the first frame at 1/25 s",
+        ),
         Case("mpeg_ps_mpeg2", ".mpg", "mpeg", "mpeg2video", "mp2", note="an MPEG-2 program stream starts at 0.54 s"),
-        Case("mp4_cut_at_2s", ".mp4", "mp4", "libx264", "aac", {"start": 2.0},
-             note="a stream-copied cut: video and audio start at 2.0 s"),
-        Case("mov_cinepak", ".mov", "mov", "cinepak", "aac", {"pix_fmt": "rgb24", "seconds": 1.0}, container="mov",
-             note="neither mp4 nor Matroska holds Cinepak (1 s: its encoder is slow)"),
-        Case("mkv_truncated", ".mkv", "matroska", "libx264", "aac", {"seconds": 3.0}, truncated_to=0.6,
-             note="cut at 60% of its bytes: the header promises 3 s, the data holds less"),
+        Case(
+            "mp4_cut_at_2s",
+            ".mp4",
+            "mp4",
+            "libx264",
+            "aac",
+            {"start": 2.0},
+            note="a stream-copied cut: video and audio start at 2.0 s",
+        ),
+        Case(
+            "mov_cinepak",
+            ".mov",
+            "mov",
+            "cinepak",
+            "aac",
+            {"pix_fmt": "rgb24", "seconds": 1.0},
+            container="mov",
+            note="neither mp4 nor Matroska holds Cinepak (1 s: its encoder is slow)",
+        ),
+        Case(
+            "mkv_truncated",
+            ".mkv",
+            "matroska",
+            "libx264",
+            "aac",
+            {"seconds": 3.0},
+            truncated_to=0.6,
+            note="cut at 60% of its bytes: the header promises 3 s, the data holds less",
+        ),
     ]
-}  # fmt: skip
+}
 
 
 _WRITTEN: dict[str, bytes] = {}  # each case is encoded once per session, then copied
@@ -168,10 +212,15 @@ def decoded_video(path: Path) -> dict:
             error = str(e)
         start = None if stream.start_time is None else float(stream.start_time * stream.time_base)
         return {
-            "frames": len(times), "first": min(times, default=None), "last": max(times, default=None),
-            "start": start, "columns": columns, "codec": stream.codec_context.name, "format": container.format.name,
+            "frames": len(times),
+            "first": min(times, default=None),
+            "last": max(times, default=None),
+            "start": start,
+            "columns": columns,
+            "codec": stream.codec_context.name,
+            "format": container.format.name,
             "error": error,
-        }  # fmt: skip
+        }
 
 
 def decoded_audio(path: Path) -> dict:
@@ -181,9 +230,11 @@ def decoded_audio(path: Path) -> dict:
         frames = list(container.decode(stream))
         start = None if stream.start_time is None else float(stream.start_time * stream.time_base)
         return {
-            "codec": stream.codec_context.name, "start": start, "first": float(frames[0].time) if frames else None,
+            "codec": stream.codec_context.name,
+            "start": start,
+            "first": float(frames[0].time) if frames else None,
             "seconds": sum(f.samples for f in frames) / frames[0].sample_rate if frames else 0.0,
-        }  # fmt: skip
+        }
 
 
 def dub_report(folder: Path, names: list[str] | None = None) -> list[dict]:
@@ -201,17 +252,34 @@ def dub_report(folder: Path, names: list[str] | None = None) -> list[dict]:
         source, out = decoded_video(video), work / "out"
         stderr = io.StringIO()
         with contextlib.redirect_stderr(stderr), contextlib.redirect_stdout(io.StringIO()):
-            code = main(["dub", str(video), "--model", "tiny-random", "--steps", "2", "--out", str(out),
-                         "--transcript", "A man says: <S>Hello there.<E>"])  # fmt: skip
+            code = main(
+                [
+                    "dub",
+                    str(video),
+                    "--model",
+                    "tiny-random",
+                    "--steps",
+                    "2",
+                    "--out",
+                    str(out),
+                    "--transcript",
+                    "A man says: <S>Hello there.<E>",
+                ]
+            )
         files = sorted(p.name for p in out.iterdir()) if out.is_dir() else []
         row = {"case": name, "exit": code, "files": files, "in_frames": source["frames"]}
         dubbed = [out / f for f in files if ".dubbed." in f]
         if dubbed:
             got, sound = decoded_video(dubbed[0]), decoded_audio(dubbed[0])
             span = (got["last"] - got["first"] + 1 / FPS) if got["frames"] else 0.0
-            row.update(out_frames=got["frames"], same_frames=got["columns"] == source["columns"],
-                       video_start=got["start"], audio_start=sound["start"], video_s=round(span, 3),
-                       audio_s=round(sound["seconds"], 3))  # fmt: skip
+            row.update(
+                out_frames=got["frames"],
+                same_frames=got["columns"] == source["columns"],
+                video_start=got["start"],
+                audio_start=sound["start"],
+                video_s=round(span, 3),
+                audio_s=round(sound["seconds"], 3),
+            )
         wav = [out / f for f in files if f.endswith(".wav")]
         if wav:
             import soundfile as sf

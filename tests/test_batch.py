@@ -30,8 +30,9 @@ def _results(out: Path) -> list[dict]:
 
 def _batch(requests: Path, out: Path, *extra: str) -> int:
     """One step without CFG (guidance 1): the cheapest run; what is tested is the batch, not the audio."""
-    return main(["batch", "--model", "tiny-random",
-                 str(requests), "--out", str(out), "--steps", "1", "--guidance", "1", *extra])  # fmt: skip
+    return main(
+        ["batch", "--model", "tiny-random", str(requests), "--out", str(out), "--steps", "1", "--guidance", "1", *extra]
+    )
 
 
 @pytest.fixture(scope="module")
@@ -84,8 +85,14 @@ def test_rows_on_one_video_get_their_own_outputs_and_errors_name_line_and_id(cap
     assert _batch(requests, out, "--overwrite") == 2  # some rows failed
     err = capsys.readouterr().err
     results = _results(out)
-    assert [(r["line"], r["status"]) for r in results] == [(1, "ok"), (2, "ok"), (4, "error"), (5, "error"),
-                                                           (6, "error"), (7, "error")]  # fmt: skip
+    assert [(r["line"], r["status"]) for r in results] == [
+        (1, "ok"),
+        (2, "ok"),
+        (4, "error"),
+        (5, "error"),
+        (6, "error"),
+        (7, "error"),
+    ]
     first, second = (load_audio(out / r["wav"]) for r in results[:2])
     assert results[0]["wav"] == "line1-scene.wav" and results[1]["wav"] == "line2-scene.wav"
     assert not np.array_equal(first, second)  # two rows, two dubs: neither overwrote the other
@@ -118,8 +125,9 @@ def test_checks_run_before_the_model_and_warnings_name_the_row(capsys, tmp_path)
     assert [r["status"] for r in _results(out)] == ["error"] * 4
 
     # three speakers (CineDub-Synth rows have up to 3): the third is dropped, and said so; 0.2 s voices warn
-    rows = [{"id": "three", "video_path": "scene.mp4", "trans_cap": SPEECH, "ref_wav": ["tiny.wav", "tiny.wav",
-                                                                                        "a.wav"]}]  # fmt: skip
+    rows = [
+        {"id": "three", "video_path": "scene.mp4", "trans_cap": SPEECH, "ref_wav": ["tiny.wav", "tiny.wav", "a.wav"]}
+    ]
     out = tmp_path / "voices"
     assert _batch(_rows(tmp_path / "voices.jsonl", rows), out) == 0
     err = capsys.readouterr().err
@@ -138,13 +146,24 @@ def test_precomputed_features_run_without_the_video_frames(capsys, tmp_path):
     np.save(tmp_path / "clip.npy", np.random.default_rng(0).standard_normal((8, 32)).astype(np.float32))
     np.save(tmp_path / "sync.npy", np.random.default_rng(1).standard_normal((24, 24)).astype(np.float32))
     masked = ["scene.mp4", [[0.0, 1.0]]]
-    rows = [{"id": "npy", "video_path": "short.mp4", "trans_cap": SPEECH, "clip_feature": "clip.npy",
-             "sync_feature": ["sync.npy", [[0.2, 0.4]]], "dur": 1.0},
-            {"id": "frames", "video_path": "short.mp4", "trans_cap": SPEECH},
-            {"id": "video", "video_path": "scene.mp4", "trans_cap": SPEECH,
-             "feature": {"clip": "scene.mp4", "sync": "scene.mp4"}},
-            {"id": "masked", "video_path": "scene.mp4", "trans_cap": SPEECH,
-             "feature": {"clip": masked, "sync": masked}}]  # fmt: skip
+    rows = [
+        {
+            "id": "npy",
+            "video_path": "short.mp4",
+            "trans_cap": SPEECH,
+            "clip_feature": "clip.npy",
+            "sync_feature": ["sync.npy", [[0.2, 0.4]]],
+            "dur": 1.0,
+        },
+        {"id": "frames", "video_path": "short.mp4", "trans_cap": SPEECH},
+        {
+            "id": "video",
+            "video_path": "scene.mp4",
+            "trans_cap": SPEECH,
+            "feature": {"clip": "scene.mp4", "sync": "scene.mp4"},
+        },
+        {"id": "masked", "video_path": "scene.mp4", "trans_cap": SPEECH, "feature": {"clip": masked, "sync": masked}},
+    ]
     out = tmp_path / "out"
     assert _batch(_rows(tmp_path / "requests.jsonl", rows), out) == 2
     with_features, with_frames, video, masked = _results(out)

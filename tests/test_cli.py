@@ -20,13 +20,19 @@ def test_top_level_help_imports_no_torch():
 def test_cinedub_convert_writes_a_folder_and_reports_bad_input(tmp_path):
     cinedub = shutil.which("cinedub") or _not_installed()
     args = [
-        cinedub, "convert",
-        "--checkpoint", str(FIXTURES / "official_tiny.safetensors"),
-        "--model-config", str(FIXTURES / "model_config.json"),
-        "--text-encoder", str(FIXTURES / "weights/google/t5gemma-ml-ml-ul2"),
-        "--audio-text-encoder", str(FIXTURES / "weights/google/flan-t5-base"),
-        "--output", str(tmp_path / "model"),
-    ]  # fmt: skip
+        cinedub,
+        "convert",
+        "--checkpoint",
+        str(FIXTURES / "official_tiny.safetensors"),
+        "--model-config",
+        str(FIXTURES / "model_config.json"),
+        "--text-encoder",
+        str(FIXTURES / "weights/google/t5gemma-ml-ml-ul2"),
+        "--audio-text-encoder",
+        str(FIXTURES / "weights/google/flan-t5-base"),
+        "--output",
+        str(tmp_path / "model"),
+    ]
     ok = subprocess.run(args, capture_output=True, text=True)
     assert ok.returncode == 0, ok.stdout + ok.stderr
     assert (tmp_path / "model" / "transformer" / "config.json").is_file()
@@ -34,8 +40,9 @@ def test_cinedub_convert_writes_a_folder_and_reports_bad_input(tmp_path):
     again = subprocess.run(args, capture_output=True, text=True)  # refuses to overwrite
     assert again.returncode == 1 and "pass --overwrite" in again.stdout
 
-    missing = subprocess.run(args[:3] + [str(tmp_path / "nope.ckpt")] + args[4:-1] + [str(tmp_path / "m2")],
-                             capture_output=True, text=True)  # fmt: skip
+    missing = subprocess.run(
+        args[:3] + [str(tmp_path / "nope.ckpt")] + args[4:-1] + [str(tmp_path / "m2")], capture_output=True, text=True
+    )
     assert missing.returncode == 1 and "no such file" in missing.stdout and not (tmp_path / "m2").exists()
 
 
@@ -47,8 +54,23 @@ def test_cinedub_synth_writes_a_corpus_and_refuses_to_overwrite(tmp_path):
     import json
 
     cinedub = shutil.which("cinedub") or _not_installed()
-    args = [cinedub, "synth", "--out", str(tmp_path / "corpus"), "--clips", "2", "--seed", "5", "--duration", "3",
-            "--speakers", "2", "--no-sfx", "--workers", "1"]  # fmt: skip
+    args = [
+        cinedub,
+        "synth",
+        "--out",
+        str(tmp_path / "corpus"),
+        "--clips",
+        "2",
+        "--seed",
+        "5",
+        "--duration",
+        "3",
+        "--speakers",
+        "2",
+        "--no-sfx",
+        "--workers",
+        "1",
+    ]
     ok = subprocess.run(args, capture_output=True, text=True)
     assert ok.returncode == 0, ok.stderr
     rows = [json.loads(line) for line in (tmp_path / "corpus" / "manifest.jsonl").read_text().splitlines()]
@@ -90,10 +112,28 @@ def test_dub_takes_features_an_output_file_name_and_says_what_it_drops(tmp_path,
     np.save(tmp_path / "sync.npy", np.zeros((10, 24), np.float32))
     sf.write(tmp_path / "tiny.wav", 0.1 * np.sin(np.arange(3200) / 7), 16000)
     voices = ",".join(str(tmp_path / "tiny.wav") for _ in range(3))
-    argv = ["dub", "--model", "tiny-random",
-            str(video), "--transcript", DEMO_TRANSCRIPT, "--steps", "1", "--guidance", "1", "--dtype",
-            "bfloat16", "--reference-audio", voices, "--out", str(tmp_path / "my_dub.mp4"),
-            "--clip-features", str(tmp_path / "clip.npy"), "--sync-features", str(tmp_path / "sync.npy")]  # fmt: skip
+    argv = [
+        "dub",
+        "--model",
+        "tiny-random",
+        str(video),
+        "--transcript",
+        DEMO_TRANSCRIPT,
+        "--steps",
+        "1",
+        "--guidance",
+        "1",
+        "--dtype",
+        "bfloat16",
+        "--reference-audio",
+        voices,
+        "--out",
+        str(tmp_path / "my_dub.mp4"),
+        "--clip-features",
+        str(tmp_path / "clip.npy"),
+        "--sync-features",
+        str(tmp_path / "sync.npy"),
+    ]
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         assert main(argv) == 0, capfd.readouterr().err
@@ -117,9 +157,22 @@ def test_dub_loads_a_saved_model_without_deprecation_noise(tmp_path, capfd):
 
     tiny_pipeline().save_pretrained(tmp_path / "model")
     video = make_test_video(tmp_path / "scene.mp4", seconds=1.0, size=(64, 48))
-    argv = ["dub", "--model", "tiny-random",
-            str(video), "--transcript", "A man says: <S>Hi.<E>", "--steps", "1", "--guidance", "1",
-            "--model", str(tmp_path / "model"), "--out", str(tmp_path / "out")]  # fmt: skip
+    argv = [
+        "dub",
+        "--model",
+        "tiny-random",
+        str(video),
+        "--transcript",
+        "A man says: <S>Hi.<E>",
+        "--steps",
+        "1",
+        "--guidance",
+        "1",
+        "--model",
+        str(tmp_path / "model"),
+        "--out",
+        str(tmp_path / "out"),
+    ]
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         assert main(argv) == 0, capfd.readouterr().err

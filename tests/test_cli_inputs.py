@@ -39,8 +39,17 @@ def media(tmp_path_factory) -> Path:
 
 
 def _dub(media: Path, *extra: str, transcript: str = TRANSCRIPT) -> list[str]:
-    return ["dub", "--model", "tiny-random",
-            str(media / "clip.mp4"), "--transcript", transcript, "--steps", "1", *extra]  # fmt: skip
+    return [
+        "dub",
+        "--model",
+        "tiny-random",
+        str(media / "clip.mp4"),
+        "--transcript",
+        transcript,
+        "--steps",
+        "1",
+        *extra,
+    ]
 
 
 def _error(capsys, argv: list[str], code: int = 1) -> str:
@@ -83,12 +92,15 @@ def test_out_of_range_numbers_are_usage_errors(capsys, media, extra, message):
         (["--model", "{media}"], TRANSCRIPT, "is not a converted CineDub folder (no model_index.json)"),
         (["--model", "./nope"], TRANSCRIPT, "--model: no such folder: ./nope"),
         (["--clip-features", "{media}/clip32.npy"], TRANSCRIPT, "--clip-features and --sync-features go together"),
-        (["--clip-features", "{media}/clip1024.npy", "--sync-features", "{media}/sync24.npy"], TRANSCRIPT,
-         "clip1024.npy is [8, 1024], but the model takes [T, 32] CLIP features (8 per second)"),
+        (
+            ["--clip-features", "{media}/clip1024.npy", "--sync-features", "{media}/sync24.npy"],
+            TRANSCRIPT,
+            "clip1024.npy is [8, 1024], but the model takes [T, 32] CLIP features (8 per second)",
+        ),
         (["--out", "{media}/file.txt/out"], TRANSCRIPT, "--out: cannot create"),
         (["--out", "{media}/dub.mp3"], TRANSCRIPT, "--out {media}/dub.mp3: cinedub writes a WAV and a copy"),
     ],
-)  # fmt: skip
+)
 def test_dub_input_errors_come_before_the_model(capsys, media, extra, transcript, message):
     extra = [e.replace("{media}", str(media)) for e in extra]
     line = _error(capsys, _dub(media, *extra, transcript=transcript))
@@ -103,8 +115,16 @@ def test_dub_input_errors_come_before_the_model(capsys, media, extra, transcript
     ],
 )
 def test_dub_refuses_a_video_it_cannot_use_before_the_model(capsys, media, video, message):
-    argv = ["dub", "--model", "tiny-random",
-            str(media / video), "--transcript", TRANSCRIPT, "--out", str(media / "out")]  # fmt: skip
+    argv = [
+        "dub",
+        "--model",
+        "tiny-random",
+        str(media / video),
+        "--transcript",
+        TRANSCRIPT,
+        "--out",
+        str(media / "out"),
+    ]
     assert message in _error(capsys, argv)
     assert not (media / "out").exists()
 
@@ -126,9 +146,13 @@ def test_a_model_folder_is_read_before_it_loads(capsys, media, tmp_path):
     """The model's own window and its missing encoders are known from its folder's JSON files."""
     folder = tmp_path / "model"
     (folder / "transformer").mkdir(parents=True)
-    components = {"transformer": ["cinedub_diffusers", "CineDubTransformer1DModel"], "text_encoder": [None, None],
-                  "tokenizer": [None, None], "image_encoder": ["transformers", "CLIPVisionModelWithProjection"],
-                  "video_encoder": ["cinedub_diffusers", "SynchformerVisionModel"]}  # fmt: skip
+    components = {
+        "transformer": ["cinedub_diffusers", "CineDubTransformer1DModel"],
+        "text_encoder": [None, None],
+        "tokenizer": [None, None],
+        "image_encoder": ["transformers", "CLIPVisionModelWithProjection"],
+        "video_encoder": ["cinedub_diffusers", "SynchformerVisionModel"],
+    }
     (folder / "model_index.json").write_text(json.dumps({"_class_name": "CineDubPipeline", **components}))
     (folder / "transformer" / "config.json").write_text(json.dumps({"sample_frames": 20, "latent_frame_rate": 25}))
     line = _error(capsys, _dub(media, "--model", str(folder)))
@@ -194,8 +218,15 @@ def test_synth_and_convert_refuse_an_unwritable_out_in_one_line(capsys, tmp_path
     blocker.write_text("x")
     synth = ["synth", "--out", str(blocker / "corpus"), "--clips", "1", "--duration", "1", "--workers", "1"]
     assert "--out: cannot create" in _error(capsys, synth)
-    convert = ["convert", "--checkpoint", str(FIXTURES / "official_tiny.safetensors"),
-               "--model-config", str(FIXTURES / "model_config.json"), "--output", str(blocker / "model")]  # fmt: skip
+    convert = [
+        "convert",
+        "--checkpoint",
+        str(FIXTURES / "official_tiny.safetensors"),
+        "--model-config",
+        str(FIXTURES / "model_config.json"),
+        "--output",
+        str(blocker / "model"),
+    ]
     assert main(convert) == 1
     out = capsys.readouterr().out
     assert "--output: cannot create" in out and "Traceback" not in out
@@ -222,8 +253,20 @@ def test_staged_folders_get_the_umask_and_replaced_ones_keep_their_mode(tmp_path
 def test_synth_output_folder_follows_the_umask(capsys, tmp_path):
     old = os.umask(0o022)
     try:
-        argv = ["synth", "--out", str(tmp_path / "corpus"), "--clips", "1", "--duration", "1", "--speakers", "1",
-                "--no-sfx", "--workers", "1"]  # fmt: skip
+        argv = [
+            "synth",
+            "--out",
+            str(tmp_path / "corpus"),
+            "--clips",
+            "1",
+            "--duration",
+            "1",
+            "--speakers",
+            "1",
+            "--no-sfx",
+            "--workers",
+            "1",
+        ]
         assert main(argv) == 0, capsys.readouterr().err
     finally:
         os.umask(old)
@@ -250,8 +293,15 @@ def test_converting_without_the_text_encoders_names_the_missing_flag(raw_checkpo
     T5EncoderModel(config).save_pretrained(narrow)
     for name in ("tokenizer.json", "tokenizer_config.json"):
         shutil.copy(Path(TINY_AUDIO_TEXT_ENCODER) / name, narrow / name)
-    convert = ["convert", "--checkpoint", str(TINY_CHECKPOINT), "--model-config", str(TINY_MODEL_CONFIG),
-               "--output", str(tmp_path / "model")]  # fmt: skip
+    convert = [
+        "convert",
+        "--checkpoint",
+        str(TINY_CHECKPOINT),
+        "--model-config",
+        str(TINY_MODEL_CONFIG),
+        "--output",
+        str(tmp_path / "model"),
+    ]
     for extra, message in (
         ([], "--audio-text-encoder is missing: .* takes 24-wide encoder states"),
         (["--audio-text-encoder", TINY_AUDIO_TEXT_ENCODER], "--text-encoder is missing: the checkpoint's transcript"),
@@ -268,8 +318,9 @@ def test_batch_refuses_an_unusable_run_before_any_row(capsys, media, tmp_path):
     batch = ["batch", "--model", "tiny-random", str(requests), "--steps", "1"]
     assert "--out: cannot create" in _error(capsys, [*batch, "--out", str(media / "file.txt" / "out")])
     assert "--out: cannot write in" in _error(capsys, [*batch, "--out", str(_unwritable(tmp_path) / "out")])
-    assert "REQUESTS: no such file" in _error(capsys, ["batch", "--model", "tiny-random",
-                                                       str(tmp_path / "nope.jsonl"), "--out", "x"])  # fmt: skip
+    assert "REQUESTS: no such file" in _error(
+        capsys, ["batch", "--model", "tiny-random", str(tmp_path / "nope.jsonl"), "--out", "x"]
+    )
     line = _error(capsys, [*batch, "--out", str(tmp_path / "out"), "--resume", "--overwrite"], code=2)
     assert "--resume keeps the rows done, --overwrite redoes them" in line
     assert not (tmp_path / "out").exists()

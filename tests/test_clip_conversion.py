@@ -17,12 +17,27 @@ def open_clip_encode_image(sd: dict[str, torch.Tensor], pixels: torch.Tensor) ->
         p = f"transformer.resblocks.{i}."
         h = F.layer_norm(x, (WIDTH,), v[p + "ln_1.weight"], v[p + "ln_1.bias"]).transpose(0, 1)
         attn, _ = F.multi_head_attention_forward(
-            h, h, h, WIDTH, HEADS, v[p + "attn.in_proj_weight"], v[p + "attn.in_proj_bias"], None, None, False, 0.0,
-            v[p + "attn.out_proj.weight"], v[p + "attn.out_proj.bias"], need_weights=False,
-        )  # fmt: skip
+            h,
+            h,
+            h,
+            WIDTH,
+            HEADS,
+            v[p + "attn.in_proj_weight"],
+            v[p + "attn.in_proj_bias"],
+            None,
+            None,
+            False,
+            0.0,
+            v[p + "attn.out_proj.weight"],
+            v[p + "attn.out_proj.bias"],
+            need_weights=False,
+        )
         x = x + attn.transpose(0, 1)
-        h = F.linear(F.layer_norm(x, (WIDTH,), v[p + "ln_2.weight"], v[p + "ln_2.bias"]), v[p + "mlp.c_fc.weight"],
-                     v[p + "mlp.c_fc.bias"])  # fmt: skip
+        h = F.linear(
+            F.layer_norm(x, (WIDTH,), v[p + "ln_2.weight"], v[p + "ln_2.bias"]),
+            v[p + "mlp.c_fc.weight"],
+            v[p + "mlp.c_fc.bias"],
+        )
         x = x + F.linear(h * torch.sigmoid(1.702 * h), v[p + "mlp.c_proj.weight"], v[p + "mlp.c_proj.bias"])
     pooled = F.layer_norm(x[:, 0], (WIDTH,), v["ln_post.weight"], v["ln_post.bias"])
     return pooled @ v["proj"]
@@ -45,8 +60,16 @@ def test_clip_cli_writes_a_transformers_folder(tmp_path):
     from transformers import CLIPVisionModelWithProjection
 
     torch.save(tiny_open_clip_state_dict(), tmp_path / "open_clip_pytorch_model.bin")
-    args = ["--checkpoint", str(tmp_path / "open_clip_pytorch_model.bin"), "--output", str(tmp_path / "clip"),
-            "--num-heads", str(HEADS), "--image-size", str(IMAGE)]  # fmt: skip
+    args = [
+        "--checkpoint",
+        str(tmp_path / "open_clip_pytorch_model.bin"),
+        "--output",
+        str(tmp_path / "clip"),
+        "--num-heads",
+        str(HEADS),
+        "--image-size",
+        str(IMAGE),
+    ]
     assert clip_main(args) == 0
     model = CLIPVisionModelWithProjection.from_pretrained(tmp_path / "clip")
     assert model.config.projection_dim == EMBED and model.config.num_hidden_layers == LAYERS
@@ -56,8 +79,16 @@ def test_clip_missing_tensor_is_reported(tmp_path, capsys):
     sd = tiny_open_clip_state_dict()
     del sd["visual.transformer.resblocks.1.mlp.c_fc.bias"]
     torch.save(sd, tmp_path / "broken.bin")
-    args = ["--checkpoint", str(tmp_path / "broken.bin"), "--output", str(tmp_path / "clip"), "--num-heads", "4",
-            "--image-size", str(IMAGE)]  # fmt: skip
+    args = [
+        "--checkpoint",
+        str(tmp_path / "broken.bin"),
+        "--output",
+        str(tmp_path / "clip"),
+        "--num-heads",
+        "4",
+        "--image-size",
+        str(IMAGE),
+    ]
     assert clip_main(args) == 1
     assert "transformer.resblocks.1.mlp.c_fc.bias" in capsys.readouterr().out
     assert not (tmp_path / "clip").exists()

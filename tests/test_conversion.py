@@ -202,8 +202,9 @@ def test_code_running_pickle_is_refused_without_running(tmp_path, raw_checkpoint
 
     checkpoint = tmp_path / "evil.ckpt"
     torch.save({"state_dict": dict(raw_checkpoint), "callbacks": Payload()}, checkpoint)
-    code = main(["--checkpoint", str(checkpoint), "--model-config", str(TINY_MODEL_CONFIG), "--output",
-                 str(tmp_path / "m")])  # fmt: skip
+    code = main(
+        ["--checkpoint", str(checkpoint), "--model-config", str(TINY_MODEL_CONFIG), "--output", str(tmp_path / "m")]
+    )
     assert code == 1
     assert "would run code" in capsys.readouterr().out
     assert not marker.exists() and not (tmp_path / "m").exists()
@@ -231,10 +232,34 @@ def test_bfloat16_transformer_weights(tmp_path):
 def test_complete_folder_with_all_seven_components(tmp_path):
     """Transformer, VAE, scheduler, both text encoders (+ tokenizers), CLIP and Synchformer: one loadable folder."""
     torch.save(tiny_open_clip_state_dict(), tmp_path / "open_clip_pytorch_model.bin")
-    assert clip_main(["--checkpoint", str(tmp_path / "open_clip_pytorch_model.bin"), "--output", str(tmp_path / "clip"),
-                      "--num-heads", str(HEADS), "--image-size", str(IMAGE)]) == 0  # fmt: skip
-    assert synchformer_main(["--checkpoint", str(FIXTURES / "synchformer_tiny_state_dict.pth"), "--output",
-                             str(tmp_path / "synch"), "--num-heads", "2"]) == 0  # fmt: skip
+    assert (
+        clip_main(
+            [
+                "--checkpoint",
+                str(tmp_path / "open_clip_pytorch_model.bin"),
+                "--output",
+                str(tmp_path / "clip"),
+                "--num-heads",
+                str(HEADS),
+                "--image-size",
+                str(IMAGE),
+            ]
+        )
+        == 0
+    )
+    assert (
+        synchformer_main(
+            [
+                "--checkpoint",
+                str(FIXTURES / "synchformer_tiny_state_dict.pth"),
+                "--output",
+                str(tmp_path / "synch"),
+                "--num-heads",
+                "2",
+            ]
+        )
+        == 0
+    )
     folder = convert_tiny(
         tmp_path / "full", image_encoder=str(tmp_path / "clip"), video_encoder=str(tmp_path / "synch")
     )
@@ -242,8 +267,17 @@ def test_complete_folder_with_all_seven_components(tmp_path):
     assert index["image_encoder"] == ["transformers", "CLIPVisionModelWithProjection"]
     assert index["video_encoder"] == ["cinedub_diffusers.models.synchformer", "SynchformerVisionModel"]
     pipe = CineDubPipeline.from_pretrained(folder)
-    components = ("vae", "transformer", "scheduler", "text_encoder", "tokenizer", "audio_text_encoder",
-                  "audio_tokenizer", "image_encoder", "video_encoder")  # fmt: skip
+    components = (
+        "vae",
+        "transformer",
+        "scheduler",
+        "text_encoder",
+        "tokenizer",
+        "audio_text_encoder",
+        "audio_tokenizer",
+        "image_encoder",
+        "video_encoder",
+    )
     assert all(getattr(pipe, name) is not None for name in components)
     assert isinstance(pipe.video_encoder, SynchformerVisionModel)
     assert "video_encoder" in (folder / "README.md").read_text()

@@ -104,8 +104,14 @@ def test_the_output_suffix_names_the_container(tmp_path):
     h264, vp8 = make_case("mkv_h264", tmp_path), make_case("webm_vp8_opus", tmp_path)
     cinepak = make_case("mov_cinepak", tmp_path)
     audio = np.full(32000, 0.1, np.float32)
-    cases = [(h264, ".mkv", "mkv"), (h264, ".mov", "mov"), (h264, ".m4v", "mp4"), (vp8, ".webm", "webm"),
-             (vp8, ".mkv", "mkv"), (cinepak, ".mov", "mov")]  # fmt: skip
+    cases = [
+        (h264, ".mkv", "mkv"),
+        (h264, ".mov", "mov"),
+        (h264, ".m4v", "mp4"),
+        (vp8, ".webm", "webm"),
+        (vp8, ".mkv", "mkv"),
+        (cinepak, ".mov", "mov"),
+    ]
     for video, suffix, container in cases:
         _check_dub(mux_audio(video, audio, tmp_path / f"out-{video.stem}{suffix}"), decoded_video(video), container)
     before = sorted(p.name for p in tmp_path.iterdir())
@@ -201,8 +207,21 @@ def test_write_errors_are_one_line_naming_file_stream_and_problem(tmp_path):
 
 
 def _dub(video: Path, out: Path, capsys, *extra: str) -> tuple[int, str]:
-    code = main(["dub", str(video), "--model", "tiny-random", "--steps", "2", "--transcript", TRANSCRIPT,
-                 "--out", str(out), *extra])  # fmt: skip
+    code = main(
+        [
+            "dub",
+            str(video),
+            "--model",
+            "tiny-random",
+            "--steps",
+            "2",
+            "--transcript",
+            TRANSCRIPT,
+            "--out",
+            str(out),
+            *extra,
+        ]
+    )
     return code, capsys.readouterr().err
 
 
@@ -267,12 +286,26 @@ def test_cinedub_batch_writes_each_row_in_a_container_that_holds_its_video(tmp_p
     import json
 
     vp8, h264 = make_case("webm_vp8_opus", tmp_path), make_case("mkv_h264", tmp_path)
-    rows = [{"id": "a", "video_path": vp8.name, "trans_cap": TRANSCRIPT, "text_prompt": "clean speech"},
-            {"id": "b", "video_path": h264.name, "trans_cap": TRANSCRIPT, "text_prompt": "clean speech"}]  # fmt: skip
+    rows = [
+        {"id": "a", "video_path": vp8.name, "trans_cap": TRANSCRIPT, "text_prompt": "clean speech"},
+        {"id": "b", "video_path": h264.name, "trans_cap": TRANSCRIPT, "text_prompt": "clean speech"},
+    ]
     requests = tmp_path / "requests.jsonl"
     requests.write_text("".join(json.dumps(r) + "\n" for r in rows))
-    code = main(["batch", "--model", "tiny-random",
-                 str(requests), "--out", str(tmp_path / "out"), "--steps", "1", "--guidance", "1"])  # fmt: skip
+    code = main(
+        [
+            "batch",
+            "--model",
+            "tiny-random",
+            str(requests),
+            "--out",
+            str(tmp_path / "out"),
+            "--steps",
+            "1",
+            "--guidance",
+            "1",
+        ]
+    )
     assert code == 0, capsys.readouterr().err
     results = [json.loads(line) for line in (tmp_path / "out" / "results.jsonl").read_text().splitlines()]
     assert [r.get("mp4") for r in results] == ["a.dubbed.webm", "b.dubbed.mp4"]

@@ -148,8 +148,21 @@ def test_truth_against_itself(truth_report):
 
 def test_report_layout(truth_report, tmp_path):
     assert list(truth_report) == ["corpus", "clips", "settings", "not_computed", "missing"]
-    assert {"wer", "cer", "cpwer", "sa_wer", "sim", "sim_ref", "mcd_dtw", "mcd_dtw_sl", "speech_iou",
-            "speech_iou_words", "onset_f1", "lip_lag_ms", "lip_corr"} <= set(truth_report["corpus"])  # fmt: skip
+    assert {
+        "wer",
+        "cer",
+        "cpwer",
+        "sa_wer",
+        "sim",
+        "sim_ref",
+        "mcd_dtw",
+        "mcd_dtw_sl",
+        "speech_iou",
+        "speech_iou_words",
+        "onset_f1",
+        "lip_lag_ms",
+        "lip_corr",
+    } <= set(truth_report["corpus"])
     not_computed = truth_report["not_computed"]
     assert not_computed["fd"] == not_computed["kl"] == not_computed["is"] == "no model"
     assert "Synchformer" in not_computed["desync"] and "SyncNet" in not_computed["lse_c"]
@@ -240,8 +253,21 @@ def test_cli_writes_report_table_and_plot(corpus, tmp_path, capsys):
     (generated / f"{rows[1]['id']}.wav").unlink()
     (generated / f"{rows[0]['id']}.wav").write_bytes(b"not a wav")
     report_path, plot = tmp_path / "report.json", tmp_path / "report.png"
-    code = main(["evaluate", "--generated", str(generated), "--manifest", str(out / "manifest.jsonl"),
-                 "--metrics", "sync,onset", "--out", str(report_path), "--plot", str(plot)])  # fmt: skip
+    code = main(
+        [
+            "evaluate",
+            "--generated",
+            str(generated),
+            "--manifest",
+            str(out / "manifest.jsonl"),
+            "--metrics",
+            "sync,onset",
+            "--out",
+            str(report_path),
+            "--plot",
+            str(plot),
+        ]
+    )
     printed = capsys.readouterr().out
     assert code == 0
     report = json.loads(report_path.read_text())
@@ -324,30 +350,57 @@ def _tiny_whisper(folder: Path) -> Path:
     )
 
     folder.mkdir(parents=True)
-    specials = ["<|endoftext|>", "<|startoftranscript|>", "<|en|>", "<|transcribe|>", "<|translate|>",
-                "<|notimestamps|>", "<|startofprev|>", "<|nocaptions|>"]  # fmt: skip
+    specials = [
+        "<|endoftext|>",
+        "<|startoftranscript|>",
+        "<|en|>",
+        "<|transcribe|>",
+        "<|translate|>",
+        "<|notimestamps|>",
+        "<|startofprev|>",
+        "<|nocaptions|>",
+    ]
     vocab = {c: i for i, c in enumerate([chr(c) for c in range(33, 127)] + ["\u0120"])}
     vocab.update({s: len(vocab) + k for k, s in enumerate(specials)})
     (folder / "vocab.json").write_text(json.dumps(vocab))
     (folder / "merges.txt").write_text("#version: 0.2\n")
     end = "<|endoftext|>"
-    tokenizer = WhisperTokenizer(str(folder / "vocab.json"), str(folder / "merges.txt"), unk_token=end, bos_token=end,
-                                 eos_token=end, pad_token=end)  # fmt: skip
+    tokenizer = WhisperTokenizer(
+        str(folder / "vocab.json"),
+        str(folder / "merges.txt"),
+        unk_token=end,
+        bos_token=end,
+        eos_token=end,
+        pad_token=end,
+    )
     tokenizer.add_special_tokens({"additional_special_tokens": specials[1:]})
     ids = {s: vocab[s] for s in specials}
     config = WhisperConfig(
-        vocab_size=len(vocab), d_model=16, encoder_layers=1, decoder_layers=1, encoder_attention_heads=2,
-        decoder_attention_heads=2, encoder_ffn_dim=32, decoder_ffn_dim=32, num_mel_bins=80,
-        decoder_start_token_id=ids["<|startoftranscript|>"], eos_token_id=ids[end], pad_token_id=ids[end],
+        vocab_size=len(vocab),
+        d_model=16,
+        encoder_layers=1,
+        decoder_layers=1,
+        encoder_attention_heads=2,
+        decoder_attention_heads=2,
+        encoder_ffn_dim=32,
+        decoder_ffn_dim=32,
+        num_mel_bins=80,
+        decoder_start_token_id=ids["<|startoftranscript|>"],
+        eos_token_id=ids[end],
+        pad_token_id=ids[end],
         bos_token_id=ids[end],
-    )  # fmt: skip
+    )
     torch.manual_seed(0)
     model = WhisperForConditionalGeneration(config)
     model.generation_config = GenerationConfig(
-        decoder_start_token_id=ids["<|startoftranscript|>"], eos_token_id=ids[end], pad_token_id=ids[end],
-        lang_to_id={"<|en|>": ids["<|en|>"]}, is_multilingual=True, no_timestamps_token_id=ids["<|notimestamps|>"],
+        decoder_start_token_id=ids["<|startoftranscript|>"],
+        eos_token_id=ids[end],
+        pad_token_id=ids[end],
+        lang_to_id={"<|en|>": ids["<|en|>"]},
+        is_multilingual=True,
+        no_timestamps_token_id=ids["<|notimestamps|>"],
         task_to_id={"transcribe": ids["<|transcribe|>"], "translate": ids["<|translate|>"]},
-    )  # fmt: skip
+    )
     model.save_pretrained(folder)
     WhisperProcessor(WhisperFeatureExtractor(feature_size=80), tokenizer).save_pretrained(folder)
     return folder
@@ -359,11 +412,22 @@ def _tiny_wavlm(folder: Path) -> Path:
 
     torch.manual_seed(0)
     config = WavLMConfig(
-        hidden_size=16, num_hidden_layers=1, num_attention_heads=2, intermediate_size=32, conv_dim=(16, 16),
-        conv_stride=(5, 4), conv_kernel=(10, 8), num_conv_pos_embeddings=16, num_conv_pos_embedding_groups=2,
-        tdnn_dim=(16, 16), tdnn_kernel=(3, 1), tdnn_dilation=(1, 1), xvector_output_dim=8, num_buckets=32,
+        hidden_size=16,
+        num_hidden_layers=1,
+        num_attention_heads=2,
+        intermediate_size=32,
+        conv_dim=(16, 16),
+        conv_stride=(5, 4),
+        conv_kernel=(10, 8),
+        num_conv_pos_embeddings=16,
+        num_conv_pos_embedding_groups=2,
+        tdnn_dim=(16, 16),
+        tdnn_kernel=(3, 1),
+        tdnn_dilation=(1, 1),
+        xvector_output_dim=8,
+        num_buckets=32,
         max_bucket_distance=64,
-    )  # fmt: skip
+    )
     WavLMForXVector(config).save_pretrained(folder)
     Wav2Vec2FeatureExtractor(feature_size=1, sampling_rate=16000, return_attention_mask=True).save_pretrained(folder)
     return folder
@@ -374,8 +438,15 @@ def _tiny_audio_classifier(folder: Path) -> Path:
     from transformers import ASTConfig, ASTFeatureExtractor, ASTForAudioClassification
 
     torch.manual_seed(0)
-    config = ASTConfig(hidden_size=16, num_hidden_layers=1, num_attention_heads=2, intermediate_size=32,
-                       num_mel_bins=32, max_length=100, num_labels=5)  # fmt: skip
+    config = ASTConfig(
+        hidden_size=16,
+        num_hidden_layers=1,
+        num_attention_heads=2,
+        intermediate_size=32,
+        num_mel_bins=32,
+        max_length=100,
+        num_labels=5,
+    )
     ASTForAudioClassification(config).save_pretrained(folder)
     ASTFeatureExtractor(num_mel_bins=32, max_length=100).save_pretrained(folder)
     return folder
@@ -403,9 +474,25 @@ def test_whisper_wavlm_and_audio_classifier_from_local_folders(corpus, tmp_path,
     for row in rows[:2]:
         shutil.copy(out / row["mix_wav"], generated / f"{row['id']}.wav")
     report_path = tmp_path / "report.json"
-    code = main(["evaluate", "--generated", str(generated), "--manifest", str(out / "manifest.jsonl"),
-                 "--metrics", "wer,sim,dist", "--asr", f"whisper:{whisper}", "--speaker-encoder", f"wavlm:{wavlm}",
-                 "--audio-model", str(classifier), "--out", str(report_path)])  # fmt: skip
+    code = main(
+        [
+            "evaluate",
+            "--generated",
+            str(generated),
+            "--manifest",
+            str(out / "manifest.jsonl"),
+            "--metrics",
+            "wer,sim,dist",
+            "--asr",
+            f"whisper:{whisper}",
+            "--speaker-encoder",
+            f"wavlm:{wavlm}",
+            "--audio-model",
+            str(classifier),
+            "--out",
+            str(report_path),
+        ]
+    )
     assert code == 0, capsys.readouterr().err
     report = json.loads(report_path.read_text())
     assert report["settings"]["asr"] == "whisper:whisper" and report["settings"]["speaker_encoder"] == "wavlm:wavlm"
@@ -425,8 +512,13 @@ def test_released_gt_schema_rows(corpus, backends, tmp_path):
     wav = tmp_path / "truth" / f"{row['id']}.wav"
     wav.parent.mkdir()
     shutil.copy(out / row["mix_wav"], wav)
-    released = {"wav": str(wav), "trans": row["trans_cap"], "dur": row["dur"], "dataset": "grid",
-                "ref_wav": [[str(out / row["speakers"][0]["ref_wav"]), 0.0, 2.0]]}  # fmt: skip
+    released = {
+        "wav": str(wav),
+        "trans": row["trans_cap"],
+        "dur": row["dur"],
+        "dataset": "grid",
+        "ref_wav": [[str(out / row["speakers"][0]["ref_wav"]), 0.0, 2.0]],
+    }
     generated = tmp_path / "generated"
     generated.mkdir()
     shutil.copy(wav, generated / wav.name)

@@ -84,9 +84,20 @@ def test_batch_size_changes_the_passes_not_the_features(pipe, video, calls):
 def test_dub_command_reuses_its_feature_cache(video, tmp_path, capfd):
     from cinedub_diffusers.cli import main
 
-    argv = ["dub", "--model", "tiny-random",
-            str(video), "--transcript", TRANSCRIPT, "--steps", "1", "--feature-batch-size", "3",
-            "--feature-cache", str(tmp_path / "features")]  # fmt: skip
+    argv = [
+        "dub",
+        "--model",
+        "tiny-random",
+        str(video),
+        "--transcript",
+        TRANSCRIPT,
+        "--steps",
+        "1",
+        "--feature-batch-size",
+        "3",
+        "--feature-cache",
+        str(tmp_path / "features"),
+    ]
     assert main([*argv, "--out", str(tmp_path / "a")]) == 0, capfd.readouterr().err
     assert len(list((tmp_path / "features").glob("*.safetensors"))) == 1
     assert main([*argv, "--out", str(tmp_path / "b")]) == 0, capfd.readouterr().err

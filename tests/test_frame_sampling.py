@@ -50,9 +50,15 @@ def frame_index(image: np.ndarray) -> int:
 
 
 def write_video(
-    path: Path, fps: float, seconds: float, start: float = 0.0, vfr: bool = False, audio: bool = False,
-    jitter: int | None = None, clock: int = 90000,
-) -> Path:  # fmt: skip
+    path: Path,
+    fps: float,
+    seconds: float,
+    start: float = 0.0,
+    vfr: bool = False,
+    audio: bool = False,
+    jitter: int | None = None,
+    clock: int = 90000,
+) -> Path:
     """H.264 in mp4/mkv (by suffix): frame k at `start` + k / fps (with `vfr`, intervals alternating 0.5 and 1.5
     periods; with `jitter` (a seed), random intervals of 0.3 to 2 periods on a 1/`clock` s clock), and with `audio`, a
     silent AAC track from 0."""

@@ -296,8 +296,9 @@ def test_read_frame_windows_take_the_whole_video_readers_frames(tmp_path):
 def test_a_long_video_through_the_long_form_pipeline(pipe, tmp_path, monkeypatch):
     starts = []  # what each window's conditions are embedded with (the real method runs)
     embed = pipe.transformer.embed_conditions
-    monkeypatch.setattr(pipe.transformer, "embed_conditions",
-                        lambda **kw: starts.extend(kw["seconds_start"].tolist()) or embed(**kw))  # fmt: skip
+    monkeypatch.setattr(
+        pipe.transformer, "embed_conditions", lambda **kw: starts.extend(kw["seconds_start"].tolist()) or embed(**kw)
+    )
     video = str(make_test_video(tmp_path / "long.mp4", seconds=21.0, size=(64, 36), audio=False))
     segments = [
         {"text": "Hello there.", "start": 1.0, "end": 3.0, "speaker": "A"},
@@ -350,8 +351,14 @@ def test_from_pipe_keeps_each_components_dtype(pipe):
 
 
 def test_seconds_start_is_a_condition_and_zero_by_default(pipe):
-    features = {"clip_embeds": [torch.ones(16, 32)], "sync_embeds": [torch.ones(48, 24)], "audio_prompt": "a drum",
-                "duration": 2.0, "num_inference_steps": 2, "output_type": "latent"}  # fmt: skip
+    features = {
+        "clip_embeds": [torch.ones(16, 32)],
+        "sync_embeds": [torch.ones(48, 24)],
+        "audio_prompt": "a drum",
+        "duration": 2.0,
+        "num_inference_steps": 2,
+        "output_type": "latent",
+    }
     run = [pipe(**features, seconds_start=s, generator=torch.Generator().manual_seed(0)).audios for s in (None, 0, 30)]
     assert torch.equal(run[0], run[1]) and not torch.allclose(run[0], run[2])
     with pytest.raises(ValueError, match="`seconds_start` must be seconds >= 0"):

@@ -40,9 +40,22 @@ def scene(tmp_path_factory) -> Path:
 
 
 def test_a_25_s_video_end_to_end(scene, tmp_path, capsys):
-    argv = ["dub", str(scene / "scene.mp4"), "--transcript-file", str(scene / "scene.srt"), "--model", "tiny-random",
-            "--steps", "2", "--speaker-descriptions", "ANNA=a woman with a low voice", "--window-batch", "2",
-            "--out", str(tmp_path)]  # fmt: skip
+    argv = [
+        "dub",
+        str(scene / "scene.mp4"),
+        "--transcript-file",
+        str(scene / "scene.srt"),
+        "--model",
+        "tiny-random",
+        "--steps",
+        "2",
+        "--speaker-descriptions",
+        "ANNA=a woman with a low voice",
+        "--window-batch",
+        "2",
+        "--out",
+        str(tmp_path),
+    ]
     assert main(argv) == 0, capsys.readouterr().err
     wav, rate = sf.read(tmp_path / "scene.wav")
     assert rate == 16000 and len(wav) == 25 * 16000  # the video's length, exactly
@@ -62,17 +75,30 @@ def test_a_25_s_video_end_to_end(scene, tmp_path, capsys):
         (["--transcript-file", "{scene}/scene.srt", "--speaker-descriptions", "Zoe=x"], "Zoe speak(s) no segment"),
         (["--transcript-file", "{scene}/scene.srt", "--max-window-seconds", "12"], "generates 10 s at a time"),
         (["--transcript-file", "{scene}/scene.srt", "--overlap-seconds", "4"], "VIDEO: --overlap-seconds must be"),
-        (["--transcript", "A man says: <S>" + "word " * 40 + "<E>", "--max-window-seconds", "6"],
-         "a window holds segments of at most"),
-        (["--transcript", "A man says: <S>Hello.<E>", "--words-per-second", "0"],
-         "--words-per-second must be positive"),
-        (["--transcript", "A man says: <S>" + "word " * 15 + "<E>", "--words-per-second", "1"],
-         "a window holds segments of at most"),  # 15 s of speech at 1 word/s: the rate reaches the planner
+        (
+            ["--transcript", "A man says: <S>" + "word " * 40 + "<E>", "--max-window-seconds", "6"],
+            "a window holds segments of at most",
+        ),
+        (
+            ["--transcript", "A man says: <S>Hello.<E>", "--words-per-second", "0"],
+            "--words-per-second must be positive",
+        ),
+        (
+            ["--transcript", "A man says: <S>" + "word " * 15 + "<E>", "--words-per-second", "1"],
+            "a window holds segments of at most",
+        ),  # 15 s of speech at 1 word/s: the rate reaches the planner
     ],
-)  # fmt: skip
+)
 def test_long_video_errors_come_before_the_model(scene, tmp_path, capsys, extra, message):
-    argv = ["dub", "--model", "tiny-random", str(scene / "scene.mp4"), "--out", str(tmp_path),
-            *[e.replace("{scene}", str(scene)) for e in extra]]  # fmt: skip
+    argv = [
+        "dub",
+        "--model",
+        "tiny-random",
+        str(scene / "scene.mp4"),
+        "--out",
+        str(tmp_path),
+        *[e.replace("{scene}", str(scene)) for e in extra],
+    ]
     assert main(argv) == 1
     err = capsys.readouterr().err
     assert "random weights" not in err and len(err.splitlines()) == 1 and message in err, err
@@ -82,8 +108,19 @@ def test_subtitles_with_precomputed_features_are_refused(scene, tmp_path, capsys
     make_test_video(tmp_path / "short.mp4", seconds=4.0, size=(64, 36))
     np.save(tmp_path / "clip.npy", np.zeros((32, 32), np.float32))
     np.save(tmp_path / "sync.npy", np.zeros((96, 24), np.float32))
-    argv = ["dub", "--model", "tiny-random",
-            str(tmp_path / "short.mp4"), "--transcript-file", str(scene / "scene.srt"), "--out", str(tmp_path),
-            "--clip-features", str(tmp_path / "clip.npy"), "--sync-features", str(tmp_path / "sync.npy")]  # fmt: skip
+    argv = [
+        "dub",
+        "--model",
+        "tiny-random",
+        str(tmp_path / "short.mp4"),
+        "--transcript-file",
+        str(scene / "scene.srt"),
+        "--out",
+        str(tmp_path),
+        "--clip-features",
+        str(tmp_path / "clip.npy"),
+        "--sync-features",
+        str(tmp_path / "sync.npy"),
+    ]
     assert main(argv) == 1
     assert "--transcript-file: long-video options need the video's frames" in capsys.readouterr().err

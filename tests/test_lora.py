@@ -43,8 +43,14 @@ def _pipe() -> CineDubPipeline:
 
 
 def _run(pipe, video, transcript=TRANSCRIPT, **kwargs) -> torch.Tensor:
-    return pipe(video=str(video), transcript=transcript, num_inference_steps=2, output_type="pt",
-                generator=torch.Generator().manual_seed(0), **kwargs).audios  # fmt: skip
+    return pipe(
+        video=str(video),
+        transcript=transcript,
+        num_inference_steps=2,
+        output_type="pt",
+        generator=torch.Generator().manual_seed(0),
+        **kwargs,
+    ).audios
 
 
 def _add_lora(pipe, name="default", rank=4, alpha=8.0, seed=1, targets=TARGETS, **config) -> None:
@@ -94,8 +100,11 @@ def saved_lora(tmp_path_factory, video):
 def test_save_then_load_gives_identical_outputs_and_alpha(saved_lora, base_output, video):
     folder, expected = saved_lora
     assert not _close(expected, base_output, 1e-3)  # the adapter does something
-    for source, kwargs in ((folder, {}), (folder / "pytorch_lora_weights.safetensors", {}),
-                           (str(folder), {"weight_name": "pytorch_lora_weights.safetensors"})):  # fmt: skip
+    for source, kwargs in (
+        (folder, {}),
+        (folder / "pytorch_lora_weights.safetensors", {}),
+        (str(folder), {"weight_name": "pytorch_lora_weights.safetensors"}),
+    ):
         pipe = _pipe()
         pipe.load_lora_weights(source, adapter_name="speaker", **kwargs)
         assert pipe.get_active_adapters() == ["speaker"]
@@ -108,8 +117,9 @@ def test_without_the_peft_metadata_alpha_is_lost(tmp_path, saved_lora, video):
     """Why the metadata matters: the same layers saved without it reload with lora_alpha = rank."""
     folder, expected = saved_lora
     layers = safetensors.torch.load_file(folder / "pytorch_lora_weights.safetensors")
-    CineDubPipeline.save_lora_weights(tmp_path, transformer_lora_layers={
-        k.removeprefix("transformer."): v for k, v in layers.items()})  # fmt: skip
+    CineDubPipeline.save_lora_weights(
+        tmp_path, transformer_lora_layers={k.removeprefix("transformer."): v for k, v in layers.items()}
+    )
     pipe = _pipe()
     pipe.load_lora_weights(tmp_path)
     assert pipe.transformer.peft_config["default_0"].lora_alpha == 4
@@ -201,8 +211,10 @@ def test_meta_tokens_round_trip_and_are_restored_on_unload(tmp_path, base_output
     _add_lora(trained)
     token = torch.randn_like(trained.transformer.condition_embedder.transcript_meta_token)
     _save(trained, tmp_path / "lora", meta_tokens={META: token})
-    assert sorted(p.name for p in (tmp_path / "lora").iterdir()) == [META_TOKENS_WEIGHT_NAME,
-                                                                     "pytorch_lora_weights.safetensors"]  # fmt: skip
+    assert sorted(p.name for p in (tmp_path / "lora").iterdir()) == [
+        META_TOKENS_WEIGHT_NAME,
+        "pytorch_lora_weights.safetensors",
+    ]
     pipe = _pipe()
     original = pipe.transformer.condition_embedder.transcript_meta_token.detach().clone()
     pipe.load_lora_weights(tmp_path / "lora")
@@ -216,8 +228,9 @@ def test_meta_tokens_round_trip_and_are_restored_on_unload(tmp_path, base_output
     assert torch.equal(_run(pipe, video), base_output)
     # they belong to the adapter that brought them: deleting another adapter keeps them, deleting it restores
     pipe.load_lora_weights(tmp_path / "lora", adapter_name="tokens")
-    pipe.load_lora_weights(tmp_path / "lora" / "pytorch_lora_weights.safetensors", adapter_name="plain",
-                           load_meta_tokens=False)  # fmt: skip
+    pipe.load_lora_weights(
+        tmp_path / "lora" / "pytorch_lora_weights.safetensors", adapter_name="plain", load_meta_tokens=False
+    )
     pipe.delete_adapters("plain")
     assert torch.equal(pipe.transformer.condition_embedder.transcript_meta_token, token)
     pipe.delete_adapters(["tokens"])
@@ -236,8 +249,11 @@ def test_meta_tokens_round_trip_and_are_restored_on_unload(tmp_path, base_output
 
 def test_unknown_target_names_fail_clearly():
     transformer = _pipe().transformer
-    assert check_target_modules(transformer, ["to_q", "self_attn.to_v", "to_out.0"]) == ["to_q", "self_attn.to_v",
-                                                                                         "to_out.0"]  # fmt: skip
+    assert check_target_modules(transformer, ["to_q", "self_attn.to_v", "to_out.0"]) == [
+        "to_q",
+        "self_attn.to_v",
+        "to_out.0",
+    ]
     with pytest.raises(ValueError, match=r"target modules \['to_qq', 'attn.q'\] match no linear layer") as error:
         check_target_modules(transformer, ["to_q", "to_qq", "attn.q"])
     assert "to_out.0" in str(error.value)
@@ -279,8 +295,15 @@ def test_missing_paths_and_hub_ids(tmp_path):
 def test_lora_card_snippet_runs(tmp_path, saved_lora, video):
     folder, expected = saved_lora
     _pipe().save_pretrained(tmp_path / "base")
-    card = model_card.lora_model_card(base_model=str(tmp_path / "base"), hyperparameters={}, num_train_rows=1,
-                                      num_steps=1, rank=4, lora_alpha=16, target_modules=TARGETS)  # fmt: skip
+    card = model_card.lora_model_card(
+        base_model=str(tmp_path / "base"),
+        hyperparameters={},
+        num_train_rows=1,
+        num_steps=1,
+        rank=4,
+        lora_alpha=16,
+        target_modules=TARGETS,
+    )
     code = re.search(r"```python\n(.*?)```", card, re.S).group(1)
     code = code.replace(model_card.MODEL_PATH, str(folder)).replace(model_card.VIDEO_PATH, str(video))
     scope: dict = {}
@@ -291,23 +314,60 @@ def test_lora_card_snippet_runs(tmp_path, saved_lora, video):
 def test_cli_lora_changes_the_output_and_weight_zero_does_not(tmp_path, saved_lora, video, capfd):
     folder, _ = saved_lora
     outputs = {}
-    for name, extra in (("base", []), ("lora", ["--lora", str(folder)]), ("zero", ["--lora", f"{folder}:0"]),
-                        ("two", ["--lora", f"{folder}:0.5", "--lora", f"{folder}:0.5"])):  # fmt: skip
-        argv = ["dub", "--model", "tiny-random", str(video), "--transcript", TRANSCRIPT, "--steps", "2",
-                "--out", str(tmp_path / name), *extra]  # fmt: skip
+    for name, extra in (
+        ("base", []),
+        ("lora", ["--lora", str(folder)]),
+        ("zero", ["--lora", f"{folder}:0"]),
+        ("two", ["--lora", f"{folder}:0.5", "--lora", f"{folder}:0.5"]),
+    ):
+        argv = [
+            "dub",
+            "--model",
+            "tiny-random",
+            str(video),
+            "--transcript",
+            TRANSCRIPT,
+            "--steps",
+            "2",
+            "--out",
+            str(tmp_path / name),
+            *extra,
+        ]
         assert main(argv) == 0, capfd.readouterr().err
         outputs[name] = sf.read(tmp_path / name / "clip.wav")[0]
     assert np.array_equal(outputs["zero"], outputs["base"])
     assert np.abs(outputs["lora"] - outputs["base"]).max() > 1e-2
     assert np.abs(outputs["two"] - outputs["lora"]).max() < 1e-3  # two halves of one adapter make the whole
-    argv = ["dub", "--model", "tiny-random",
-            str(video), "--transcript", TRANSCRIPT, "--out", str(tmp_path / "x"), "--lora", str(tmp_path)]  # fmt: skip
+    argv = [
+        "dub",
+        "--model",
+        "tiny-random",
+        str(video),
+        "--transcript",
+        TRANSCRIPT,
+        "--out",
+        str(tmp_path / "x"),
+        "--lora",
+        str(tmp_path),
+    ]
     assert main(argv) == 1 and "no pytorch_lora_weights.safetensors" in capfd.readouterr().err
     requests = tmp_path / "requests.jsonl"  # batch takes --lora too
-    requests.write_text(json.dumps({"video_path": str(video), "trans_cap": TRANSCRIPT, "text_prompt": "clean speech",
-                                    "id": "row"}) + "\n")  # fmt: skip
-    argv = ["batch", "--model", "tiny-random",
-            str(requests), "--out", str(tmp_path / "batch"), "--steps", "2", "--lora", str(folder)]  # fmt: skip
+    requests.write_text(
+        json.dumps({"video_path": str(video), "trans_cap": TRANSCRIPT, "text_prompt": "clean speech", "id": "row"})
+        + "\n"
+    )
+    argv = [
+        "batch",
+        "--model",
+        "tiny-random",
+        str(requests),
+        "--out",
+        str(tmp_path / "batch"),
+        "--steps",
+        "2",
+        "--lora",
+        str(folder),
+    ]
     assert main(argv) == 0, capfd.readouterr().err
     assert np.array_equal(sf.read(tmp_path / "batch" / "row.wav")[0], outputs["lora"])
 

@@ -16,10 +16,25 @@ from cinedub_diffusers.model_card import (
 )
 from cinedub_diffusers.testing import make_test_video, tiny_pipeline
 
-HYPERPARAMETERS = {"learning_rate": 1e-4, "train_batch_size": 2, "output_dir": "out", "hub_token": "hf_SECRET",
-                   "target_modules": ["to_q", "to_v"], "report_to": None}  # fmt: skip
-COMPONENTS = ["audio_text_encoder", "audio_tokenizer", "image_encoder", "scheduler", "text_encoder", "tokenizer",
-              "transformer", "vae", "video_encoder"]  # fmt: skip
+HYPERPARAMETERS = {
+    "learning_rate": 1e-4,
+    "train_batch_size": 2,
+    "output_dir": "out",
+    "hub_token": "hf_SECRET",
+    "target_modules": ["to_q", "to_v"],
+    "report_to": None,
+}
+COMPONENTS = [
+    "audio_text_encoder",
+    "audio_tokenizer",
+    "image_encoder",
+    "scheduler",
+    "text_encoder",
+    "tokenizer",
+    "transformer",
+    "vae",
+    "video_encoder",
+]
 
 
 def _cards() -> dict[str, str]:
@@ -89,9 +104,12 @@ def test_resaving_keeps_the_card_and_its_tags(tmp_path):
 def test_fused_card_merges_tags_and_datasets_once():
     cards = _cards()
     text = fused_model_card(
-        base_model=None, base_card=cards["trained"], lora_cards=[cards["lora"], cards["lora"], None],
-        loras=[("speaker_a", 1.0), ("speaker_b", 0.5)], components=COMPONENTS,
-    )  # fmt: skip
+        base_model=None,
+        base_card=cards["trained"],
+        lora_cards=[cards["lora"], cards["lora"], None],
+        loras=[("speaker_a", 1.0), ("speaker_b", 0.5)],
+        components=COMPONENTS,
+    )
     data = ModelCard(text).data.to_dict()
     tags = data["tags"]
     assert len(tags) == len(set(tags)) and {"lora", "lora-fused", "stage-linguistic"} <= set(tags)

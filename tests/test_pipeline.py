@@ -66,12 +66,17 @@ def test_seeded_generator_follows_the_released_rng_order(pipe, golden, golden_me
     for i, length in enumerate(out.audio_lengths):
         audio = out.audios[i, :, :length]
         assert not out.audios[i, :, length:].any()  # zero after the row's clip
-        assert_parity(f"sampleB.audio_decoded[{i}]", audio, golden["sampleB.audio_decoded"][i, :, : audio.shape[-1]],
-                      tol=SAMPLING_TOL)  # fmt: skip
+        assert_parity(
+            f"sampleB.audio_decoded[{i}]",
+            audio,
+            golden["sampleB.audio_decoded"][i, :, : audio.shape[-1]],
+            tol=SAMPLING_TOL,
+        )
 
 
-@pytest.mark.parametrize("scheduler_cls", [CosineDPMSolverMultistepScheduler, DDPMScheduler, DDIMScheduler,
-                                           EDMDPMSolverMultistepScheduler])  # fmt: skip
+@pytest.mark.parametrize(
+    "scheduler_cls", [CosineDPMSolverMultistepScheduler, DDPMScheduler, DDIMScheduler, EDMDPMSolverMultistepScheduler]
+)
 def test_schedulers_swap_in_with_from_config(converted, golden, golden_meta, scheduler_cls):
     transformer, vae = converted
     released = CosineDPMSolverMultistepScheduler(**released_scheduler_config())
@@ -92,10 +97,17 @@ def test_rows_with_and_without_a_reference_each_get_what_they_get_alone(pipe, go
     mixed = pipe(**request, reference_audio=[waves[0], None, waves[2]], latents=noise, output_type="latent").audios
 
     def alone(i, reference):
-        single = {k: (v[i : i + 1] if isinstance(v, torch.Tensor) else [v[i]]) if isinstance(v, list | torch.Tensor)
-                  else v for k, v in request.items()}  # fmt: skip
-        return pipe(**single, reference_audio=reference, latents=noise[i : i + 1], output_type="latent",
-                    generator=torch.Generator().manual_seed(0)).audios[0]  # fmt: skip
+        single = {
+            k: (v[i : i + 1] if isinstance(v, torch.Tensor) else [v[i]]) if isinstance(v, list | torch.Tensor) else v
+            for k, v in request.items()
+        }
+        return pipe(
+            **single,
+            reference_audio=reference,
+            latents=noise[i : i + 1],
+            output_type="latent",
+            generator=torch.Generator().manual_seed(0),
+        ).audios[0]
 
     # the VAE noise of a reference depends on the draw; compare rows without one exactly, with one in structure
     torch.testing.assert_close(mixed[1], alone(1, None), rtol=1e-4, atol=1e-4)
@@ -145,10 +157,12 @@ def test_converted_folder_loads_as_a_pipeline(tmp_path, golden, golden_meta):
     from cinedub_diffusers.conversion import convert
 
     folder = convert(
-        checkpoint=FIXTURES / "official_tiny.ckpt", model_config=FIXTURES / "model_config.json", output=tmp_path / "m",
+        checkpoint=FIXTURES / "official_tiny.ckpt",
+        model_config=FIXTURES / "model_config.json",
+        output=tmp_path / "m",
         text_encoder=str(FIXTURES / "weights/google/t5gemma-ml-ml-ul2"),
         audio_text_encoder=str(FIXTURES / "weights/google/flan-t5-base"),
-    )  # fmt: skip
+    )
     pipe = CineDubPipeline.from_pretrained(folder)
     assert type(pipe.scheduler).__name__ == "CosineDPMSolverMultistepScheduler"
     assert pipe.text_encoder is not None and pipe.audio_tokenizer is not None
@@ -168,13 +182,22 @@ def test_text_encoders_reproduce_the_recorded_t5_states(converted, golden, golde
     path = FIXTURES / "weights/google/flan-t5-base"
     encoder = T5EncoderModel.from_pretrained(path, dtype=torch.float16)
     transformer, vae = converted
-    pipe = CineDubPipeline(vae=vae, transformer=transformer, scheduler=ode_sampler(),
-                           audio_text_encoder=encoder, audio_tokenizer=AutoTokenizer.from_pretrained(path))  # fmt: skip
+    pipe = CineDubPipeline(
+        vae=vae,
+        transformer=transformer,
+        scheduler=ode_sampler(),
+        audio_text_encoder=encoder,
+        audio_tokenizer=AutoTokenizer.from_pretrained(path),
+    )
     prompts = [None if r["text_prompt"] == "clean speech" else r["text_prompt"] for r in golden_meta["metadata"]["A"]]
     embeds, mask = pipe.encode_audio_prompt(prompts, torch.device("cpu"))
     assert torch.equal(mask[[0, 2]], golden["condA.t5.attention_mask"]) and not mask[1].any()
-    assert_parity("condA.t5.last_hidden_state (fp16 CPU)", embeds[[0, 2]],
-                  golden["condA.t5.last_hidden_state_fp16_as_fp32"], tol=5e-3)  # fmt: skip
+    assert_parity(
+        "condA.t5.last_hidden_state (fp16 CPU)",
+        embeds[[0, 2]],
+        golden["condA.t5.last_hidden_state_fp16_as_fp32"],
+        tol=5e-3,
+    )
 
 
 def test_transcript_tokenizer_and_bf16_encoder_reproduce_the_released_states(tmp_path, golden, golden_meta):
@@ -183,18 +206,21 @@ def test_transcript_tokenizer_and_bf16_encoder_reproduce_the_released_states(tmp
     from cinedub_diffusers.conversion import convert
 
     folder = convert(
-        checkpoint=FIXTURES / "official_tiny.ckpt", model_config=FIXTURES / "model_config.json", output=tmp_path / "m",
+        checkpoint=FIXTURES / "official_tiny.ckpt",
+        model_config=FIXTURES / "model_config.json",
+        output=tmp_path / "m",
         text_encoder=str(FIXTURES / "weights/google/t5gemma-ml-ml-ul2"),
         audio_text_encoder=str(FIXTURES / "weights/google/flan-t5-base"),
-    )  # fmt: skip
+    )
     # as released: the encoder *loaded* in bfloat16 (transformers keeps its fp32-only modules; a cast would not)
     pipe = CineDubPipeline.from_pretrained(
         folder, torch_dtype={"text_encoder": torch.bfloat16, "default": torch.float32}
     )
     assert pipe.text_encoder.dtype == torch.bfloat16 and pipe.transformer.dtype == torch.float32
     transcripts = [None if r["trans_cap"] == "none_speech" else r["trans_cap"] for r in golden_meta["metadata"]["A"]]
-    tokens = pipe.tokenizer([t for t in transcripts if t], truncation=True, max_length=20, padding="max_length",
-                            return_tensors="pt")  # fmt: skip
+    tokens = pipe.tokenizer(
+        [t for t in transcripts if t], truncation=True, max_length=20, padding="max_length", return_tensors="pt"
+    )
     assert torch.equal(tokens.input_ids, golden["condA.gemma.input_ids"])
     embeds, mask = pipe.encode_transcript(transcripts, torch.device("cpu"))
     assert torch.equal(mask[1:], golden["condA.gemma.attention_mask"])
@@ -203,10 +229,13 @@ def test_transcript_tokenizer_and_bf16_encoder_reproduce_the_released_states(tmp
     )
     with torch.no_grad():
         conditions = pipe.transformer.embed_conditions(
-            transcript_embeds=embeds, transcript_attention_mask=mask, transcript_is_null=torch.tensor(TRANSCRIPT_NULL),
+            transcript_embeds=embeds,
+            transcript_attention_mask=mask,
+            transcript_is_null=torch.tensor(TRANSCRIPT_NULL),
             clip_embeds=[golden[f"inputs.clip_raw.{i}"] for i in range(3)],
-            sync_embeds=[golden[f"inputs.sync_raw.{i}"] for i in range(3)], seconds_total=torch.ones(3),
-        )  # fmt: skip
+            sync_embeds=[golden[f"inputs.sync_raw.{i}"] for i in range(3)],
+            seconds_total=torch.ones(3),
+        )
     assert_parity(
         "condA.trans_cap (tokenizer + bf16 encoder)", conditions.transcript_context, golden["condA.trans_cap"]
     )

@@ -21,9 +21,14 @@ def scene(tmp_path_factory):
 
 
 @pytest.mark.parametrize(
-    "kwargs", [dict(audio_prompt="A dog barks twice."), dict(transcript=TRANSCRIPT),
-               dict(transcript=TRANSCRIPT, audio_prompt="Rain on a tin roof.")], ids=["v2a", "v2s", "v2sa"],
-)  # fmt: skip
+    "kwargs",
+    [
+        dict(audio_prompt="A dog barks twice."),
+        dict(transcript=TRANSCRIPT),
+        dict(transcript=TRANSCRIPT, audio_prompt="Rain on a tin roof."),
+    ],
+    ids=["v2a", "v2s", "v2sa"],
+)
 def test_every_task_gives_audio_of_the_clips_length(pipe, scene, kwargs):
     out = pipe(video=scene, num_inference_steps=3, generator=torch.Generator().manual_seed(0), **kwargs)
     assert out.audios.shape == (1, 1, 48000) and out.sample_rate == 16000  # 3 s of the 10 s window
@@ -33,8 +38,10 @@ def test_every_task_gives_audio_of_the_clips_length(pipe, scene, kwargs):
 
 
 def test_one_and_two_reference_speakers(pipe, scene, tmp_path):
-    voices = [str(write_wav(tmp_path / f"{n}.wav", 0.3 * np.random.default_rng(i).standard_normal(40000)))
-              for i, n in enumerate("ab")]  # fmt: skip
+    voices = [
+        str(write_wav(tmp_path / f"{n}.wav", 0.3 * np.random.default_rng(i).standard_normal(40000)))
+        for i, n in enumerate("ab")
+    ]
     one = pipe(video=scene, transcript=TRANSCRIPT, reference_audio=voices[0], num_inference_steps=2)
     two = pipe(video=scene, transcript=TRANSCRIPT, reference_audio=voices, num_inference_steps=2)
     assert one.audios.shape == two.audios.shape == (1, 1, 48000)
@@ -43,9 +50,14 @@ def test_one_and_two_reference_speakers(pipe, scene, tmp_path):
 
 def test_mixed_batch_of_tasks_and_references(pipe, scene, tmp_path):
     voice = str(write_wav(tmp_path / "v.wav", 0.3 * np.random.default_rng(0).standard_normal(30000)))
-    out = pipe(video=[scene, scene, scene], transcript=[None, TRANSCRIPT, TRANSCRIPT],
-               audio_prompt=["Thunder.", None, "Wind."], reference_audio=[None, voice, [voice, voice]],
-               num_inference_steps=2, output_type="pt")  # fmt: skip
+    out = pipe(
+        video=[scene, scene, scene],
+        transcript=[None, TRANSCRIPT, TRANSCRIPT],
+        audio_prompt=["Thunder.", None, "Wind."],
+        reference_audio=[None, voice, [voice, voice]],
+        num_inference_steps=2,
+        output_type="pt",
+    )
     assert out.audios.shape == (3, 1, 48000) and isinstance(out.audios, torch.Tensor)
     shared = pipe(video=[scene, scene], transcript=TRANSCRIPT, reference_audio=voice, num_inference_steps=1)
     assert shared.audios.shape == (2, 1, 48000)  # one voice for every row
@@ -60,8 +72,9 @@ def test_clip_length_limits(pipe, tmp_path):
     assert out.audios.shape == (1, 1, int(probed_duration(long) * 16000)) == (1, 1, out.audio_lengths[0])
     # an ordinary "10 s" clip: 300 frames at 29.97 fps last 10.01 s (the window plus one source frame is accepted,
     # seconds_total clamped to 10 as released, the output the window's 160000 samples)
-    ntsc = str(make_test_video(tmp_path / "ntsc.mp4", seconds=300 * 1001 / 30000, fps=30000 / 1001, size=(64, 36),
-                               audio=False))  # fmt: skip
+    ntsc = str(
+        make_test_video(tmp_path / "ntsc.mp4", seconds=300 * 1001 / 30000, fps=30000 / 1001, size=(64, 36), audio=False)
+    )
     assert video_duration(ntsc) == 10.01
     out = pipe(video=ntsc, transcript=TRANSCRIPT, num_inference_steps=1)
     assert out.audio_lengths == [160000]
@@ -88,8 +101,19 @@ def test_save_load_and_a_hub_repo_id_from_a_local_cache(pipe, scene, tmp_path):
 def test_cinedub_dub_writes_a_wav_and_a_dubbed_copy(tmp_path):
     video = make_test_video(tmp_path / "scene.mp4", seconds=2.0)
     before = video.read_bytes()
-    args = [shutil.which("cinedub"), "dub", str(video), "--transcript", TRANSCRIPT, "--model", "tiny-random",
-            "--steps", "2", "--out", str(tmp_path / "out")]  # fmt: skip
+    args = [
+        shutil.which("cinedub"),
+        "dub",
+        str(video),
+        "--transcript",
+        TRANSCRIPT,
+        "--model",
+        "tiny-random",
+        "--steps",
+        "2",
+        "--out",
+        str(tmp_path / "out"),
+    ]
     done = subprocess.run(args, capture_output=True, text=True)
     assert done.returncode == 0, done.stderr
     assert "random weights" in done.stderr
@@ -118,8 +142,17 @@ def test_cinedub_batch_runs_released_rows_and_reports_bad_ones(tmp_path):
     rows.append({"video_path": rows[1]["video_path"], "trans_cap": "A man says: <S>Hi.", "text_prompt": "clean speech"})
     requests = manifest.parent / "requests.jsonl"
     requests.write_text("".join(json.dumps(r) + "\n" for r in rows))
-    args = [shutil.which("cinedub"), "batch", "--model", "tiny-random",
-            str(requests), "--out", str(tmp_path / "out"), "--steps", "2"]  # fmt: skip
+    args = [
+        shutil.which("cinedub"),
+        "batch",
+        "--model",
+        "tiny-random",
+        str(requests),
+        "--out",
+        str(tmp_path / "out"),
+        "--steps",
+        "2",
+    ]
     done = subprocess.run(args, capture_output=True, text=True)
     assert done.returncode == 2, done.stderr  # some rows failed
     results = [json.loads(line) for line in (tmp_path / "out" / "results.jsonl").read_text().splitlines()]
@@ -139,8 +172,22 @@ def test_released_mask_range_snapping_matches_the_fixture(golden_meta):
 
 def test_a_failed_dub_writes_nothing(tmp_path):
     video = make_test_video(tmp_path / "scene.mp4", seconds=1.0)
-    bad = subprocess.run([shutil.which("cinedub"), "dub", "--model", "tiny-random",
-                          str(video), "--transcript", "A man: <S>unclosed",
-                          "--steps", "1", "--out", str(tmp_path / "out")], capture_output=True, text=True)  # fmt: skip
+    bad = subprocess.run(
+        [
+            shutil.which("cinedub"),
+            "dub",
+            "--model",
+            "tiny-random",
+            str(video),
+            "--transcript",
+            "A man: <S>unclosed",
+            "--steps",
+            "1",
+            "--out",
+            str(tmp_path / "out"),
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert bad.returncode == 1 and "without a closing <E>" in bad.stderr
     assert not (tmp_path / "out").exists() and sorted(p.name for p in tmp_path.iterdir()) == ["scene.mp4"]

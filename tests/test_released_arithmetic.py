@@ -186,10 +186,20 @@ def model() -> CineDubTransformer1DModel:
     """A small transformer at the released window (80 CLIP frames, 250 latent frames) with visible mask tokens."""
     torch.manual_seed(0)
     model = CineDubTransformer1DModel(
-        in_channels=4, embed_dim=64, num_layers=1, num_attention_heads=1, cond_dim=32, audio_prompt_embed_dim=8,
-        audio_prompt_max_length=4, transcript_embed_dim=8, transcript_max_length=4, clip_embed_dim=32,
-        clip_max_frames=80, sync_embed_dim=12, sample_frames=250,
-    ).eval()  # fmt: skip
+        in_channels=4,
+        embed_dim=64,
+        num_layers=1,
+        num_attention_heads=1,
+        cond_dim=32,
+        audio_prompt_embed_dim=8,
+        audio_prompt_max_length=4,
+        transcript_embed_dim=8,
+        transcript_max_length=4,
+        clip_embed_dim=32,
+        clip_max_frames=80,
+        sync_embed_dim=12,
+        sample_frames=250,
+    ).eval()
     with torch.no_grad():  # zero-initialised: give the mask tokens values a comparison can see
         model.condition_embedder.clip_mask_token.normal_()
         model.condition_embedder.sync_mask_token.normal_()
@@ -220,10 +230,15 @@ def _run(pipe, durations: list[float], **kwargs):
     rows = len(durations)
     cfg = pipe.transformer.config
     return pipe(
-        clip_embeds=[torch.ones(8, cfg.clip_embed_dim)] * rows, sync_embeds=[torch.ones(24, cfg.sync_embed_dim)] * rows,
-        audio_prompt_embeds=torch.zeros(rows, 4, cfg.audio_prompt_embed_dim), task="v2a", duration=durations,
-        guidance_scale=1.0, num_inference_steps=1, **kwargs,
-    )  # fmt: skip
+        clip_embeds=[torch.ones(8, cfg.clip_embed_dim)] * rows,
+        sync_embeds=[torch.ones(24, cfg.sync_embed_dim)] * rows,
+        audio_prompt_embeds=torch.zeros(rows, 4, cfg.audio_prompt_embed_dim),
+        task="v2a",
+        duration=durations,
+        guidance_scale=1.0,
+        num_inference_steps=1,
+        **kwargs,
+    )
 
 
 def _kept_samples(out) -> list[int]:
@@ -338,10 +353,12 @@ def test_seconds_tokens_of_embed_conditions_are_the_released_ones(model):
         conditions = model.embed_conditions(
             clip_embeds=torch.ones(rows, 8, 32), sync_embeds=torch.ones(rows, 24, 12), seconds_total=SECONDS
         )
-        start = released_seconds_tokens([0.0] * rows, embedder.seconds_start_embedder.fourier_weights,
-                                        embedder.seconds_start_embedder.proj)  # fmt: skip
-        total = released_seconds_tokens(SECONDS, embedder.seconds_total_embedder.fourier_weights,
-                                        embedder.seconds_total_embedder.proj)  # fmt: skip
+        start = released_seconds_tokens(
+            [0.0] * rows, embedder.seconds_start_embedder.fourier_weights, embedder.seconds_start_embedder.proj
+        )
+        total = released_seconds_tokens(
+            SECONDS, embedder.seconds_total_embedder.fourier_weights, embedder.seconds_total_embedder.proj
+        )
     assert torch.equal(conditions.audio_context[:, -2:], torch.cat([start, total], dim=1))
     assert torch.equal(conditions.global_embeds, torch.cat([start, total], dim=-1)[:, 0])
 
@@ -350,8 +367,33 @@ def test_seconds_tokens_of_embed_conditions_are_the_released_ones(model):
 # Reference packing
 # ----------------------------------------------------------------------------------------------------------------------
 
-LENGTHS = [1, 639, 640, 641, 12345, 23039, 23040, 23679, 23680, 23681, 23999, 24000, 24001, 24319, 24320, 24321,
-           24960, 31999, 32000, 32001, 40000, 47999, 48000, 48001, 60000]  # fmt: skip
+LENGTHS = [
+    1,
+    639,
+    640,
+    641,
+    12345,
+    23039,
+    23040,
+    23679,
+    23680,
+    23681,
+    23999,
+    24000,
+    24001,
+    24319,
+    24320,
+    24321,
+    24960,
+    31999,
+    32000,
+    32001,
+    40000,
+    47999,
+    48000,
+    48001,
+    60000,
+]
 
 
 def _wave(length: int, seed: int) -> np.ndarray:
@@ -387,8 +429,10 @@ def test_cut_ranges_on_the_grid_take_the_released_samples():
     for k in range(-50, 301, 3):
         start = k / 100  # -0.5 .. 3.0 s: a start before 0 is taken from the first sample
         for end in (start + 0.01, start + 1.5, 5.0):
-            clips = [released_reference_clip(torch.from_numpy(wave), start, end), released_reference_clip(
-                torch.from_numpy(wave[::-1].copy()), 0.25, 2.0)]  # fmt: skip
+            clips = [
+                released_reference_clip(torch.from_numpy(wave), start, end),
+                released_reference_clip(torch.from_numpy(wave[::-1].copy()), 0.25, 2.0),
+            ]
             ours = pack_multi([(wave, start, end), (wave[::-1].copy(), 0.25, 2.0)])
             np.testing.assert_array_equal(ours, released_multi_prompt(clips).numpy(), err_msg=f"{start}, {end}")
 
@@ -451,8 +495,10 @@ def test_a_48khz_stereo_reference_packs_to_the_released_lengths(tmp_path):
     left, right = _wave(71038, 1), _wave(71038, 2)
     sf.write(tmp_path / "a.wav", np.stack([left, right], axis=1), 48000, subtype="FLOAT")
     sf.write(tmp_path / "b.wav", _wave(30000, 3), 16000, subtype="FLOAT")
-    mono = (windowed_sinc(left.astype(np.float64), 48000, SAMPLE_RATE, 23680)
-            + windowed_sinc(right.astype(np.float64), 48000, SAMPLE_RATE, 23680)) / 2  # fmt: skip
+    mono = (
+        windowed_sinc(left.astype(np.float64), 48000, SAMPLE_RATE, 23680)
+        + windowed_sinc(right.astype(np.float64), 48000, SAMPLE_RATE, 23680)
+    ) / 2
     assert len(load_reference(tmp_path / "a.wav")) == 23680
     np.testing.assert_allclose(load_reference(tmp_path / "a.wav"), mono, rtol=0, atol=1e-4)
     packed = pack_multi([str(tmp_path / "a.wav"), str(tmp_path / "b.wav")])
@@ -528,21 +574,22 @@ def one_second_video(tmp_path_factory) -> str:
     return str(make_test_video(folder / "one_second.mp4", seconds=1.0, fps=25, size=(48, 32), audio=False))
 
 
-def test_a_clip_shorter_than_the_window_gets_the_released_feature_lengths(pipe, window_stand_ins, one_second_video,
-                                                                         monkeypatch):  # fmt: skip
+def test_a_clip_shorter_than_the_window_gets_the_released_feature_lengths(
+    pipe, window_stand_ins, one_second_video, monkeypatch
+):
     # 1.00 s: int(1.0 * 8) = 8 CLIP frames; int(1.0 * 25) = 25 frames at 25/s -> 2 segments -> 16 Synchformer tokens
     lengths = _feature_lengths(pipe, monkeypatch, video=one_second_video)
     assert lengths == {"clip": [8], "sync": [8 * released_segment_count(25)], "seconds_total": [1.0]}
 
 
-def test_features_cover_the_whole_video_when_duration_is_shorter(pipe, window_stand_ins, one_second_video,
-                                                                 monkeypatch):  # fmt: skip
+def test_features_cover_the_whole_video_when_duration_is_shorter(pipe, window_stand_ins, one_second_video, monkeypatch):
     lengths = _feature_lengths(pipe, monkeypatch, video=one_second_video, duration=0.9)
     assert lengths["clip"] == [8] and lengths["sync"] == [16]
 
 
-def test_seconds_total_of_a_video_without_duration_is_ffprobes_format_duration(pipe, window_stand_ins, tmp_path,
-                                                                                monkeypatch):  # fmt: skip
+def test_seconds_total_of_a_video_without_duration_is_ffprobes_format_duration(
+    pipe, window_stand_ins, tmp_path, monkeypatch
+):
     import av
 
     video = make_test_video(tmp_path / "24fps.mp4", seconds=25 / 24, fps=24, size=(48, 32), audio=False)

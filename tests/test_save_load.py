@@ -70,9 +70,23 @@ def test_cinedub_dub_runs_on_a_saved_folder_in_a_fresh_process(saved_folders, tm
     video = make_test_video(tmp_path / "scene.mp4", seconds=1.0)
     cli = shutil.which("cinedub")
     done = subprocess.run(
-        [cli, "dub", str(video), "--transcript", "A man says: <S>Hi.<E>", "--model", str(saved_folders["tiny"]),
-         "--steps", "1", "--out", str(tmp_path / "out")],
-        capture_output=True, text=True, timeout=300, env={**os.environ, "HF_HUB_OFFLINE": "1"},
-    )  # fmt: skip
+        [
+            cli,
+            "dub",
+            str(video),
+            "--transcript",
+            "A man says: <S>Hi.<E>",
+            "--model",
+            str(saved_folders["tiny"]),
+            "--steps",
+            "1",
+            "--out",
+            str(tmp_path / "out"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env={**os.environ, "HF_HUB_OFFLINE": "1"},
+    )
     assert done.returncode == 0, done.stderr[-2000:]
     assert (tmp_path / "out" / "scene.wav").is_file()

@@ -256,16 +256,25 @@ def test_pipeline_output_equals_the_loop_on_the_conditions(tmp_path, monkeypatch
         return {}
 
     def run(scale: float, callback=edit_and_stop_guiding):
-        return pipe(video=[scene, scene], transcript=[None, "A man says: <S>Hi.<E>"], audio_prompt=["Rain.", None],
-                    reference_audio=[None, voice], num_waveforms_per_prompt=2, num_inference_steps=4,
-                    generator=torch.Generator().manual_seed(0), output_type="latent",
-                    attention_kwargs={"scale": scale}, callback_on_step_end=callback,
-                    callback_on_step_end_tensor_inputs=["sync_embeds"]).audios  # fmt: skip
+        return pipe(
+            video=[scene, scene],
+            transcript=[None, "A man says: <S>Hi.<E>"],
+            audio_prompt=["Rain.", None],
+            reference_audio=[None, voice],
+            num_waveforms_per_prompt=2,
+            num_inference_steps=4,
+            generator=torch.Generator().manual_seed(0),
+            output_type="latent",
+            attention_kwargs={"scale": scale},
+            callback_on_step_end=callback,
+            callback_on_step_end_tensor_inputs=["sync_embeds"],
+        ).audios
 
     prepare = pipe.transformer.prepare_conditions
     prepared = []
-    monkeypatch.setattr(pipe.transformer, "prepare_conditions", lambda c, **kw: prepared.append(prepare(c, **kw))
-                        or prepared[-1])  # fmt: skip
+    monkeypatch.setattr(
+        pipe.transformer, "prepare_conditions", lambda c, **kw: prepared.append(prepare(c, **kw)) or prepared[-1]
+    )
     outputs = [run(0.7), run(0.3), run(0.7, callback=None)]
     # 2 groups x (cond, CFG batch), once at the start and once after the edit at step 1; once without the callback
     assert len(prepared) == 8 + 8 + 4 and all(p.context_kv is not None for p in prepared)

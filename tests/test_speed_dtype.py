@@ -16,8 +16,13 @@ def test_bfloat16_pipeline_dubs_a_video_close_to_float32(tmp_path):
         expected = getattr(torch, dtype)
         assert all(getattr(pipe, name).dtype == expected for name in DTYPE_COMPONENTS)
         assert pipe.vae.dtype == pipe.text_encoder.dtype == pipe.audio_text_encoder.dtype == torch.float32
-        outputs[dtype] = pipe(video=video, transcript="A man says: <S>Hi.<E>", num_inference_steps=3,
-                              generator=torch.Generator().manual_seed(0), output_type="pt").audios  # fmt: skip
+        outputs[dtype] = pipe(
+            video=video,
+            transcript="A man says: <S>Hi.<E>",
+            num_inference_steps=3,
+            generator=torch.Generator().manual_seed(0),
+            output_type="pt",
+        ).audios
     assert outputs["bfloat16"].dtype == torch.float32 and torch.isfinite(outputs["bfloat16"]).all()
     error = relative_error(outputs["bfloat16"], outputs["float32"])
     assert 0 < error < 0.05, error  # measured 5e-3 (`python -m benchmarks.bf16_error`)

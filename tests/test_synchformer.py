@@ -33,8 +33,14 @@ def test_convert_synchformer_cli_round_trip(tmp_path):
     from cinedub_diffusers.conversion import synchformer_main
     from cinedub_diffusers.models.synchformer import SynchformerVisionModel
 
-    args = ["--checkpoint", str(FIXTURES / "synchformer_tiny_state_dict.pth"), "--output", str(tmp_path / "v"),
-            "--num-heads", "2"]  # fmt: skip
+    args = [
+        "--checkpoint",
+        str(FIXTURES / "synchformer_tiny_state_dict.pth"),
+        "--output",
+        str(tmp_path / "v"),
+        "--num-heads",
+        "2",
+    ]
     assert synchformer_main(args) == 0
     model = SynchformerVisionModel.from_pretrained(tmp_path / "v")
     io = load_file(str(FIXTURES / "synchformer_io.safetensors"))

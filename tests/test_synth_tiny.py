@@ -15,8 +15,17 @@ from cinedub_diffusers.synthetic import SynthOptions, generate_corpus
 from cinedub_diffusers.validation import DEFAULT_MODEL, resolve_model
 
 FOLDER = Path(resolve_model("synth-tiny"))
-COMPONENTS = {"vae", "transformer", "scheduler", "text_encoder", "tokenizer", "audio_text_encoder", "audio_tokenizer",
-              "image_encoder", "video_encoder"}  # fmt: skip
+COMPONENTS = {
+    "vae",
+    "transformer",
+    "scheduler",
+    "text_encoder",
+    "tokenizer",
+    "audio_text_encoder",
+    "audio_tokenizer",
+    "image_encoder",
+    "video_encoder",
+}
 
 
 @pytest.fixture(scope="module")
@@ -56,17 +65,31 @@ def test_from_pretrained_on_the_folder_dubs_a_held_out_clip(held_out_clip):
     pipe = CineDubPipeline.from_pretrained(FOLDER)
     pipe.set_progress_bar_config(disable=True)
     assert pipe.config.crop == "pad" and len(pipe.tokenizer(row["trans_cap"]).input_ids) <= 196
-    out = pipe(video=str(corpus / row["video_path"]), transcript=row["trans_cap"], audio_prompt=row["text_prompt"],
-               reference_audio=[str(corpus / s["ref_wav"]) for s in row["speakers"]], num_inference_steps=4,
-               generator=torch.Generator().manual_seed(0))  # fmt: skip
+    out = pipe(
+        video=str(corpus / row["video_path"]),
+        transcript=row["trans_cap"],
+        audio_prompt=row["text_prompt"],
+        reference_audio=[str(corpus / s["ref_wav"]) for s in row["speakers"]],
+        num_inference_steps=4,
+        generator=torch.Generator().manual_seed(0),
+    )
     assert out.audios.shape == (1, 1, 80000)  # trimmed to the clip
     assert torch.isfinite(torch.as_tensor(out.audios)).all() and float(abs(out.audios).max()) > 1e-3
 
 
 def test_cinedub_dub_uses_synth_tiny_without_model(held_out_clip, tmp_path):
     corpus, row = held_out_clip
-    args = [shutil.which("cinedub"), "dub", str(corpus / row["video_path"]), "--transcript", row["trans_cap"],
-            "--steps", "2", "--out", str(tmp_path)]  # fmt: skip
+    args = [
+        shutil.which("cinedub"),
+        "dub",
+        str(corpus / row["video_path"]),
+        "--transcript",
+        row["trans_cap"],
+        "--steps",
+        "2",
+        "--out",
+        str(tmp_path),
+    ]
     done = subprocess.run(args, capture_output=True, text=True)
     assert done.returncode == 0, done.stderr
     assert "using --model synth-tiny" in done.stderr

@@ -109,8 +109,11 @@ def test_open_mouths_in_the_video_overlap_recorded_vowels(corpus):
     for row in _rows(corpus, "v2s"):
         frames, fps = _decode_video(out / row["video_path"])
         for speaker in row["speakers"]:
-            vowels = [(p["start"], p["end"]) for p in row["phonemes"]
-                      if p["speaker"] == speaker["id"] and p["phoneme"][0] in VOWEL_STARTS]  # fmt: skip
+            vowels = [
+                (p["start"], p["end"])
+                for p in row["phonemes"]
+                if p["speaker"] == speaker["id"] and p["phoneme"][0] in VOWEL_STARTS
+            ]
             openness = np.zeros(len(frames))
             visible = np.zeros(len(frames), bool)
             for shot in row["shots"]:
@@ -129,8 +132,13 @@ def test_open_mouths_in_the_video_overlap_recorded_vowels(corpus):
                 assert open_runs, f"{row['id']} {speaker['id']}: no open mouth seen"
             for start, end in open_runs:
                 assert any(v0 < end and v1 > start for v0, v1 in vowels), (row["id"], speaker["id"], start, end)
-            open_outside_speech = [i for i in range(len(frames)) if visible[i] and openness[i] > 0.3
-                                 and not any(s["start"] <= i / fps < s["end"] for s in row["segments"])]  # fmt: skip
+            open_outside_speech = [
+                i
+                for i in range(len(frames))
+                if visible[i]
+                and openness[i] > 0.3
+                and not any(s["start"] <= i / fps < s["end"] for s in row["segments"])
+            ]
             assert not open_outside_speech
             checked += len(open_runs)
     assert checked > 5
@@ -177,8 +185,13 @@ def test_effect_onsets_in_sfx_wav_match_within_one_frame(corpus):
 
 
 def test_train_and_test_splits_share_no_sentence(tmp_path):
-    manifest = generate_corpus(tmp_path / "splits", 8, seed=3, options=SynthOptions(
-        duration=(3.0, 4.0), sfx=False, test_fraction=0.5), workers=2)  # fmt: skip
+    manifest = generate_corpus(
+        tmp_path / "splits",
+        8,
+        seed=3,
+        options=SynthOptions(duration=(3.0, 4.0), sfx=False, test_fraction=0.5),
+        workers=2,
+    )
     rows = [json.loads(line) for line in manifest.read_text().splitlines()]
     sentences = {"train": set(), "test": set()}
     for row in rows:

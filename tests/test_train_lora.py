@@ -39,17 +39,38 @@ def data(tmp_path_factory) -> dict[str, Path]:
         part = manifest.parent / f"{name}.jsonl"
         part.write_text("\n".join(rows) + "\n")
         out[name] = root / f"{name}_features"
-        run_training_script("precompute_features", "--manifest", str(part), "--pretrained_model_name_or_path",
-                            str(pipe_dir), "--output_dir", str(out[name]))  # fmt: skip
+        run_training_script(
+            "precompute_features",
+            "--manifest",
+            str(part),
+            "--pretrained_model_name_or_path",
+            str(pipe_dir),
+            "--output_dir",
+            str(out[name]),
+        )
     return out
 
 
 def _train(data, output: Path, *extra: str):
     """Run train_lora.py in this process; returns the trained transformer (adapter attached)."""
     module = training_script("train_lora")
-    argv = ["--pretrained_model_name_or_path", str(data["pipe"]), "--train_data_dir", str(data["speaker"]),
-            "--output_dir", str(output), "--train_batch_size", "2", "--learning_rate", "1e-2", "--rank", "4",
-            "--num_validation_rows", "0", *extra]  # fmt: skip
+    argv = [
+        "--pretrained_model_name_or_path",
+        str(data["pipe"]),
+        "--train_data_dir",
+        str(data["speaker"]),
+        "--output_dir",
+        str(output),
+        "--train_batch_size",
+        "2",
+        "--learning_rate",
+        "1e-2",
+        "--rank",
+        "4",
+        "--num_validation_rows",
+        "0",
+        *extra,
+    ]
     return run_training_script("train_lora", *argv, entry=lambda argv: module.train(module.parse_args(argv)))
 
 
@@ -91,8 +112,18 @@ def test_only_the_adapter_trains_and_the_folder_reloads_into_the_same_transforme
     from huggingface_hub import ModelCard
 
     output = tmp_path / "lora"
-    trained = _train(data, output, "--max_train_steps", "3", "--lora_alpha", "12", "--num_validation_rows", "1",
-                     "--validation_inference_steps", "2")  # fmt: skip
+    trained = _train(
+        data,
+        output,
+        "--max_train_steps",
+        "3",
+        "--lora_alpha",
+        "12",
+        "--num_validation_rows",
+        "1",
+        "--validation_inference_steps",
+        "2",
+    )
     base = CineDubPipeline.from_pretrained(data["pipe"])
     before, after = _base_weights(base.transformer), _base_weights(trained)
     assert before.keys() == after.keys() and all(torch.equal(before[k], after[k]) for k in before)
@@ -128,9 +159,22 @@ def test_meta_tokens_prior_preservation_bf16_and_checkpointing(data, tmp_path):
     step's loss has both sources; bf16: base weights in bf16, the trained parameters float32 (cast_training_params);
     gradient checkpointing still trains the adapter."""
     output = tmp_path / "lora"
-    trained = _train(data, output, "--max_train_steps", "2", "--train_meta_tokens", "--prior_data_dir",
-                     str(data["prior"]), "--prior_loss_weight", "0.5", "--train_batch_size", "1",
-                     "--mixed_precision", "bf16", "--gradient_checkpointing")  # fmt: skip
+    trained = _train(
+        data,
+        output,
+        "--max_train_steps",
+        "2",
+        "--train_meta_tokens",
+        "--prior_data_dir",
+        str(data["prior"]),
+        "--prior_loss_weight",
+        "0.5",
+        "--train_batch_size",
+        "1",
+        "--mixed_precision",
+        "bf16",
+        "--gradient_checkpointing",
+    )
     trainable = {n: p for n, p in trained.named_parameters() if p.requires_grad}
     assert {n for n in trainable if "lora_" not in n} == set(META_TOKEN_KEYS)
     assert all(p.dtype == torch.float32 for p in trainable.values())
@@ -181,8 +225,18 @@ def test_the_prior_sampler_pairs_every_speaker_row_with_a_prior_row(data):
 def test_resume_gives_the_adapter_of_an_uninterrupted_run(data, tmp_path):
     """4 steps straight against 2, then `--resume_from_checkpoint latest` to 4 (warmup, AdamW state, the data
     position, DoRA and the meta tokens included): the same adapter to the bit; checkpoints hold no base weights."""
-    common = ("--checkpointing_steps", "2", "--lr_warmup_steps", "3", "--train_batch_size", "1", "--use_dora",
-              "--train_meta_tokens", "--lora_dropout", "0.1")  # fmt: skip
+    common = (
+        "--checkpointing_steps",
+        "2",
+        "--lr_warmup_steps",
+        "3",
+        "--train_batch_size",
+        "1",
+        "--use_dora",
+        "--train_meta_tokens",
+        "--lora_dropout",
+        "0.1",
+    )
     straight = tmp_path / "straight"
     _train(data, straight, "--max_train_steps", "4", *common)
     resumed = tmp_path / "resumed"
@@ -200,8 +254,16 @@ def test_resume_gives_the_adapter_of_an_uninterrupted_run(data, tmp_path):
 
 def test_bad_arguments_fail_clearly(data, tmp_path):
     module = training_script("train_lora")
-    base = ["--pretrained_model_name_or_path", "x", "--train_data_dir", "y", "--output_dir", "z", "--max_train_steps",
-            "1"]  # fmt: skip
+    base = [
+        "--pretrained_model_name_or_path",
+        "x",
+        "--train_data_dir",
+        "y",
+        "--output_dir",
+        "z",
+        "--max_train_steps",
+        "1",
+    ]
     for bad in (["--rank", "0"], ["--target_modules", " , "], ["--task_probs", "v2x=1"]):
         with pytest.raises(SystemExit):
             module.parse_args(base + bad)

@@ -103,9 +103,26 @@ def test_train_vae_writes_a_vae_its_figures_and_card_and_places_it_into_a_pipeli
     pipe_dir = tmp_path / "pipe"
     tiny_pipeline().save_pretrained(pipe_dir)
     out = tmp_path / "vae"
-    argv = ["--train_data", str(clips), "--output_dir", str(out), "--vae_config", str(config), "--max_train_steps",
-            "3", "--train_batch_size", "2", "--segment_seconds", "0.25", "--holdout", "2", "--learning_rate", "1e-3",
-            "--into_pipeline", str(pipe_dir)]  # fmt: skip
+    argv = [
+        "--train_data",
+        str(clips),
+        "--output_dir",
+        str(out),
+        "--vae_config",
+        str(config),
+        "--max_train_steps",
+        "3",
+        "--train_batch_size",
+        "2",
+        "--segment_seconds",
+        "0.25",
+        "--holdout",
+        "2",
+        "--learning_rate",
+        "1e-3",
+        "--into_pipeline",
+        str(pipe_dir),
+    ]
     with pytest.raises(ValueError, match="--into_pipeline: .*vae exists; pass --overwrite"):
         _main(argv)
     assert _main([*argv, "--overwrite"]) == 0
@@ -146,12 +163,35 @@ def test_a_missing_train_data_is_one_error_line_not_a_traceback(tmp_path):
 def test_train_vae_resumes_bit_for_bit(clips, tmp_path):
     config = tmp_path / "vae.json"
     config.write_text(json.dumps(dict(tiny_pipeline().vae.config)))
-    common = ["--train_data", str(clips), "--vae_config", str(config), "--train_batch_size", "2", "--segment_seconds",
-              "0.25", "--holdout", "1", "--learning_rate", "1e-3", "--checkpointing_steps", "2"]  # fmt: skip
+    common = [
+        "--train_data",
+        str(clips),
+        "--vae_config",
+        str(config),
+        "--train_batch_size",
+        "2",
+        "--segment_seconds",
+        "0.25",
+        "--holdout",
+        "1",
+        "--learning_rate",
+        "1e-3",
+        "--checkpointing_steps",
+        "2",
+    ]
     _main([*common, "--output_dir", str(tmp_path / "straight"), "--max_train_steps", "4"])
     _main([*common, "--output_dir", str(tmp_path / "resumed"), "--max_train_steps", "2"])
-    _main([*common, "--output_dir", str(tmp_path / "resumed"), "--max_train_steps", "4", "--resume_from_checkpoint",
-           "latest"])  # fmt: skip
+    _main(
+        [
+            *common,
+            "--output_dir",
+            str(tmp_path / "resumed"),
+            "--max_train_steps",
+            "4",
+            "--resume_from_checkpoint",
+            "latest",
+        ]
+    )
     a = AutoencoderOobleck.from_pretrained(tmp_path / "straight").state_dict()
     b = AutoencoderOobleck.from_pretrained(tmp_path / "resumed").state_dict()
     assert all(torch.equal(a[k], b[k]) for k in a)
@@ -163,9 +203,26 @@ def test_the_optional_adversarial_term_trains_a_discriminator(clips, tmp_path):
     config = tmp_path / "vae.json"
     config.write_text(json.dumps(dict(tiny_pipeline().vae.config)))
     out = tmp_path / "adv"
-    _main(["--train_data", str(clips), "--output_dir", str(out), "--vae_config", str(config), "--max_train_steps", "2",
-           "--train_batch_size", "2", "--segment_seconds", "0.25", "--holdout", "1",
-           "--adversarial_weight", "0.1"])  # fmt: skip
+    _main(
+        [
+            "--train_data",
+            str(clips),
+            "--output_dir",
+            str(out),
+            "--vae_config",
+            str(config),
+            "--max_train_steps",
+            "2",
+            "--train_batch_size",
+            "2",
+            "--segment_seconds",
+            "0.25",
+            "--holdout",
+            "1",
+            "--adversarial_weight",
+            "0.1",
+        ]
+    )
     log = [json.loads(line) for line in (out / "train_log.jsonl").read_text().splitlines()]
     assert [r["step"] for r in log] == [1, 2] and all(np.isfinite(r["adversarial"]) for r in log)
 
@@ -180,9 +237,23 @@ def test_a_vae_with_its_own_encoder_width_trains_goes_into_a_pipeline_and_fine_t
     config.write_text(json.dumps({**base, "decoder_input_channels": 12, "encoder_output_channels": 24}))
     pipe_dir = tmp_path / "pipe"
     tiny_pipeline(latent_channels=12).save_pretrained(pipe_dir)
-    common = ["--train_data", str(clips), "--max_train_steps", "2", "--train_batch_size", "2", "--segment_seconds",
-              "0.25", "--holdout", "1", "--learning_rate", "1e-3", "--into_pipeline", str(pipe_dir),
-              "--overwrite"]  # fmt: skip
+    common = [
+        "--train_data",
+        str(clips),
+        "--max_train_steps",
+        "2",
+        "--train_batch_size",
+        "2",
+        "--segment_seconds",
+        "0.25",
+        "--holdout",
+        "1",
+        "--learning_rate",
+        "1e-3",
+        "--into_pipeline",
+        str(pipe_dir),
+        "--overwrite",
+    ]
     assert _main([*common, "--output_dir", str(tmp_path / "vae"), "--vae_config", str(config)]) == 0
     assert json.loads((pipe_dir / "model_index.json").read_text())["vae"] == [
         "cinedub_diffusers",

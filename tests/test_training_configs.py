@@ -40,24 +40,66 @@ def test_accelerate_launch_runs_both_scripts_with_the_single_config(tmp_path):
     options = SynthOptions(duration=(2.0, 2.0), size=(96, 64), test_fraction=0.0)
     manifest = generate_corpus(tmp_path / "synth", clips=2, seed=4, options=options, workers=1)
     tiny_pipeline().save_pretrained(tmp_path / "tiny")
-    launch = [sys.executable, "-m", "accelerate.commands.launch", "--config_file",
-              str(REPO_ROOT / "training" / "configs" / "single.yaml"), "--cpu", "--mixed_precision", "no"]  # fmt: skip
-    subprocess.run([*launch, str(REPO_ROOT / "training" / "precompute_features.py"), "--manifest", str(manifest),
-                    "--pretrained_model_name_or_path", str(tmp_path / "tiny"), "--output_dir", str(tmp_path / "f")],
-                   check=True, capture_output=True)  # fmt: skip
-    subprocess.run([*launch, str(REPO_ROOT / "training" / "train_cinedub.py"), "--pretrained_model_name_or_path",
-                    str(tmp_path / "tiny"), "--train_data_dir", str(tmp_path / "f"), "--output_dir",
-                    str(tmp_path / "out"), "--stage", "linguistic", "--max_train_steps", "2", "--report_to",
-                    "tensorboard", "--validation_steps", "2", "--num_validation_rows", "1",
-                    "--validation_inference_steps", "2"], check=True, capture_output=True)  # fmt: skip
+    launch = [
+        sys.executable,
+        "-m",
+        "accelerate.commands.launch",
+        "--config_file",
+        str(REPO_ROOT / "training" / "configs" / "single.yaml"),
+        "--cpu",
+        "--mixed_precision",
+        "no",
+    ]
+    subprocess.run(
+        [
+            *launch,
+            str(REPO_ROOT / "training" / "precompute_features.py"),
+            "--manifest",
+            str(manifest),
+            "--pretrained_model_name_or_path",
+            str(tmp_path / "tiny"),
+            "--output_dir",
+            str(tmp_path / "f"),
+        ],
+        check=True,
+        capture_output=True,
+    )
+    subprocess.run(
+        [
+            *launch,
+            str(REPO_ROOT / "training" / "train_cinedub.py"),
+            "--pretrained_model_name_or_path",
+            str(tmp_path / "tiny"),
+            "--train_data_dir",
+            str(tmp_path / "f"),
+            "--output_dir",
+            str(tmp_path / "out"),
+            "--stage",
+            "linguistic",
+            "--max_train_steps",
+            "2",
+            "--report_to",
+            "tensorboard",
+            "--validation_steps",
+            "2",
+            "--num_validation_rows",
+            "1",
+            "--validation_inference_steps",
+            "2",
+        ],
+        check=True,
+        capture_output=True,
+    )
     log = [json.loads(line) for line in (tmp_path / "out" / "train_log.jsonl").read_text().splitlines()]
     assert [r["step"] for r in log] == [1, 2]
     assert (tmp_path / "out" / "model_index.json").is_file()
     # the tracker got the losses and the validation audio; the wav is on disk too
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-    events = EventAccumulator(str(next((tmp_path / "out" / "logs").rglob("events.out.tfevents.*")).parent),
-                              size_guidance={"audio": 0, "scalars": 0})  # fmt: skip
+    events = EventAccumulator(
+        str(next((tmp_path / "out" / "logs").rglob("events.out.tfevents.*")).parent),
+        size_guidance={"audio": 0, "scalars": 0},
+    )
     events.Reload()
     assert [e.step for e in events.Scalars("loss")] == [1, 2]
     assert any(tag.startswith("validation/") for tag in events.Tags()["audio"])

@@ -71,8 +71,11 @@ RELEASED_V2S = (
 
 def test_released_rows_parse_and_reach_the_encoder_as_written():
     transcript = BundledTranscript.parse(RELEASED_V2SA)
-    assert [s.text for s in transcript.segments] == ["uh E minor... hair... and there.", "All right, here we go.",
-                                                     "That sounds so good!"]  # fmt: skip
+    assert [s.text for s in transcript.segments] == [
+        "uh E minor... hair... and there.",
+        "All right, here we go.",
+        "That sounds so good!",
+    ]
     assert transcript.segments[2].description.startswith("He clears his throat. As a guitar chord plays")
     assert transcript.trailing == "Over audience applause."
     # the pipeline encodes str(BundledTranscript.from_value(text)): the user's text, byte for byte

@@ -118,10 +118,16 @@ def test_features_are_checked_by_their_header(tmp_path):
 def test_model_info_reads_the_folder_without_loading_it(tmp_path):
     folder = tmp_path / "model"
     (folder / "transformer").mkdir(parents=True)
-    (folder / "model_index.json").write_text(json.dumps({
-        "_class_name": "CineDubPipeline", "transformer": ["cinedub_diffusers", "CineDubTransformer1DModel"],
-        "vae": ["diffusers", "AutoencoderOobleck"], "text_encoder": [None, None],
-    }))  # fmt: skip
+    (folder / "model_index.json").write_text(
+        json.dumps(
+            {
+                "_class_name": "CineDubPipeline",
+                "transformer": ["cinedub_diffusers", "CineDubTransformer1DModel"],
+                "vae": ["diffusers", "AutoencoderOobleck"],
+                "text_encoder": [None, None],
+            }
+        )
+    )
     (folder / "transformer" / "config.json").write_text(
         json.dumps({"sample_frames": 50, "latent_frame_rate": 25, "clip_embed_dim": 32, "sync_embed_dim": 12})
     )

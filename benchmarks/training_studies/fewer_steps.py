@@ -90,23 +90,36 @@ def main(argv: list[str] | None = None) -> int:
         reference[seed], seconds = sample(pipe, rows, 200, seed)
     other = {seed: reference[args.seeds[(i + 1) % len(args.seeds)]] for i, seed in enumerate(args.seeds)}
     first = args.seeds[0]
-    table.append({"sampler": "released SDE (CosineDPMSolverMultistep)", "steps": 200, "seconds_per_clip": seconds,
-                  "distance": distance(other[first], reference[first]) if len(args.seeds) > 1 else None,
-                  "distance_is": "to the same sampler's sample from the next seed's noise",
-                  **figures(evaluate(decode(pipe, rows, reference[first], out / "sde_200"), manifest))})  # fmt: skip
+    table.append(
+        {
+            "sampler": "released SDE (CosineDPMSolverMultistep)",
+            "steps": 200,
+            "seconds_per_clip": seconds,
+            "distance": distance(other[first], reference[first]) if len(args.seeds) > 1 else None,
+            "distance_is": "to the same sampler's sample from the next seed's noise",
+            **figures(evaluate(decode(pipe, rows, reference[first], out / "sde_200"), manifest)),
+        }
+    )
     pipe.scheduler = ode
     for steps in args.steps:
         latents = {}
         for seed in args.seeds:
             latents[seed], seconds = sample(pipe, rows, steps, seed)
         scores = figures(evaluate(decode(pipe, rows, latents[first], out / f"ode_{steps}"), manifest))
-        table.append({"sampler": "DPM-Solver++(2M) (EDMDPMSolverMultistep, ODE)", "steps": steps,
-                      "seconds_per_clip": seconds,
-                      "distance": float(np.mean([distance(latents[s], reference[s]) for s in args.seeds])),
-                      **scores})  # fmt: skip
+        table.append(
+            {
+                "sampler": "DPM-Solver++(2M) (EDMDPMSolverMultistep, ODE)",
+                "steps": steps,
+                "seconds_per_clip": seconds,
+                "distance": float(np.mean([distance(latents[s], reference[s]) for s in args.seeds])),
+                **scores,
+            }
+        )
     (work / "fewer_steps.json").write_text(json.dumps(table, indent=2))
-    print(f"{len(rows)} held-out clips x seeds {args.seeds}; model {args.model}; distance: relative L2 of the latents "
-          "to the released 200-step SDE sample from the same noise")  # fmt: skip
+    print(
+        f"{len(rows)} held-out clips x seeds {args.seeds}; model {args.model}; distance: relative L2 of the latents "
+        "to the released 200-step SDE sample from the same noise"
+    )
     cells = []
     for r in table:
         scores = [

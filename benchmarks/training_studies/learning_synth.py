@@ -50,11 +50,29 @@ from .lora_speaker import v_loss
 
 LOSS_MARGIN = 0.2  # --quick: the held-out loss must fall by at least this fraction of the random model's
 PRESETS = {
-    "full": dict(clips=360, test_clips=32, size="384x216", vae_steps=1200, stage1_steps=900, stage2_steps=1800,
-                 batch=6, inference_steps=25, curricula="A->L,joint,L->A"),
-    "quick": dict(clips=40, test_clips=8, size="192x108", vae_steps=80, stage1_steps=120, stage2_steps=60,
-                  batch=4, inference_steps=10, curricula="A->L"),
-}  # fmt: skip
+    "full": dict(
+        clips=360,
+        test_clips=32,
+        size="384x216",
+        vae_steps=1200,
+        stage1_steps=900,
+        stage2_steps=1800,
+        batch=6,
+        inference_steps=25,
+        curricula="A->L,joint,L->A",
+    ),
+    "quick": dict(
+        clips=40,
+        test_clips=8,
+        size="192x108",
+        vae_steps=80,
+        stage1_steps=120,
+        stage2_steps=60,
+        batch=4,
+        inference_steps=10,
+        curricula="A->L",
+    ),
+}
 METRICS = "wer,cpwer,sim,sync,onset"
 STAGES = {"A->L": ("ambient", "linguistic"), "joint": ("linguistic",), "L->A": ("linguistic", "ambient")}
 
@@ -68,8 +86,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--resume", action="store_true", help="keep the steps already done in --work (same settings)")
     parser.add_argument("--overwrite", action="store_true", help="replace a non-empty --work or --ship folder")
     for key, value in PRESETS["full"].items():
-        parser.add_argument(f"--{key}", type=type(value), default=None, help=f"default {value} (--quick: "
-                            f"{PRESETS['quick'][key]})")  # fmt: skip
+        parser.add_argument(
+            f"--{key}", type=type(value), default=None, help=f"default {value} (--quick: {PRESETS['quick'][key]})"
+        )
     args = parser.parse_args(argv)
     preset = PRESETS["quick" if args.quick else "full"]
     for key, value in preset.items():
@@ -83,9 +102,20 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 
 SYNTH_TINY_SIZES = dict(
-    text_width=64, audio_text_width=32, clip_width=64, clip_image_size=64, sync_width=48, sync_image_size=96,
-    dit_width=128, dit_layers=4, dit_heads=2, cond_dim=64, latent_channels=8, vae_width=16, vae_multiples=(1, 2, 4),
-)  # fmt: skip
+    text_width=64,
+    audio_text_width=32,
+    clip_width=64,
+    clip_image_size=64,
+    sync_width=48,
+    sync_image_size=96,
+    dit_width=128,
+    dit_layers=4,
+    dit_heads=2,
+    cond_dim=64,
+    latent_channels=8,
+    vae_width=16,
+    vae_multiples=(1, 2, 4),
+)
 
 
 def synth_tiny_pipeline(tokenizer, seed: int = 0):
@@ -113,8 +143,9 @@ def make_corpus(args: argparse.Namespace, work: Path) -> tuple[Path, Path, dict]
     options = SynthOptions(size=(width, height), test_fraction=0.25)
     manifest = work / "synth" / "manifest.jsonl"
     if not (args.resume and manifest.is_file()):
-        manifest = generate_corpus(work / "synth", clips=args.clips, seed=args.seed, options=options, workers=2,
-                                   overwrite=True)  # fmt: skip
+        manifest = generate_corpus(
+            work / "synth", clips=args.clips, seed=args.seed, options=options, workers=2, overwrite=True
+        )
     rows = [json.loads(line) for line in manifest.read_text().splitlines() if line.strip()]
     train = [r for r in rows if r["split"] == "train"]
     test = [r for r in rows if r["split"] == "test"][: args.test_clips]
@@ -125,8 +156,12 @@ def make_corpus(args: argparse.Namespace, work: Path) -> tuple[Path, Path, dict]
     for name, part in (("train", train), ("test", test)):
         paths.append(manifest.parent / f"{name}.jsonl")
         paths[-1].write_text("".join(json.dumps(r) + "\n" for r in part))
-    facts = {"train_clips": len(train), "test_clips": len(test), "shared_sentences": 0,
-             "test_tasks": {t: sum(r["task"] == t for r in test) for t in ("v2a", "v2s", "v2sa")}}  # fmt: skip
+    facts = {
+        "train_clips": len(train),
+        "test_clips": len(test),
+        "shared_sentences": 0,
+        "test_tasks": {t: sum(r["task"] == t for r in test) for t in ("v2a", "v2s", "v2sa")},
+    }
     return paths[0], paths[1], facts
 
 
@@ -174,8 +209,10 @@ def sync_event_contrast(rows: list[dict], manifest: Path) -> dict:
         far += change[~close].tolist()
         norms.append(float(np.linalg.norm(tokens, axis=1).mean()))
     scale = float(np.mean(norms)) if norms else 1.0
-    return {"change_near_onsets": float(np.mean(near)) / scale if near else None,
-            "change_elsewhere": float(np.mean(far)) / scale if far else None}  # fmt: skip
+    return {
+        "change_near_onsets": float(np.mean(near)) / scale if near else None,
+        "change_elsewhere": float(np.mean(far)) / scale if far else None,
+    }
 
 
 def train_curriculum(args: argparse.Namespace, work: Path, name: str, start: Path) -> tuple[Path, float]:
@@ -187,20 +224,51 @@ def train_curriculum(args: argparse.Namespace, work: Path, name: str, start: Pat
     for k, stage in enumerate(STAGES[name]):
         out = work / f"{name.replace('->', '_')}_{k + 1}_{stage}"
         if not (args.resume and (out / "benchmark_seconds.json").is_file()):
-            took = script("train_cinedub", "--pretrained_model_name_or_path", str(model), "--train_data_dir",
-                          str(work / "features_train"), "--output_dir", str(out), "--stage", stage,
-                          "--max_train_steps", str(steps[stage]), "--train_batch_size", str(args.batch),
-                          "--learning_rate", "1e-3", "--lr_scheduler", "cosine", "--lr_warmup_steps", "50",
-                          "--condition_dropout_prob", "0.1", "--checkpointing_steps", str(steps[stage]),
-                          "--num_validation_rows", "0", "--seed", str(args.seed))  # fmt: skip
+            took = script(
+                "train_cinedub",
+                "--pretrained_model_name_or_path",
+                str(model),
+                "--train_data_dir",
+                str(work / "features_train"),
+                "--output_dir",
+                str(out),
+                "--stage",
+                stage,
+                "--max_train_steps",
+                str(steps[stage]),
+                "--train_batch_size",
+                str(args.batch),
+                "--learning_rate",
+                "1e-3",
+                "--lr_scheduler",
+                "cosine",
+                "--lr_warmup_steps",
+                "50",
+                "--condition_dropout_prob",
+                "0.1",
+                "--checkpointing_steps",
+                str(steps[stage]),
+                "--num_validation_rows",
+                "0",
+                "--seed",
+                str(args.seed),
+            )
             (out / "benchmark_seconds.json").write_text(json.dumps(took))
         seconds += json.loads((out / "benchmark_seconds.json").read_text())
         model = out
     return model, seconds
 
 
-def dub_test(pipe, rows: list[dict], out: Path, steps: int, seed: int, *, shuffle: bool = False,
-             flat: dict[str, str] | None = None) -> Path:  # fmt: skip
+def dub_test(
+    pipe,
+    rows: list[dict],
+    out: Path,
+    steps: int,
+    seed: int,
+    *,
+    shuffle: bool = False,
+    flat: dict[str, str] | None = None,
+) -> Path:
     """`<id>.wav` for each feature row in `out`: its own features, or another clip's video (`shuffle`), or a flat
     transcript (`flat`: id -> text)."""
     from cinedub_diffusers.media import write_wav
@@ -212,8 +280,9 @@ def dub_test(pipe, rows: list[dict], out: Path, steps: int, seed: int, *, shuffl
         transcript = (flat or {}).get(row["meta"]["id"])
         if flat is not None and transcript is None:
             continue
-        _, audio = dub_feature_row(pipe, row, num_inference_steps=steps, seed=seed, visual_from=visual,
-                                   transcript=transcript)  # fmt: skip
+        _, audio = dub_feature_row(
+            pipe, row, num_inference_steps=steps, seed=seed, visual_from=visual, transcript=transcript
+        )
         write_wav(out / f"{row['meta']['id']}.wav", np.asarray(audio), pipe.sample_rate)
     return out
 
@@ -233,9 +302,22 @@ def reconstruct_test(pipe, rows: list[dict], out: Path) -> Path:
 
 def evaluate(generated: Path, manifest: Path, metrics: str = METRICS) -> dict:
     """`cinedub evaluate` on `generated`; its report.json."""
-    done = subprocess.run(["cinedub", "evaluate", "--generated", str(generated), "--manifest", str(manifest),
-                           "--metrics", metrics, "--asr", "pocketsphinx:cinedub-synth"],
-                          capture_output=True, text=True)  # fmt: skip
+    done = subprocess.run(
+        [
+            "cinedub",
+            "evaluate",
+            "--generated",
+            str(generated),
+            "--manifest",
+            str(manifest),
+            "--metrics",
+            metrics,
+            "--asr",
+            "pocketsphinx:cinedub-synth",
+        ],
+        capture_output=True,
+        text=True,
+    )
     if done.returncode:
         raise RuntimeError(f"cinedub evaluate failed:\n{done.stdout[-2000:]}\n{done.stderr[-2000:]}")
     return json.loads((generated / "report.json").read_text())
@@ -255,20 +337,29 @@ def score_model(args, work: Path, name: str, model: Path, test_manifest: Path, t
     pipe.set_progress_bar_config(disable=True)
     folder = work / "dubs" / name.replace("->", "_")
     result = {"model": str(model), "v_loss": v_loss(pipe.transformer, test_rows, pipe.window_seconds)}
-    result["main"] = figures(evaluate(dub_test(pipe, test_rows, folder / "own", args.inference_steps, args.seed),
-                                      test_manifest))  # fmt: skip
+    result["main"] = figures(
+        evaluate(dub_test(pipe, test_rows, folder / "own", args.inference_steps, args.seed), test_manifest)
+    )
     effects = [r for r in test_rows if {"v2a", "v2sa"} & set(supported_tasks(r["meta"]))]
     if len(effects) >= 2:
-        result["shuffled_video"] = figures(evaluate(
-            dub_test(pipe, effects, folder / "shuffled", args.inference_steps, args.seed, shuffle=True),
-            test_manifest, "onset"))  # fmt: skip
+        result["shuffled_video"] = figures(
+            evaluate(
+                dub_test(pipe, effects, folder / "shuffled", args.inference_steps, args.seed, shuffle=True),
+                test_manifest,
+                "onset",
+            )
+        )
     rows = {r["id"]: r for r in map(json.loads, test_manifest.read_text().splitlines())}
     # the paper's flat-transcript ablation: every line in one utterance, no speaker descriptions or turns
     flat = {i: f"<S>{r['flat_transcript']}<E>" for i, r in rows.items() if len(r.get("speakers") or []) >= 2}
     if flat and name == "A->L":  # the ablation is of the main model (it costs a recognised pass)
-        result["flat_transcript"] = figures(evaluate(
-            dub_test(pipe, test_rows, folder / "flat", args.inference_steps, args.seed, flat=flat), test_manifest,
-            "wer,cpwer,sim"))  # fmt: skip
+        result["flat_transcript"] = figures(
+            evaluate(
+                dub_test(pipe, test_rows, folder / "flat", args.inference_steps, args.seed, flat=flat),
+                test_manifest,
+                "wer,cpwer,sim",
+            )
+        )
     return result
 
 
@@ -284,8 +375,10 @@ def plot_truth_vs_generated(corpus: Path, row: dict, generated: Path, path: Path
 
     truth = load_audio(corpus / row["mix_wav"])
     fig, axes = plt.subplots(2, 1, figsize=(11, 5.2), sharex=True)
-    for ax, audio, title in ((axes[0], truth, "truth"), (axes[1], load_audio(generated, seconds=row["dur"]),
-                                                              "synth-tiny (held-out clip)")):  # fmt: skip
+    for ax, audio, title in (
+        (axes[0], truth, "truth"),
+        (axes[1], load_audio(generated, seconds=row["dur"]), "synth-tiny (held-out clip)"),
+    ):
         audio = audio + 1e-6 * np.random.default_rng(0).standard_normal(len(audio)).astype(np.float32)  # silence: dark
         ax.specgram(audio, NFFT=512, Fs=SAMPLE_RATE, noverlap=384, cmap="magma", vmin=-120)
         for segment in row["segments"]:
@@ -357,11 +450,31 @@ def main(argv: list[str] | None = None) -> int:
 
     train_manifest, test_manifest, corpus = stage("corpus", make_corpus, args, work)
     random_pipe, tokenizer = stage("tokenizer", make_pipeline, args, work, train_manifest)
-    vae_args = ["--train_data", str(train_manifest), "--manifest_keys", "mix_wav,speech_wav,sfx_wav",
-                "--pretrained_model_name_or_path", str(random_pipe), "--output_dir", str(work / "vae"),
-                "--into_pipeline", str(random_pipe), "--overwrite", "--max_train_steps", str(args.vae_steps),
-                "--train_batch_size", "8", "--segment_seconds", "0.5", "--holdout", "4", "--learning_rate", "1e-3",
-                "--seed", str(args.seed)]  # fmt: skip
+    vae_args = [
+        "--train_data",
+        str(train_manifest),
+        "--manifest_keys",
+        "mix_wav,speech_wav,sfx_wav",
+        "--pretrained_model_name_or_path",
+        str(random_pipe),
+        "--output_dir",
+        str(work / "vae"),
+        "--into_pipeline",
+        str(random_pipe),
+        "--overwrite",
+        "--max_train_steps",
+        str(args.vae_steps),
+        "--train_batch_size",
+        "8",
+        "--segment_seconds",
+        "0.5",
+        "--holdout",
+        "4",
+        "--learning_rate",
+        "1e-3",
+        "--seed",
+        str(args.seed),
+    ]
     if not (args.resume and (work / "vae" / "metrics.json").is_file()):
         stage("vae", script, "train_vae", *vae_args)
     vae = json.loads((work / "vae" / "metrics.json").read_text())
@@ -437,8 +550,11 @@ def check_learned(results: dict) -> int:
     f1, control = main["main"]["onset_f1"], main.get("shuffled_video", {}).get("onset_f1")
     print(f"onset F1 {f1} vs the shuffled-video control {control} (reported, not asserted)")
     if not main["v_loss"] <= (1 - LOSS_MARGIN) * results["held_out_v_loss_random"]:
-        print(f"FAILED: held-out loss {main['v_loss']:.4f} did not fall {LOSS_MARGIN:.0%} below the random "
-              f"model's {results['held_out_v_loss_random']:.4f}", file=sys.stderr)  # fmt: skip
+        print(
+            f"FAILED: held-out loss {main['v_loss']:.4f} did not fall {LOSS_MARGIN:.0%} below the random "
+            f"model's {results['held_out_v_loss_random']:.4f}",
+            file=sys.stderr,
+        )
         return 1
     return 0
 
@@ -449,10 +565,12 @@ def _f(value, digits: int = 3) -> str:
 
 def report(results: dict) -> str:
     goals = {"onset_f1": ">= 0.8", "speech_iou_words": ">= 0.7", "turn_accuracy": ">= 0.8"}
-    lines = ["| curriculum | held-out loss | onset F1 | onset F1, shuffled video | speech IoU (words) | WER | cpWER | "
-             "turn accuracy | turn accuracy, flat transcript | cpWER, flat | train s |",
-             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
-             f"| random init | {_f(results['held_out_v_loss_random'], 4)} | | | | | | | | | |"]  # fmt: skip
+    lines = [
+        "| curriculum | held-out loss | onset F1 | onset F1, shuffled video | speech IoU (words) | WER | cpWER | "
+        "turn accuracy | turn accuracy, flat transcript | cpWER, flat | train s |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        f"| random init | {_f(results['held_out_v_loss_random'], 4)} | | | | | | | | | |",
+    ]
     r = results["vae_reconstruction"]
     lines.append(
         f"| (the test audio through the VAE: the ceiling) | | {_f(r['onset_f1'])} | | "
@@ -460,9 +578,11 @@ def report(results: dict) -> str:
     )
     for name, c in results["curricula"].items():
         m, s, fl = c["main"], c.get("shuffled_video", {}), c.get("flat_transcript", {})
-        lines.append(f"| {name} | {_f(c['v_loss'], 4)} | {_f(m['onset_f1'])} | {_f(s.get('onset_f1'))} | "
-                     f"{_f(m['speech_iou_words'])} | {_f(m['wer'])} | {_f(m['cpwer'])} | {_f(m['turn_accuracy'])} | "
-                     f"{_f(fl.get('turn_accuracy'))} | {_f(fl.get('cpwer'))} | {c['train_seconds']:.0f} |")  # fmt: skip
+        lines.append(
+            f"| {name} | {_f(c['v_loss'], 4)} | {_f(m['onset_f1'])} | {_f(s.get('onset_f1'))} | "
+            f"{_f(m['speech_iou_words'])} | {_f(m['wer'])} | {_f(m['cpwer'])} | {_f(m['turn_accuracy'])} | "
+            f"{_f(fl.get('turn_accuracy'))} | {_f(fl.get('cpwer'))} | {c['train_seconds']:.0f} |"
+        )
     t, v = results["tokenizer"], results["vae"]
     lines += [
         "",

@@ -123,8 +123,10 @@ def evaluate(args: argparse.Namespace, work: Path, split: dict, base_pipe: Path,
     pipe.set_progress_bar_config(disable=True)
     test = FeatureDataset(work / "features_test")
     test_rows = [test[i] for i in range(len(test))]
-    groups = {name: [r for r in test_rows if r["meta"]["id"] in {row["id"] for row in split[name]}]
-              for name in ("test_held", "test_other")}  # fmt: skip
+    groups = {
+        name: [r for r in test_rows if r["meta"]["id"] in {row["id"] for row in split[name]}]
+        for name in ("test_held", "test_other")
+    }
     by_id = {r["id"]: r for r in split["test_held"] + split["test_other"]}
     table: dict[str, dict[str, list[tuple[float, float]]]] = {}
 
@@ -143,8 +145,9 @@ def evaluate(args: argparse.Namespace, work: Path, split: dict, base_pipe: Path,
         for group, rows in groups.items():
             losses.setdefault(name, {})[group] = v_loss(pipe.transformer, rows, pipe.window_seconds)
             for row in rows:
-                _, audio = dub_feature_row(pipe, row, task_probs={"v2s": 1.0}, num_inference_steps=args.inference_steps,
-                                           seed=args.seed)  # fmt: skip
+                _, audio = dub_feature_row(
+                    pipe, row, task_probs={"v2s": 1.0}, num_inference_steps=args.inference_steps, seed=args.seed
+                )
                 add(name, group, audio)
     return {
         "similarity": {
@@ -157,7 +160,7 @@ def evaluate(args: argparse.Namespace, work: Path, split: dict, base_pipe: Path,
                 for g, v in groups_.items()
             }
             for name, groups_ in table.items()
-        },  # fmt: skip
+        },
         "v_loss": losses,
     }
 
@@ -173,35 +176,83 @@ def main(argv: list[str] | None = None) -> int:
 
     # 1. Corpus and features
     options = SynthOptions(duration=(2.0, 3.0), size=(64, 64), speakers=(1, 1), tasks=("v2s",), test_fraction=0.0)
-    manifest = generate_corpus(work / "synth", clips=args.clips, seed=args.seed, options=options, workers=2,
-                               overwrite=True)  # fmt: skip
+    manifest = generate_corpus(
+        work / "synth", clips=args.clips, seed=args.seed, options=options, workers=2, overwrite=True
+    )
     split = split_corpus(args, manifest)
     tiny = work / "tiny"
     tiny_pipeline().save_pretrained(tiny)
     encoder_pipe = Path(args.base) if args.base else tiny
-    for name, rows in (("base", split["base"]), ("lora", split["lora"]),
-                       ("test", split["test_held"] + split["test_other"])):  # fmt: skip
+    for name, rows in (
+        ("base", split["base"]),
+        ("lora", split["lora"]),
+        ("test", split["test_held"] + split["test_other"]),
+    ):
         part = manifest.parent / f"{name}.jsonl"
         part.write_text("".join(json.dumps(r) + "\n" for r in rows))
-        script("precompute_features", "--manifest", str(part), "--pretrained_model_name_or_path", str(encoder_pipe),
-               "--output_dir", str(work / f"features_{name}"))  # fmt: skip
+        script(
+            "precompute_features",
+            "--manifest",
+            str(part),
+            "--pretrained_model_name_or_path",
+            str(encoder_pipe),
+            "--output_dir",
+            str(work / f"features_{name}"),
+        )
 
     # 2. The base, without the held-out voice; 3. the LoRA on it
-    common = ["--task_probs", "v2s=1", "--learning_rate", str(args.learning_rate), "--num_validation_rows", "0",
-              "--seed", str(args.seed)]  # fmt: skip
+    common = [
+        "--task_probs",
+        "v2s=1",
+        "--learning_rate",
+        str(args.learning_rate),
+        "--num_validation_rows",
+        "0",
+        "--seed",
+        str(args.seed),
+    ]
     base_seconds = None
     base = Path(args.base) if args.base else work / "base"
     if not args.base:
-        base_seconds = script("train_cinedub", "--pretrained_model_name_or_path", str(tiny), "--train_data_dir",
-                              str(work / "features_base"), "--output_dir", str(base), "--stage", "linguistic",
-                              "--max_train_steps", str(args.base_steps), "--train_batch_size", "4",
-                              "--checkpointing_steps", str(args.base_steps), *common)  # fmt: skip
+        base_seconds = script(
+            "train_cinedub",
+            "--pretrained_model_name_or_path",
+            str(tiny),
+            "--train_data_dir",
+            str(work / "features_base"),
+            "--output_dir",
+            str(base),
+            "--stage",
+            "linguistic",
+            "--max_train_steps",
+            str(args.base_steps),
+            "--train_batch_size",
+            "4",
+            "--checkpointing_steps",
+            str(args.base_steps),
+            *common,
+        )
     lora = work / "lora"
-    lora_seconds = script("train_lora", "--pretrained_model_name_or_path", str(base), "--train_data_dir",
-                          str(work / "features_lora"), "--prior_data_dir", str(work / "features_base"),
-                          "--output_dir", str(lora), "--rank", str(args.rank), "--max_train_steps",
-                          str(args.lora_steps), "--train_batch_size", "2", "--checkpointing_steps",
-                          str(args.lora_steps), *common)  # fmt: skip
+    lora_seconds = script(
+        "train_lora",
+        "--pretrained_model_name_or_path",
+        str(base),
+        "--train_data_dir",
+        str(work / "features_lora"),
+        "--prior_data_dir",
+        str(work / "features_base"),
+        "--output_dir",
+        str(lora),
+        "--rank",
+        str(args.rank),
+        "--max_train_steps",
+        str(args.lora_steps),
+        "--train_batch_size",
+        "2",
+        "--checkpointing_steps",
+        str(args.lora_steps),
+        *common,
+    )
 
     # 4. Before and after
     results = evaluate(args, work, split, base, lora, manifest.parent)

@@ -68,11 +68,35 @@ def oracle_features(work: Path, split: str, layout: str, bump: float, out: Path)
 
 
 def train_ambient(work: Path, features: Path, out: Path, steps: int, seed: int) -> Path:
-    script("train_cinedub", "--pretrained_model_name_or_path", str(work / "random"), "--train_data_dir",
-           str(features), "--output_dir", str(out), "--stage", "ambient", "--max_train_steps", str(steps),
-           "--train_batch_size", "6", "--learning_rate", "1e-3", "--lr_scheduler", "cosine", "--lr_warmup_steps",
-           "50", "--condition_dropout_prob", "0.1", "--checkpointing_steps", str(steps), "--num_validation_rows", "0",
-           "--seed", str(seed))  # fmt: skip
+    script(
+        "train_cinedub",
+        "--pretrained_model_name_or_path",
+        str(work / "random"),
+        "--train_data_dir",
+        str(features),
+        "--output_dir",
+        str(out),
+        "--stage",
+        "ambient",
+        "--max_train_steps",
+        str(steps),
+        "--train_batch_size",
+        "6",
+        "--learning_rate",
+        "1e-3",
+        "--lr_scheduler",
+        "cosine",
+        "--lr_warmup_steps",
+        "50",
+        "--condition_dropout_prob",
+        "0.1",
+        "--checkpointing_steps",
+        str(steps),
+        "--num_validation_rows",
+        "0",
+        "--seed",
+        str(seed),
+    )
     return out
 
 
@@ -107,8 +131,9 @@ def probe(work: Path, epochs: int = 300, seed: int = 0) -> dict:
         for row in map(dataset.__getitem__, range(len(dataset))):
             tokens = row["sync_embeds"].float().numpy()
             change = np.diff(tokens, axis=0, prepend=tokens[:1])
-            context = [np.roll(tokens, s, axis=0) for s in (-2, -1, 0, 1, 2)] + [np.roll(change, s, axis=0)
-                                                                                 for s in (-1, 0, 1)]  # fmt: skip
+            context = [np.roll(tokens, s, axis=0) for s in (-2, -1, 0, 1, 2)] + [
+                np.roll(change, s, axis=0) for s in (-1, 0, 1)
+            ]
             onsets = [e["onset"] for e in truth[row["meta"]["id"]]["effects"]]
             inputs.append(np.concatenate(context, axis=1))
             labels.append(onset_labels(onsets, token_times(len(tokens), "nominal")) > 0.5)
@@ -124,14 +149,17 @@ def probe(work: Path, epochs: int = 300, seed: int = 0) -> dict:
     pos_weight = (1 - target.mean()) / target.mean()
     for _ in range(epochs):
         for batch in torch.randperm(len(target)).split(4096):
-            loss = torch.nn.functional.binary_cross_entropy_with_logits(mlp(x_train[batch])[:, 0], target[batch],
-                                                                        pos_weight=pos_weight)  # fmt: skip
+            loss = torch.nn.functional.binary_cross_entropy_with_logits(
+                mlp(x_train[batch])[:, 0], target[batch], pos_weight=pos_weight
+            )
             optimizer.zero_grad()
             loss.backward()
             optimizer.step()
     with torch.no_grad():
-        return {"train_auc": roc_auc_score(y_train, mlp(x_train)[:, 0].numpy()),
-                "test_auc": roc_auc_score(y_test, mlp(x_test)[:, 0].numpy())}  # fmt: skip
+        return {
+            "train_auc": roc_auc_score(y_train, mlp(x_train)[:, 0].numpy()),
+            "test_auc": roc_auc_score(y_test, mlp(x_test)[:, 0].numpy()),
+        }
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -159,8 +187,10 @@ def main(argv: list[str] | None = None) -> int:
         features = {split: work / f"features_{split}" for split in ("train", "test")}
         if row != "features":
             layout = row.split("_")[1]
-            features = {split: oracle_features(work, split, layout, args.bump, out / row / f"features_{split}")
-                        for split in ("train", "test")}  # fmt: skip
+            features = {
+                split: oracle_features(work, split, layout, args.bump, out / row / f"features_{split}")
+                for split in ("train", "test")
+            }
         model = train_ambient(work, features["train"], out / row / "model", args.steps, args.seed)
         results[row] = score(work, model, features["test"], out / row / "dubs", args.inference_steps, args.seed)
         print(f"{row}: {results[row]}", flush=True)
@@ -174,8 +204,10 @@ def main(argv: list[str] | None = None) -> int:
     ]
     print(markdown_table(["features", "clips", "onset F1", "shuffled video"], cells, "lrrr"))
     if "probe" in results:
-        print(f"\nMLP probe of the stored features: ROC AUC train {results['probe']['train_auc']:.3f}, "
-              f"test {results['probe']['test_auc']:.3f}")  # fmt: skip
+        print(
+            f"\nMLP probe of the stored features: ROC AUC train {results['probe']['train_auc']:.3f}, "
+            f"test {results['probe']['test_auc']:.3f}"
+        )
     return 0
 
 

@@ -55,8 +55,11 @@ def place_segments(
     kept = []
     for segment in segments:
         if segment.timed and segment.start >= duration:
-            warnings.warn(f"segment {segment.text!r} starts at {segment.start:.2f} s, after the video's end "
-                          f"({duration:.2f} s): dropped", stacklevel=2)  # fmt: skip
+            warnings.warn(
+                f"segment {segment.text!r} starts at {segment.start:.2f} s, after the video's end "
+                f"({duration:.2f} s): dropped",
+                stacklevel=2,
+            )
             continue
         if (segment.start is None) != (segment.end is None):
             raise ValueError(f"segment {segment.text!r}: give both `start` and `end`, or neither")
@@ -73,8 +76,10 @@ def place_segments(
         low = max((s.end for s in placed), default=0.0)
         high = kept[k].start if k < len(kept) else duration
         if not high > low:
-            raise ValueError(f"segment {kept[run].text!r} has no time and no room between its neighbours "
-                             f"({low:.2f} s to {high:.2f} s): give it `start` and `end`")  # fmt: skip
+            raise ValueError(
+                f"segment {kept[run].text!r} has no time and no room between its neighbours "
+                f"({low:.2f} s to {high:.2f} s): give it `start` and `end`"
+            )
         lengths = [_words(s.text) / words_per_second for s in kept[run:k]]
         scale = min(1.0, (high - low) / sum(lengths))
         gap = (high - low - scale * sum(lengths)) / (len(lengths) + 1)
@@ -174,8 +179,10 @@ def plan_windows(
             f"`max_window_seconds` must be at least {2 * MIN_WINDOW_SECONDS:g}, got {max_window_seconds!r}"
         )
     if not (isinstance(overlap_seconds, int | float) and 0 <= overlap_seconds <= max_window_seconds / 4):
-        raise ValueError(f"`overlap_seconds` must be between 0 and a quarter of the window "
-                         f"({max_window_seconds / 4:g} s), got {overlap_seconds!r}")  # fmt: skip
+        raise ValueError(
+            f"`overlap_seconds` must be between 0 and a quarter of the window "
+            f"({max_window_seconds / 4:g} s), got {overlap_seconds!r}"
+        )
     window, overlap = float(max_window_seconds), float(overlap_seconds)
     untimed = [s for s in segments if not s.timed]
     if untimed:
@@ -183,9 +190,11 @@ def plan_windows(
     longest = window - 2 * overlap - 0.02
     for s in segments:
         if s.end - s.start > longest:
-            raise ValueError(f"segment {s.text!r} ({s.start:.2f}-{s.end:.2f} s) lasts {s.end - s.start:.2f} s; a "
-                             f"window holds segments of at most {longest:.2f} s: split it, or lower "
-                             "`overlap_seconds`")  # fmt: skip
+            raise ValueError(
+                f"segment {s.text!r} ({s.start:.2f}-{s.end:.2f} s) lasts {s.end - s.start:.2f} s; a "
+                f"window holds segments of at most {longest:.2f} s: split it, or lower "
+                "`overlap_seconds`"
+            )
     spans = [(s.start, s.end) for s in segments]
     cuts, start = [], 0.0
     while start + window < duration - 1e-9:
@@ -194,16 +203,21 @@ def plan_windows(
         if cut is None:
             cut = _best_cut(spans, overlap, start + 1.5 * overlap + 0.01, high)
         if cut is None:
-            raise ValueError(f"segments overlap without a break from {start:.2f} s to {start + window:.2f} s: no "
-                             "cut point outside a segment; shorten or split them")  # fmt: skip
+            raise ValueError(
+                f"segments overlap without a break from {start:.2f} s to {start + window:.2f} s: no "
+                "cut point outside a segment; shorten or split them"
+            )
         cuts.append(cut)
         start = cut - overlap / 2
     bounds = [0.0, *cuts, duration]
     windows = [
-        Window(k, max(0.0, bounds[k] - overlap / 2) if k else 0.0, bounds[k + 1] + overlap / 2 if k < len(cuts) else
-               duration)
+        Window(
+            k,
+            max(0.0, bounds[k] - overlap / 2) if k else 0.0,
+            bounds[k + 1] + overlap / 2 if k < len(cuts) else duration,
+        )
         for k in range(len(bounds) - 1)
-    ]  # fmt: skip
+    ]
     owned: list[list[TranscriptSegment]] = [[] for _ in windows]
     for s in segments:
         k = sum(c <= s.start for c in cuts)
@@ -344,8 +358,10 @@ def given_voices(reference_audio, speakers: Sequence[str]) -> dict[str, object]:
         return dict(reference_audio)
     voices = [reference_audio] if _is_voice(reference_audio) else list(reference_audio)
     if len(voices) > len(speakers):
-        raise ValueError(f"`reference_audio` gives {len(voices)} voices for {len(speakers)} speakers "
-                         f"({list(speakers)}): give one per speaker, or a dict by speaker")  # fmt: skip
+        raise ValueError(
+            f"`reference_audio` gives {len(voices)} voices for {len(speakers)} speakers "
+            f"({list(speakers)}): give one per speaker, or a dict by speaker"
+        )
     return dict(zip(speakers, voices))
 
 

@@ -471,8 +471,10 @@ def read_frame_windows(
                         if rate not in out:  # written in place: no list of frames, no stacking copy
                             out[rate] = np.empty((len(ticks), *image.shape), image.dtype)
                         elif image.shape != out[rate].shape[1:]:
-                            raise ValueError(f"{argument}: {path}: {_describe(stream)}: frame shape changes from "
-                                             f"{out[rate].shape[1:]} to {image.shape} mid-stream")  # fmt: skip
+                            raise ValueError(
+                                f"{argument}: {path}: {_describe(stream)}: frame shape changes from "
+                                f"{out[rate].shape[1:]} to {image.shape} mid-stream"
+                            )
                         out[rate][k] = image
                         k += 1
                     filled[w][rate] = k
@@ -733,9 +735,14 @@ def verify_dub(
 
 
 def mux_audio(
-    video_path: str | os.PathLike, audio: np.ndarray, output_path: str | os.PathLike, sample_rate: int = SAMPLE_RATE,
-    bit_rate: int = 128000, audio_start: float | None = None, wav_path: str | os.PathLike | None = None,
-) -> Path:  # fmt: skip
+    video_path: str | os.PathLike,
+    audio: np.ndarray,
+    output_path: str | os.PathLike,
+    sample_rate: int = SAMPLE_RATE,
+    bit_rate: int = 128000,
+    audio_start: float | None = None,
+    wav_path: str | os.PathLike | None = None,
+) -> Path:
     """Write a copy of the video with `audio` as its only audio track, in the container the output's suffix names
     (.mp4, .mkv, .webm or .mov; `choose_dub_container` picks one that holds the input's video).
 
@@ -768,9 +775,15 @@ def mux_audio(
 
 
 def _write_dub(
-    video_path: Path, audio: np.ndarray, audio_start: float, tmp: Path, output_path: Path, container: str,
-    sample_rate: int, bit_rate: int,
-) -> np.ndarray:  # fmt: skip
+    video_path: Path,
+    audio: np.ndarray,
+    audio_start: float,
+    tmp: Path,
+    output_path: Path,
+    container: str,
+    sample_rate: int,
+    bit_rate: int,
+) -> np.ndarray:
     """`mux_audio`'s work, into `tmp` (errors name `output_path`); returns the audio as muxed."""
     path, source = _open_video(video_path, "video")
     with source:

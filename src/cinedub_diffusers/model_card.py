@@ -129,8 +129,11 @@ def _value(value: Any) -> str:
 def _hyperparameters(hyperparameters: dict | None) -> list[tuple[str, str]]:
     """argparse's vars as rows, secrets (any key naming a token, password or secret) left out."""
     secret = ("token", "password", "secret")
-    return [(key, _value(value)) for key, value in sorted((hyperparameters or {}).items())
-            if not any(word in key.lower() for word in secret)]  # fmt: skip
+    return [
+        (key, _value(value))
+        for key, value in sorted((hyperparameters or {}).items())
+        if not any(word in key.lower() for word in secret)
+    ]
 
 
 def _pipeline_snippet(model: str = MODEL_PATH, lora: bool = False) -> str:
@@ -221,8 +224,10 @@ def _licenses(
         if name in mine:
             licenses[name] = ("other", "trained from scratch with cinedub-diffusers: the licence its author states")
         elif derived and name in ("transformer", "vae"):
-            licenses[name] = ("other", f"from `{derived_from}`: its licence (the CineDub release's where it descends "
-                                       f"from {SOURCE_REPO})")  # fmt: skip
+            licenses[name] = (
+                "other",
+                f"from `{derived_from}`: its licence (the CineDub release's where it descends from {SOURCE_REPO})",
+            )
         else:
             licenses[name] = LICENSES.get(name, ("other", "see the component's source"))
     return licenses
@@ -391,8 +396,11 @@ def vae_model_card(
     )
 
 
-SYNTH_TINY_LICENSE = ("apache-2.0", "randomly initialised or trained from scratch by cinedub-diffusers on "
-                      "CineDub-Synth: Apache-2.0 (no released weights inside)")  # fmt: skip
+SYNTH_TINY_LICENSE = (
+    "apache-2.0",
+    "randomly initialised or trained from scratch by cinedub-diffusers on "
+    "CineDub-Synth: Apache-2.0 (no released weights inside)",
+)
 
 
 def synth_tiny_model_card(results: dict) -> str:
@@ -407,8 +415,17 @@ def synth_tiny_model_card(results: dict) -> str:
         "held-out v-loss": main["v_loss"],
         "held-out v-loss, random init": results["held_out_v_loss_random"],
     }
-    components = ["transformer", "vae", "scheduler", "text_encoder", "tokenizer", "audio_text_encoder",
-                  "audio_tokenizer", "image_encoder", "video_encoder"]  # fmt: skip
+    components = [
+        "transformer",
+        "vae",
+        "scheduler",
+        "text_encoder",
+        "tokenizer",
+        "audio_text_encoder",
+        "audio_tokenizer",
+        "image_encoder",
+        "video_encoder",
+    ]
     minutes = {k: seconds.get(k, 0) / 60 for k in ("vae", "features_train", "train A->L")}
     return _render(
         title="synth-tiny: CineDub trained from scratch on CineDub-Synth",
@@ -437,7 +454,7 @@ def synth_tiny_model_card(results: dict) -> str:
             ),
             ("Synchformer framing", '`crop="pad"` (letterbox, the pipeline\'s saved default)'),
             ("parameters", ", ".join(f"{k} {v:,}" for k, v in results["tokenizer"]["parameters"].items())),
-        ],  # fmt: skip
+        ],
         snippet=_pipeline_snippet(),
         licenses=dict.fromkeys(components, SYNTH_TINY_LICENSE),
         tags=["cinedub-synth", "synthetic-data", "from-scratch"],
@@ -449,7 +466,7 @@ def synth_tiny_model_card(results: dict) -> str:
                 f"VAE {minutes['vae']:.0f} min, features {minutes['features_train']:.0f} "
                 f"min, DiT (both stages) {minutes['train A->L']:.0f} min",
             ),
-        ],  # fmt: skip
+        ],
         results={k: v for k, v in figures.items() if v is not None},
         limitations=[
             "synth-tiny knows only CineDub-Synth; on other video it makes noise-like audio.",

@@ -70,9 +70,20 @@ def bright_column(image: np.ndarray) -> int:
 
 
 TINY_SIZES = dict(
-    text_width=16, audio_text_width=16, clip_width=32, clip_image_size=32, sync_width=24, sync_image_size=32,
-    dit_width=64, dit_layers=2, dit_heads=1, cond_dim=32, latent_channels=4, vae_width=8, vae_multiples=(1, 2, 2),
-)  # fmt: skip
+    text_width=16,
+    audio_text_width=16,
+    clip_width=32,
+    clip_image_size=32,
+    sync_width=24,
+    sync_image_size=32,
+    dit_width=64,
+    dit_layers=2,
+    dit_heads=1,
+    cond_dim=32,
+    latent_channels=4,
+    vae_width=8,
+    vae_multiples=(1, 2, 2),
+)
 
 
 def tiny_pipeline(seed: int = 0, *, tokenizer=None, crop: str = "center_crop", **sizes):
@@ -110,35 +121,63 @@ def tiny_pipeline(seed: int = 0, *, tokenizer=None, crop: str = "center_crop", *
     tokenizer = tokenizer if tokenizer is not None else ByT5Tokenizer()
     vocab = len(tokenizer)
     gemma = T5GemmaModuleConfig(
-        hidden_size=z["text_width"], intermediate_size=2 * z["text_width"], num_hidden_layers=1, num_attention_heads=2,
-        num_key_value_heads=1, head_dim=z["text_width"] // 2, vocab_size=vocab,
-    )  # fmt: skip
+        hidden_size=z["text_width"],
+        intermediate_size=2 * z["text_width"],
+        num_hidden_layers=1,
+        num_attention_heads=2,
+        num_key_value_heads=1,
+        head_dim=z["text_width"] // 2,
+        vocab_size=vocab,
+    )
     text_encoder = T5GemmaEncoderModel(
         T5GemmaConfig(encoder=gemma, decoder=gemma.to_dict(), is_encoder_decoder=False, vocab_size=vocab)
     )
     width = z["audio_text_width"]
-    t5 = T5Config(d_model=width, d_kv=width // 2, d_ff=2 * width, num_layers=1, num_heads=2, vocab_size=vocab,
-                  feed_forward_proj="gated-gelu")  # fmt: skip
+    t5 = T5Config(
+        d_model=width,
+        d_kv=width // 2,
+        d_ff=2 * width,
+        num_layers=1,
+        num_heads=2,
+        vocab_size=vocab,
+        feed_forward_proj="gated-gelu",
+    )
     audio_text_encoder = T5EncoderModel(t5)
     clip = CLIPVisionConfig(
-        hidden_size=z["clip_width"], intermediate_size=2 * z["clip_width"], num_hidden_layers=1, num_attention_heads=2,
-        image_size=z["clip_image_size"], patch_size=16, projection_dim=z["cond_dim"], hidden_act="quick_gelu",
-    )  # fmt: skip
+        hidden_size=z["clip_width"],
+        intermediate_size=2 * z["clip_width"],
+        num_hidden_layers=1,
+        num_attention_heads=2,
+        image_size=z["clip_image_size"],
+        patch_size=16,
+        projection_dim=z["cond_dim"],
+        hidden_act="quick_gelu",
+    )
     image_encoder = CLIPVisionModelWithProjection(clip)
     video_encoder = SynchformerVisionModel(
         image_size=z["sync_image_size"], patch_size=16, embed_dim=z["sync_width"], num_layers=1, num_attention_heads=2
     )
     transformer = CineDubTransformer1DModel(
-        in_channels=z["latent_channels"], embed_dim=z["dit_width"], num_layers=z["dit_layers"],
-        num_attention_heads=z["dit_heads"], cond_dim=z["cond_dim"], audio_prompt_embed_dim=z["audio_text_width"],
-        transcript_embed_dim=z["text_width"], clip_embed_dim=z["cond_dim"], sync_embed_dim=z["sync_width"],
-    )  # fmt: skip
+        in_channels=z["latent_channels"],
+        embed_dim=z["dit_width"],
+        num_layers=z["dit_layers"],
+        num_attention_heads=z["dit_heads"],
+        cond_dim=z["cond_dim"],
+        audio_prompt_embed_dim=z["audio_text_width"],
+        transcript_embed_dim=z["text_width"],
+        clip_embed_dim=z["cond_dim"],
+        sync_embed_dim=z["sync_width"],
+    )
     with legacy_weight_norm():
         vae = AutoencoderOobleck(
-            encoder_hidden_size=2 * z["latent_channels"], downsampling_ratios=[4, 8, 20],
-            channel_multiples=list(z["vae_multiples"]), decoder_channels=z["vae_width"],
-            decoder_input_channels=z["latent_channels"], audio_channels=1, sampling_rate=16000,
-        )  # fmt: skip
+            encoder_hidden_size=2 * z["latent_channels"],
+            downsampling_ratios=[4, 8, 20],
+            channel_multiples=list(z["vae_multiples"]),
+            decoder_channels=z["vae_width"],
+            decoder_input_channels=z["latent_channels"],
+            audio_channels=1,
+            sampling_rate=16000,
+        )
     pipe = CineDubPipeline(
         vae=vae.eval(),
         transformer=transformer.eval(),

@@ -289,8 +289,10 @@ def parse_vtt(text: str, source: str = "transcript") -> list[TranscriptSegment]:
             continue
         if _TIMING.match(first) is None:  # a cue identifier first
             if not rest or "-->" not in rest[0][1]:
-                raise ValueError(f"{source}: line {number}: expected a cue timing like '00:01.000 --> 00:04.000' "
-                                 f"(or a cue identifier, then its timing), got {first.strip()!r}")  # fmt: skip
+                raise ValueError(
+                    f"{source}: line {number}: expected a cue timing like '00:01.000 --> 00:04.000' "
+                    f"(or a cue identifier, then its timing), got {first.strip()!r}"
+                )
             (number, first), rest = rest[0], rest[1:]
         start, end = _timing(first, number, source, "00:01.000 --> 00:04.000")
         payload = "\n".join(line for _, line in rest)

@@ -142,8 +142,17 @@ def resolve_path(value: str, base: Path | None, argument: str) -> Path:
 # What the model says about itself, from its folder (no weights read)
 # ----------------------------------------------------------------------------------------------------------------------
 
-COMPONENTS = ("transformer", "vae", "scheduler", "text_encoder", "tokenizer", "audio_text_encoder", "audio_tokenizer",
-              "image_encoder", "video_encoder")  # fmt: skip
+COMPONENTS = (
+    "transformer",
+    "vae",
+    "scheduler",
+    "text_encoder",
+    "tokenizer",
+    "audio_text_encoder",
+    "audio_tokenizer",
+    "image_encoder",
+    "video_encoder",
+)
 
 
 @dataclass(frozen=True)
@@ -178,8 +187,10 @@ def resolve_model(model: str) -> str:
         return model
     folder = Path(__file__).resolve().parent / "pretrained" / model
     if not (folder / "model_index.json").is_file():
-        raise FileNotFoundError(f"--model {model}: the bundled folder {folder} is missing; reinstall "
-                                "cinedub-diffusers, or give a converted folder")  # fmt: skip
+        raise FileNotFoundError(
+            f"--model {model}: the bundled folder {folder} is missing; reinstall "
+            "cinedub-diffusers, or give a converted folder"
+        )
     return str(folder)
 
 
@@ -202,8 +213,10 @@ def model_info(model: str) -> ModelInfo:
         folder = Path(cached).parent
     index_path = folder / "model_index.json"
     if not index_path.is_file():
-        raise ValueError(f"--model: {folder} is not a converted CineDub folder (no model_index.json); "
-                         "make one with `cinedub convert`")  # fmt: skip
+        raise ValueError(
+            f"--model: {folder} is not a converted CineDub folder (no model_index.json); "
+            "make one with `cinedub convert`"
+        )
     try:
         index = json.loads(index_path.read_text())
         config_path = folder / "transformer" / "config.json"
@@ -291,8 +304,9 @@ def check_reference_audio(entries: list, argument: str) -> tuple[list, list[str]
         if start is not None:
             cut = max(0, min(samples, int(end * SAMPLE_RATE)) - min(samples, int(start * SAMPLE_RATE)))
             if cut == 0:
-                raise ValueError(f"{argument}: {path} lasts {samples / SAMPLE_RATE:.2f} s, so [{start}, {end}] is "
-                                 "empty")  # fmt: skip
+                raise ValueError(
+                    f"{argument}: {path} lasts {samples / SAMPLE_RATE:.2f} s, so [{start}, {end}] is empty"
+                )
             samples = cut
         spans.append(np.ones(samples, np.float32))
         lengths.append(samples)
@@ -357,8 +371,9 @@ def check_features(value, base: Path | None, rate: float, dim: int | None, argum
     if not isinstance(array, np.ndarray) or array.ndim != 2 or (dim is not None and array.shape[1] != dim):
         shape = list(getattr(array, "shape", []))
         width = dim if dim is not None else "D"
-        raise ValueError(f"{argument}: {path} is {shape}, but the model takes [T, {width}] {kind} features "
-                         f"({rate:g} per second)")  # fmt: skip
+        raise ValueError(
+            f"{argument}: {path} is {shape}, but the model takes [T, {width}] {kind} features ({rate:g} per second)"
+        )
     if not np.issubdtype(array.dtype, np.floating):
         raise ValueError(f"{argument}: {path} holds {array.dtype}, not floating-point features")
     return FeatureFile(path, int(array.shape[0]), rate, ranges)

@@ -20,8 +20,19 @@ from torch.torch_version import TorchVersion
 
 # The converters' arguments an error can name. `{name}` in a message stands for one of them: the library shows it
 # as `name` (the argument of `convert()` and friends), a command line as its flag (`--name`, dashes for `_`).
-ARGUMENTS = ("checkpoint", "model_config", "output", "overwrite", "use_ema", "dtype", "text_encoder",
-             "audio_text_encoder", "image_encoder", "video_encoder", "image_size")  # fmt: skip
+ARGUMENTS = (
+    "checkpoint",
+    "model_config",
+    "output",
+    "overwrite",
+    "use_ema",
+    "dtype",
+    "text_encoder",
+    "audio_text_encoder",
+    "image_encoder",
+    "video_encoder",
+    "image_size",
+)
 _PLACEHOLDER = re.compile(r"\{(" + "|".join(ARGUMENTS) + r")\}")
 
 # Converted folders are written in shards of at most this size: saving holds one shard's bytes at a time.

@@ -422,8 +422,12 @@ def convert(
     Returns the folder.
     """
     output = Path(output)
-    encoders = dict(text_encoder=text_encoder, audio_text_encoder=audio_text_encoder, image_encoder=image_encoder,
-                    video_encoder=video_encoder)  # fmt: skip
+    encoders = dict(
+        text_encoder=text_encoder,
+        audio_text_encoder=audio_text_encoder,
+        image_encoder=image_encoder,
+        video_encoder=video_encoder,
+    )
     config = _check_arguments(checkpoint, Path(model_config), output, overwrite, dtype, encoders)
 
     from diffusers import CosineDPMSolverMultistepScheduler

@@ -34,10 +34,16 @@ def convert_clip_state_dict(
         raise ConversionError(f"{{image_size}} {image_size} does not match the checkpoint's position embedding")
     num_layers = len({k.split(".")[2] for k in src.state_dict if k.startswith("transformer.resblocks.")})
     config = CLIPVisionConfig(
-        hidden_size=hidden, intermediate_size=intermediate, projection_dim=projection, num_hidden_layers=num_layers,
-        num_attention_heads=num_attention_heads, image_size=image_size, patch_size=patch, hidden_act=hidden_act,
+        hidden_size=hidden,
+        intermediate_size=intermediate,
+        projection_dim=projection,
+        num_hidden_layers=num_layers,
+        num_attention_heads=num_attention_heads,
+        image_size=image_size,
+        patch_size=patch,
+        hidden_act=hidden_act,
         layer_norm_eps=1e-5,
-    )  # fmt: skip
+    )
     out = src.into("image_encoder")
     out.move("class_embedding", "vision_model.embeddings.class_embedding")
     out.move("conv1.weight", "vision_model.embeddings.patch_embedding.weight")

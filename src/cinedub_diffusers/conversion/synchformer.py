@@ -29,10 +29,15 @@ def convert_synchformer_state_dict(raw: dict[str, torch.Tensor], num_attention_h
         raise ConversionError(f"the Synchformer state dict lacks {error}") from None
     num_layers = len({k.split(".")[1] for k in src.state_dict if k.startswith("blocks.")})
     config = dict(
-        image_size=grid * patch[-1], patch_size=patch[-1], tubelet_frames=patch[2], segment_frames=tokens * patch[2],
-        embed_dim=embed_dim, num_layers=num_layers, num_attention_heads=num_attention_heads,
+        image_size=grid * patch[-1],
+        patch_size=patch[-1],
+        tubelet_frames=patch[2],
+        segment_frames=tokens * patch[2],
+        embed_dim=embed_dim,
+        num_layers=num_layers,
+        num_attention_heads=num_attention_heads,
         mlp_ratio=mlp_hidden / embed_dim,
-    )  # fmt: skip
+    )
     out = src.into("video_encoder")
     for name in ("cls_token", "pos_embed", "temp_embed"):
         out.move(name, name)

@@ -108,8 +108,9 @@ def check_recogniser_spec(spec: str) -> None:
         if not arg or not (Path(arg) / "config.json").is_file():
             raise FileNotFoundError(f"--asr {spec}: give a local Whisper folder with a config.json, whisper:PATH")
     else:
-        raise ValueError(f"--asr {spec}: use pocketsphinx, pocketsphinx:{SYNTH_GRAMMAR}, pocketsphinx:FILE.jsgf or "
-                         "whisper:PATH")  # fmt: skip
+        raise ValueError(
+            f"--asr {spec}: use pocketsphinx, pocketsphinx:{SYNTH_GRAMMAR}, pocketsphinx:FILE.jsgf or whisper:PATH"
+        )
 
 
 def load_recogniser(spec: str, device: str = "cpu") -> Recogniser:

@@ -33,8 +33,9 @@ def load_audio(path: str | os.PathLike, sample_rate: int = SAMPLE_RATE, seconds:
     return np.ascontiguousarray(audio, dtype=np.float32)
 
 
-def speech_activity(audio: np.ndarray, sample_rate: int = SAMPLE_RATE, floor_db: float = 35.0,
-                    bridge_seconds: float = 0.04) -> np.ndarray:  # fmt: skip
+def speech_activity(
+    audio: np.ndarray, sample_rate: int = SAMPLE_RATE, floor_db: float = 35.0, bridge_seconds: float = 0.04
+) -> np.ndarray:
     """Active 10 ms frames: energy within `floor_db` of the loudest frame (and above -70 dBFS), dilated by
     `bridge_seconds` each side so stop closures inside a word do not split it."""
     hop = int(round(HOP_SECONDS * sample_rate))

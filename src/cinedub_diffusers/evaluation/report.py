@@ -94,8 +94,12 @@ class _Row:
         refs = self.row.get("ref_wav")
         if not refs:
             return {}
-        refs = [refs] if isinstance(refs, str) or (isinstance(refs, list) and len(refs) == 3
-                                                    and isinstance(refs[1], (int, float))) else refs  # fmt: skip
+        refs = (
+            [refs]
+            if isinstance(refs, str)
+            or (isinstance(refs, list) and len(refs) == 3 and isinstance(refs[1], (int, float)))
+            else refs
+        )
         names = list(self.row.get("text_by_speaker") or {}) or [f"spk{i}" for i in range(len(refs))]
         voices = {}
         for name, ref in zip(names, refs):
@@ -117,8 +121,15 @@ def _round(value):
     return value
 
 
-def evaluate(generated: str | os.PathLike, manifest: str | os.PathLike, metrics=METRICS, recogniser=None,
-             speaker_encoder=None, audio_model=None, progress=None) -> dict:  # fmt: skip
+def evaluate(
+    generated: str | os.PathLike,
+    manifest: str | os.PathLike,
+    metrics=METRICS,
+    recogniser=None,
+    speaker_encoder=None,
+    audio_model=None,
+    progress=None,
+) -> dict:
     """The report (see the module docstring and README, Evaluation) of `generated/<id>.wav` against `manifest`."""
     generated, manifest = Path(generated), Path(manifest)
     unknown = set(metrics) - set(METRICS)
@@ -294,8 +305,19 @@ def _corpus(clips: list[dict], dist, metrics, audio_model, not_computed: dict) -
         scored = [c for c in clips if name in c]
         if scored:
             corpus[name] = sum(c[errors] for c in scored) / max(sum(c[words] for c in scored), 1)
-    means = ("sim", "sim_ref", "turn_accuracy", "mcd_dtw", "mcd_dtw_sl", "speech_iou", "speech_iou_words",
-             "onset_f1", "lip_lag_ms", "lip_corr", "kl")  # fmt: skip
+    means = (
+        "sim",
+        "sim_ref",
+        "turn_accuracy",
+        "mcd_dtw",
+        "mcd_dtw_sl",
+        "speech_iou",
+        "speech_iou_words",
+        "onset_f1",
+        "lip_lag_ms",
+        "lip_corr",
+        "kl",
+    )
     for name in means:
         values = [c[name] for c in clips if c.get(name) is not None]
         if values:
@@ -307,8 +329,9 @@ def _corpus(clips: list[dict], dist, metrics, audio_model, not_computed: dict) -
         p_gen = np.stack([p for p, _ in dist["generated"]])
         corpus["is"] = inception_score(p_gen)
         try:
-            corpus["fd"] = frechet_distance(np.stack([e for _, e in dist["truth"]]),
-                                            np.stack([e for _, e in dist["generated"]]))  # fmt: skip
+            corpus["fd"] = frechet_distance(
+                np.stack([e for _, e in dist["truth"]]), np.stack([e for _, e in dist["generated"]])
+            )
         except ValueError as error:
             not_computed["fd"] = str(error)
     for name, needed in (("wer", "wer"), ("cpwer", "cpwer"), ("sim", "sim")):

@@ -83,8 +83,9 @@ class WavLM:
     def embed(self, audio: np.ndarray) -> np.ndarray:
         import torch
 
-        inputs = self.extractor(np.asarray(audio, np.float32), sampling_rate=SAMPLE_RATE, return_tensors="pt",
-                                padding=True)  # fmt: skip
+        inputs = self.extractor(
+            np.asarray(audio, np.float32), sampling_rate=SAMPLE_RATE, return_tensors="pt", padding=True
+        )
         with torch.no_grad():
             embedding = self.model(**{k: v.to(self.device) for k, v in inputs.items()}).embeddings
         return _unit(embedding[0].float().cpu().numpy())
@@ -97,8 +98,9 @@ def check_speaker_spec(spec: str) -> None:
         return
     if kind == "wavlm":
         if not arg or not (Path(arg) / "config.json").is_file():
-            raise FileNotFoundError(f"--speaker-encoder {spec}: give a local WavLM-SV folder with a config.json, "
-                                    "wavlm:PATH")  # fmt: skip
+            raise FileNotFoundError(
+                f"--speaker-encoder {spec}: give a local WavLM-SV folder with a config.json, wavlm:PATH"
+            )
         return
     raise ValueError(f"--speaker-encoder {spec}: use resemblyzer or wavlm:PATH")
 

@@ -33,8 +33,13 @@ def iou(a: np.ndarray, b: np.ndarray) -> float:
     return float((a & b).sum() / union) if union else 1.0
 
 
-def detect_onsets(audio: np.ndarray, sample_rate: int = SAMPLE_RATE, rise_db: float = 12.0,
-                  floor_db: float = 40.0, refractory: float = 0.05) -> np.ndarray:  # fmt: skip
+def detect_onsets(
+    audio: np.ndarray,
+    sample_rate: int = SAMPLE_RATE,
+    rise_db: float = 12.0,
+    floor_db: float = 40.0,
+    refractory: float = 0.05,
+) -> np.ndarray:
     """Onset times (s): 2 ms peak-envelope frames whose level rises by `rise_db` over the quietest of the previous
     20 ms, within `floor_db` of the loudest frame; the first of each `refractory` seconds."""
     hop = max(1, int(round(0.002 * sample_rate)))
@@ -99,8 +104,10 @@ def mouth_opening(video: str | os.PathLike, shots: list[dict] | None = None) -> 
         stream = container.streams.video[0]
         fps = float(stream.average_rate)
         frames = [f.to_ndarray(format="rgb24") for f in container.decode(stream)]
-    boxes = [(s["start"], s["end"], [v["mouth_box"] for v in s.get("visible", {}).values() if "mouth_box" in v])
-             for s in shots or []]  # fmt: skip
+    boxes = [
+        (s["start"], s["end"], [v["mouth_box"] for v in s.get("visible", {}).values() if "mouth_box" in v])
+        for s in shots or []
+    ]
     if not any(b for _, _, b in boxes):
         gray = np.stack([f.mean(axis=2) for f in frames]).astype(np.float32)
         return np.concatenate([[0.0], np.abs(np.diff(gray, axis=0)).mean(axis=(1, 2))]), fps

@@ -36,8 +36,9 @@ def corpus_wer(references: list[str], hypotheses: list[str]) -> tuple[float, flo
     return float(jiwer.wer(references, hypotheses)), float(jiwer.cer(references, hypotheses))
 
 
-def transcribe_segments(audio: np.ndarray, recogniser, encoder=None, voices: dict | None = None,
-                        normalise=None) -> list[dict]:  # fmt: skip
+def transcribe_segments(
+    audio: np.ndarray, recogniser, encoder=None, voices: dict | None = None, normalise=None
+) -> list[dict]:
     """Speech segments of `audio` with their text and, given an encoder and reference `voices` ({speaker: unit
     embedding}), the closest voice and its cosine."""
     segments = []

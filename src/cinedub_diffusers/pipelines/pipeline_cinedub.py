@@ -640,10 +640,20 @@ class CineDubPipeline(DiffusionPipeline, CineDubLoraLoaderMixin):
 
         # 1. Check inputs (before any encoder runs)
         tasks = self.check_inputs(
-            batch_size, transcripts, has_transcript, has_prompt, _rows(task, batch_size, "task"), durations,
-            frame_seconds, guidance, num_inference_steps, num_waveforms_per_prompt, generator, output_type,
+            batch_size,
+            transcripts,
+            has_transcript,
+            has_prompt,
+            _rows(task, batch_size, "task"),
+            durations,
+            frame_seconds,
+            guidance,
+            num_inference_steps,
+            num_waveforms_per_prompt,
+            generator,
+            output_type,
             callback_on_step_end_tensor_inputs,
-        )  # fmt: skip
+        )
         self._guidance_scale = [g if g is not None else DEFAULT_GUIDANCE[t] for g, t in zip(guidance, tasks)]
         self._attention_kwargs = attention_kwargs
         self._interrupt = False
@@ -702,8 +712,9 @@ class CineDubPipeline(DiffusionPipeline, CineDubLoraLoaderMixin):
         groups = [[w for w in range(len(waveform_rows)) if (w in reference_latents) == has] for has in (False, True)]
         groups = [rows for rows in groups if rows]
         schedulers = [copy.deepcopy(self.scheduler) for _ in groups]
-        step_kwargs = [self._step_kwargs(_select(generator, rows) if isinstance(generator, list) else generator)
-                       for rows in groups]  # fmt: skip
+        step_kwargs = [
+            self._step_kwargs(_select(generator, rows) if isinstance(generator, list) else generator) for rows in groups
+        ]
         group_references = [
             torch.stack([reference_latents[w] for w in rows]).to(device, self.transformer.dtype)
             if rows[0] in reference_latents
@@ -720,16 +731,25 @@ class CineDubPipeline(DiffusionPipeline, CineDubLoraLoaderMixin):
                     break
                 for g, (rows, scheduler, kwargs) in enumerate(zip(groups, schedulers, step_kwargs)):
                     index, group, batched = prepared[g]
-                    latents[index] = self._denoise_step(scheduler, latents[index], t, group, batched, rows, kwargs,
-                                                        cache=(f"rows{g}", step, len(timesteps)))  # fmt: skip
+                    latents[index] = self._denoise_step(
+                        scheduler,
+                        latents[index],
+                        t,
+                        group,
+                        batched,
+                        rows,
+                        kwargs,
+                        cache=(f"rows{g}", step, len(timesteps)),
+                    )
                 if callback_on_step_end is not None:
                     latents, edited = self._run_callback(
                         callback_on_step_end, callback_on_step_end_tensor_inputs, step, t, latents, conditions
                     )
                     if edited is not conditions:
                         conditions = edited
-                        prepared = [self._group_conditions(conditions, rows, ref)
-                                    for rows, ref in zip(groups, group_references)]  # fmt: skip
+                        prepared = [
+                            self._group_conditions(conditions, rows, ref) for rows, ref in zip(groups, group_references)
+                        ]
                 progress_bar.update()
 
         # 5. Decode and trim
@@ -802,7 +822,7 @@ class CineDubPipeline(DiffusionPipeline, CineDubLoraLoaderMixin):
                     torch.cat([time, time]),
                     batched,
                     attention_kwargs=self.attention_kwargs,
-                )  # fmt: skip
+                )
                 .sample.float()
                 .chunk(2)
             )

@@ -250,8 +250,15 @@ class CineDubLongFormPipeline(CineDubPipeline):
                         text = window.transcript(descriptions) if task != "v2a" else None
                         row_task = task if text is not None or task == "v2a" else "v2a" if has_prompt else None
                         voice, sources = window_references(window, given, generated) if text else (None, {})
-                        results.append(WindowOutput(window, np.zeros(0, np.float32), transcript=text, task=row_task,
-                                                    reference_sources=sources))  # fmt: skip
+                        results.append(
+                            WindowOutput(
+                                window,
+                                np.zeros(0, np.float32),
+                                transcript=text,
+                                task=row_task,
+                                reference_sources=sources,
+                            )
+                        )
                         if row_task is None:  # speech only, and no one speaks here: silence
                             continue
                         rows.append(results[-1])
