@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import argparse
 import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING
 
 from ._shared import (
     at_least,
@@ -15,6 +18,9 @@ from ._shared import (
     text_argument,
     write_outputs,
 )
+
+if TYPE_CHECKING:
+    from ..validation import FeatureFile, VideoInfo
 
 EXIT_CODES = (
     "exit status: 0 written; 1 bad input or a failed run (an `error:` line says which argument and what to do); "
@@ -98,8 +104,6 @@ def register(commands) -> None:
 def _dub_outputs(out: str | None, video):
     """(wav, dubbed video, whether --out named the video file) for `--out`: a folder (STEM.wav, STEM.dubbed.mp4),
     NAME.mp4 / .mkv / .webm / .mov (NAME.wav beside it), or NAME.wav (NAME.mp4 beside it)."""
-    from pathlib import Path
-
     if out is not None and not Path(out).is_dir():
         path, suffix = Path(out), Path(out).suffix.lower()
         if suffix in (".mp4", ".mkv", ".webm", ".mov"):
@@ -115,10 +119,33 @@ def _dub_outputs(out: str | None, video):
     return folder / f"{video.stem}.wav", folder / f"{video.stem}.dubbed.mp4", False
 
 
-def run(args: argparse.Namespace) -> int:
-    """`cinedub dub`: check every input, then load the model, dub and write both outputs (or neither)."""
-    from pathlib import Path
+@dataclass
+class DubRequest:
+    """A dub request that passed every check (`check_request`): what the pipeline is called with, where it writes."""
 
+    video: Path
+    wav_path: Path
+    mp4_path: Path
+    transcript: str | list | None  # a bundled transcript, or the segments of a subtitles file
+    sound_prompt: str | None
+    task: str
+    reference_audio: str | list | None
+    clip: FeatureFile | None
+    sync: FeatureFile | None
+    clip_info: VideoInfo
+    descriptions: dict
+    long_video: bool
+    long_form: dict
+    loras: list[tuple[str, float]]
+    notes: list[str] = field(default_factory=list)
+
+
+def check_request(args: argparse.Namespace, read_at_files: bool = True) -> DubRequest:
+    """Every input of a `cinedub dub` request (the parsed command line, or the web app's equivalent namespace), checked
+    before the model loads; raise ValueError / FileNotFoundError with a one-line message naming the flag.
+
+    `read_at_files=False` takes a transcript or sound prompt starting with @ literally (the web app: a page must not
+    read the server's files). `args.reference_audio` is "A.wav,B.wav" or a list of paths."""
     from .._files import check_writable_folder
     from ..transcript import BundledTranscript, is_no_sound_prompt, is_no_transcript
     from ..validation import (
@@ -138,137 +165,171 @@ def run(args: argparse.Namespace) -> int:
         "overlap_seconds": args.overlap_seconds,
         "words_per_second": args.words_per_second,
     }
-    # 1. Everything the request points at, before the model loads
     notes = []
-    try:
-        video = Path(args.video)
-        if not video.is_file():
-            raise FileNotFoundError(f"VIDEO: no such file: {video}")
-        wav_path, mp4_path, named = _dub_outputs(args.out, video)
-        from ..media import choose_dub_container  # the dubbed copy's container, from the input, before the model loads
+    video = Path(args.video)
+    if not video.is_file():
+        raise FileNotFoundError(f"VIDEO: no such file: {video}")
+    wav_path, mp4_path, named = _dub_outputs(args.out, video)
+    from ..media import choose_dub_container  # the dubbed copy's container, from the input, before the model loads
 
-        if not named:  # the suffix is the container chosen
-            mp4_path = mp4_path.with_suffix(f".{choose_dub_container(video, args.container)}")
-        elif args.container not in ("auto", mp4_path.suffix.lower()[1:]):
-            raise ValueError(f"--container {args.container}: --out names a {mp4_path.suffix} file ({mp4_path})")
+    if not named:  # the suffix is the container chosen
+        mp4_path = mp4_path.with_suffix(f".{choose_dub_container(video, args.container)}")
+    elif args.container not in ("auto", mp4_path.suffix.lower()[1:]):
+        raise ValueError(f"--container {args.container}: --out names a {mp4_path.suffix} file ({mp4_path})")
+    else:
+        choose_dub_container(video, mp4_path.suffix.lower()[1:])
+    for path in (wav_path, mp4_path):
+        if path.resolve() == video.resolve():
+            raise ValueError(f"--out: {path} is the input video; choose another --out")
+        if path.is_dir():
+            raise ValueError(f"--out: {path} is a folder")
+        if path.exists() and not args.overwrite:
+            raise ValueError(f"{path} exists; pass --overwrite to replace it")
+    check_writable_folder(wav_path.parent, "--out")
+    if args.feature_cache is not None:
+        check_writable_folder(Path(args.feature_cache), "--feature-cache")
+    text = text_argument if read_at_files else lambda value, name: value
+    transcript = text(args.transcript, "transcript")
+    sound_prompt = text(args.sound_prompt, "sound-prompt")
+    segments = _subtitles(args, transcript)
+    has_transcript = segments is not None or not is_no_transcript(transcript)
+    has_prompt = not is_no_sound_prompt(sound_prompt)
+    if has_transcript and segments is None:
+        try:
+            BundledTranscript.parse(transcript)
+        except ValueError as error:
+            raise ValueError(f"--transcript: {error}") from None
+    task = resolve_task(has_transcript, has_prompt, args.task, "--transcript", "--sound-prompt")
+    info = model_info(args.model)
+    if (args.clip_features is None) != (args.sync_features is None):
+        raise ValueError("--clip-features and --sync-features go together: give both, or neither to encode the video")
+    clip = sync = None
+    if args.clip_features is not None:
+        clip = check_features(args.clip_features, None, CLIP_RATE, info.clip_embed_dim, "--clip-features", "CLIP")
+        sync = check_features(
+            args.sync_features, None, SYNC_RATE, info.sync_embed_dim, "--sync-features", "Synchformer"
+        )
+    check_encoders(info, has_transcript, has_prompt, clip is None, " (or pass precomputed features)")
+    clip_info = check_video(video, "VIDEO")
+    windowed = clip is None and _fits_windows(info.window_seconds)  # frames are read window by window
+    check_duration(
+        clip_info.duration,
+        clip_info.fps,
+        None if windowed else info.window_seconds,
+        "VIDEO",
+        needs_frames=clip is None,
+    )
+    descriptions, long_video = _plan_long_form(
+        args,
+        clip_info,
+        info.window_seconds,
+        transcript if segments is None else segments,
+        task,
+        windowed,
+        long_form,
+    )
+    for feature, flag in ((clip, "--clip-features"), (sync, "--sync-features")):
+        if feature is not None and abs(feature.seconds - clip_info.duration) > 0.5:
+            notes.append(f"{flag}: {feature.path} covers {feature.seconds:.2f} s of a {clip_info.duration:.2f} s clip")
+    references = args.reference_audio or []
+    if isinstance(references, str):
+        references = [r.strip() for r in references.split(",") if r.strip()]
+    for reference in references:
+        if not Path(reference).is_file():
+            raise FileNotFoundError(f"--reference-audio: no such file: {reference}")
+    if references:
+        references, warnings = check_reference_audio(references, "--reference-audio")
+        notes += warnings
+    reference_audio = None if not references else references[0] if len(references) == 1 else references
+    loras = lora_specs(args)
+    from ..utils.torch_utils import check_device
+
+    check_device(args.device)  # last: it imports torch (seconds), the checks above need not
+    return DubRequest(
+        video,
+        wav_path,
+        mp4_path,
+        transcript if segments is None else segments,
+        sound_prompt,
+        task,
+        reference_audio,
+        clip,
+        sync,
+        clip_info,
+        descriptions,
+        long_video,
+        long_form,
+        loras,
+        notes,
+    )
+
+
+def dub_video(pipe, request: DubRequest, args: argparse.Namespace) -> None:
+    """Dub a checked request with a loaded pipeline (window by window for a long video) and write its wav and dubbed
+    copy, both or neither. `args` gives the sampler options (--steps, --guidance, --seed, --crop, the features')."""
+    import torch
+
+    clip, sync, duration = request.clip, request.sync, request.clip_info.duration
+    call = {
+        "transcript": request.transcript,
+        "audio_prompt": request.sound_prompt,
+        "reference_audio": request.reference_audio,
+        "task": request.task,
+        "num_inference_steps": args.steps,
+        "guidance_scale": args.guidance,
+        "crop": args.crop,
+        "generator": torch.Generator().manual_seed(args.seed),
+    }
+    with quiet_warnings(args.model):
+        if request.long_video:  # window by window, through the same components
+            from ..pipelines import CineDubLongFormPipeline
+
+            options = feature_options(args)
+            options.pop("feature_cache")  # refused for long videos by _plan_long_form
+            out = CineDubLongFormPipeline.from_pipe(pipe)(
+                video=str(request.video),
+                speaker_descriptions=request.descriptions or None,
+                **request.long_form,
+                **call,
+                **options,
+            )
         else:
-            choose_dub_container(video, mp4_path.suffix.lower()[1:])
-        for path in (wav_path, mp4_path):
-            if path.resolve() == video.resolve():
-                raise ValueError(f"--out: {path} is the input video; choose another --out")
-            if path.is_dir():
-                raise ValueError(f"--out: {path} is a folder")
-            if path.exists() and not args.overwrite:
-                raise ValueError(f"{path} exists; pass --overwrite to replace it")
-        check_writable_folder(wav_path.parent, "--out")
-        if args.feature_cache is not None:
-            check_writable_folder(Path(args.feature_cache), "--feature-cache")
-        transcript = text_argument(args.transcript, "transcript")
-        sound_prompt = text_argument(args.sound_prompt, "sound-prompt")
-        segments = _subtitles(args, transcript)
-        has_transcript = segments is not None or not is_no_transcript(transcript)
-        has_prompt = not is_no_sound_prompt(sound_prompt)
-        if has_transcript and segments is None:
-            try:
-                BundledTranscript.parse(transcript)
-            except ValueError as error:
-                raise ValueError(f"--transcript: {error}") from None
-        task = resolve_task(has_transcript, has_prompt, args.task, "--transcript", "--sound-prompt")
-        info = model_info(args.model)
-        if (args.clip_features is None) != (args.sync_features is None):
-            raise ValueError(
-                "--clip-features and --sync-features go together: give both, or neither to encode the video"
+            out = pipe(
+                video=str(request.video) if clip is None else None,
+                clip_embeds=None if clip is None else [clip.load()],
+                sync_embeds=None if sync is None else [sync.load()],
+                duration=None if clip is None else duration,
+                **call,
+                **feature_options(args),
             )
-        clip = sync = None
-        if args.clip_features is not None:
-            clip = check_features(args.clip_features, None, CLIP_RATE, info.clip_embed_dim, "--clip-features", "CLIP")
-            sync = check_features(
-                args.sync_features, None, SYNC_RATE, info.sync_embed_dim, "--sync-features", "Synchformer"
-            )
-        check_encoders(info, has_transcript, has_prompt, clip is None, " (or pass precomputed features)")
-        clip_info = check_video(video, "VIDEO")
-        windowed = clip is None and _fits_windows(info.window_seconds)  # frames are read window by window
-        check_duration(
-            clip_info.duration,
-            clip_info.fps,
-            None if windowed else info.window_seconds,
-            "VIDEO",
-            needs_frames=clip is None,
-        )
-        descriptions, long_video = _plan_long_form(
-            args,
-            clip_info,
-            info.window_seconds,
-            transcript if segments is None else segments,
-            task,
-            windowed,
-            long_form,
-        )
-        for feature, flag in ((clip, "--clip-features"), (sync, "--sync-features")):
-            if feature is not None and abs(feature.seconds - clip_info.duration) > 0.5:
-                notes.append(
-                    f"{flag}: {feature.path} covers {feature.seconds:.2f} s of a {clip_info.duration:.2f} s clip"
-                )
-        references = [r.strip() for r in (args.reference_audio or "").split(",") if r.strip()]
-        for reference in references:
-            if not Path(reference).is_file():
-                raise FileNotFoundError(f"--reference-audio: no such file: {reference}")
-        if references:
-            references, warnings = check_reference_audio(references, "--reference-audio")
-            notes += warnings
-        reference_audio = None if not references else references[0] if len(references) == 1 else references
-        loras = lora_specs(args)
-        from ..utils.torch_utils import check_device
+    write_outputs(
+        request.video,
+        out.audios[0][0],
+        out.sample_rate,
+        request.wav_path,
+        request.mp4_path,
+        None if clip is None else duration,
+    )
 
-        check_device(args.device)  # last: it imports torch (seconds), the checks above need not
+
+def run(args: argparse.Namespace) -> int:
+    """`cinedub dub`: check every input, then load the model, dub and write both outputs (or neither)."""
+    try:
+        request = check_request(args)  # everything the request points at, before the model loads
     except (ValueError, FileNotFoundError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 1
-    for note in notes:
+    for note in request.notes:
         print(f"warning: {note}", file=sys.stderr)
-
-    # 2. The model, then the outputs
     try:
-        import torch
-
         from ..pipelines.loading import load_pipeline
 
-        pipe = load_pipeline(args.model, args.device, args.dtype, loras)
-        request = {
-            "transcript": transcript if segments is None else segments,
-            "audio_prompt": sound_prompt,
-            "reference_audio": reference_audio,
-            "task": task,
-            "num_inference_steps": args.steps,
-            "guidance_scale": args.guidance,
-            "crop": args.crop,
-            "generator": torch.Generator().manual_seed(args.seed),
-        }
-        with quiet_warnings(args.model):
-            if long_video:  # window by window, through the same components
-                from ..pipelines import CineDubLongFormPipeline
-
-                options = feature_options(args)
-                options.pop("feature_cache")  # refused for long videos by _plan_long_form
-                out = CineDubLongFormPipeline.from_pipe(pipe)(
-                    video=str(video), speaker_descriptions=descriptions or None, **long_form, **request, **options
-                )
-            else:
-                out = pipe(
-                    video=str(video) if clip is None else None,
-                    clip_embeds=None if clip is None else [clip.load()],
-                    sync_embeds=None if sync is None else [sync.load()],
-                    duration=None if clip is None else clip_info.duration,
-                    **request,
-                    **feature_options(args),
-                )
-        write_outputs(
-            video, out.audios[0][0], out.sample_rate, wav_path, mp4_path, None if clip is None else clip_info.duration
-        )
+        pipe = load_pipeline(args.model, args.device, args.dtype, request.loras)
+        dub_video(pipe, request, args)
     except (ValueError, FileNotFoundError, RuntimeError, OSError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 1
-    print(f"wrote {wav_path}\nwrote {mp4_path}")
+    print(f"wrote {request.wav_path}\nwrote {request.mp4_path}")
     return 0
 
 
