@@ -12,7 +12,7 @@ from importlib import import_module
 
 from .utils.import_utils import MissingExtraError
 
-COMMANDS = ("convert", "dub", "batch", "lora", "synth", "evaluate")
+COMMANDS = ("convert", "dub", "batch", "lora", "synth", "evaluate", "app")
 
 
 class _Parser(argparse.ArgumentParser):

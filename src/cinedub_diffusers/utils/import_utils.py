@@ -30,6 +30,7 @@ EXTRAS: dict[str, tuple[str, ...]] = {
         "scipy",
     ),
     "train": ("tensorboard",),
+    "app": ("gradio",),  # `cinedub app`, app.py
 }
 
 
