@@ -188,7 +188,7 @@ def test_the_page_helpers():
     assert describe("", None, "rain") == "v2a: sound effects"
     assert describe(TRANSCRIPT, None, "rain") == "v2sa: speech and sound effects"
     image = web_app.spectrogram(np.sin(np.arange(16000) * 0.3), 16000)
-    assert image.shape[0] == 256 and image.shape[2] == 3 and image.dtype == np.uint8
+    assert image.shape == (256, 768, 3) and image.dtype == np.uint8
 
 
 def test_each_request_gets_its_own_scheduler_over_shared_components(server):
@@ -235,8 +235,8 @@ def _chromium() -> tuple[str, str]:
 
 
 def test_a_browser_uploads_a_clip_types_a_transcript_dubs_and_sees_the_video(server, tmp_path):
-    """Headless Chromium: upload, type, Dub, wait for the player; the screenshot goes to tmp_path (and to
-    $CINEDUB_APP_SCREENSHOT when set: docs/app_screenshot.png is made so)."""
+    """Headless Chromium: upload, type, Dub, wait for the player, then one click dubs again with another seed; the
+    screenshot goes to tmp_path (and to $CINEDUB_APP_SCREENSHOT when set: docs/app_screenshot.png is made so)."""
     pytest.importorskip("selenium", reason="the dev extra's browser driver")
     from selenium import webdriver
     from selenium.webdriver.chrome.service import Service
@@ -263,9 +263,11 @@ def test_a_browser_uploads_a_clip_types_a_transcript_dubs_and_sees_the_video(ser
         wait.until(lambda _: text("#used-seed input").get_attribute("value") == "0")
         page.execute_script("window.scrollTo(0, 0)")
         height = page.execute_script("return document.documentElement.scrollHeight")
-        page.set_window_size(1280, min(height + 40, 2000))
+        page.set_window_size(1280, min(height + 160, 2400))  # the whole page, buttons included
         shot = tmp_path / "app.png"
         assert page.save_screenshot(str(shot)) and shot.stat().st_size > 10_000
+        text("#again-button").click()  # "again with another seed": one click draws a seed and dubs with it
+        wait.until(lambda _: text("#used-seed input").get_attribute("value") not in ("", "0"))
     finally:
         page.quit()
     if os.environ.get("CINEDUB_APP_SCREENSHOT"):

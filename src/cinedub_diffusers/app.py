@@ -60,9 +60,9 @@ def request_pipeline(pipe, scheduler: str):
     return new
 
 
-def spectrogram(samples: np.ndarray, sample_rate: int, height: int = 256) -> np.ndarray:
+def spectrogram(samples: np.ndarray, sample_rate: int, height: int = 256, width: int = 768) -> np.ndarray:
     """A log-magnitude spectrogram of a mono waveform as an RGB image (low frequencies at the bottom), 0 to 80 dB below
-    the peak mapped from dark blue through red to yellow."""
+    the peak mapped from dark blue through red to yellow; `height` x `width` pixels."""
     samples = np.asarray(samples, dtype=np.float32).reshape(-1)
     n_fft, hop = 1024, max(sample_rate // 100, 1)
     if len(samples) < n_fft:
@@ -72,7 +72,8 @@ def spectrogram(samples: np.ndarray, sample_rate: int, height: int = 256) -> np.
     db = 10 * np.log10(np.maximum(power, 1e-12))
     level = np.clip((db - db.max() + 80) / 80, 0, 1)[::-1]
     rows = np.linspace(0, level.shape[0] - 1, height).astype(int)
-    level = level[rows]
+    columns = np.linspace(0, level.shape[1] - 1, width).astype(int)
+    level = level[rows][:, columns]
     anchors = np.array([[10, 10, 40], [90, 20, 120], [210, 50, 60], [250, 160, 40], [250, 250, 180]], np.float32)
     where = np.linspace(0, 1, len(anchors))
     image = np.stack([np.interp(level, where, anchors[:, c]) for c in range(3)], axis=-1)
