@@ -31,6 +31,7 @@ SCHEDULERS = {
 DEFAULT_STEPS = 100  # the released demo's, as `cinedub dub --steps`
 MAX_SEED = 2**32 - 1  # seeds the page draws (`--seed` takes up to 2**64 - 1)
 EXAMPLE_TRANSCRIPT = "A woman says warmly: <S>Welcome back. Did you find the key?<E>"
+_FLAGS = ("--transcript", "--sound-prompt")  # the inputs as the CLI's messages name them
 
 
 def _gradio():
@@ -64,7 +65,7 @@ def spectrogram(samples: np.ndarray, sample_rate: int, height: int = 256, width:
     """A log-magnitude spectrogram of a mono waveform as an RGB image (low frequencies at the bottom), 0 to 80 dB below
     the peak mapped from dark blue through red to yellow; `height` x `width` pixels."""
     samples = np.asarray(samples, dtype=np.float32).reshape(-1)
-    n_fft, hop = 1024, max(sample_rate // 100, 1)
+    n_fft, hop = 1024, max(sample_rate // 100, len(samples) // (4 * width), 1)  # a long video: a bounded STFT
     if len(samples) < n_fft:
         samples = np.pad(samples, (0, n_fft - len(samples)))
     frames = np.lib.stride_tricks.sliding_window_view(samples, n_fft)[::hop] * np.hanning(n_fft)
@@ -216,9 +217,6 @@ class CineDubApp:
             shutil.rmtree(folder, ignore_errors=True)
             raise
         return str(request.mp4_path), str(request.wav_path), image, options["seed"]
-
-
-_FLAGS = ("--transcript", "--sound-prompt")
 
 
 def _cache_folder() -> str:
