@@ -57,7 +57,7 @@ from peft import LoraConfig
 from peft.utils import get_peft_model_state_dict
 
 from cinedub_diffusers import CineDubPipeline
-from cinedub_diffusers.requests import resolve_model
+from cinedub_diffusers.validation import resolve_model
 
 pipe = CineDubPipeline.from_pretrained(resolve_model("synth-tiny"))
 pipe.transformer.add_adapter(LoraConfig(r=2, lora_alpha=2, target_modules=["to_q", "to_v"]))
