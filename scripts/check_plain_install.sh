@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # A user's plain install, as CI checks it on every change: a fresh venv, `pip install .` (non-editable, no extras),
 # then each base command for real on small inputs: --help, dub with the bundled default model, synth, batch,
-# convert (the tiny official fixture), the vocoder, lora fuse; and `cinedub evaluate` must refuse with one line
-# naming its extra.
+# convert (the tiny official fixture), the vocoder, lora fuse; and `cinedub evaluate` and `cinedub app` must refuse
+# with one line naming their extra.
 # Usage: bash scripts/check_plain_install.sh [VENV_DIR]   (default: a new temporary folder, removed at the end)
 set -euo pipefail
 export PIP_ROOT_USER_ACTION=ignore PIP_DISABLE_PIP_VERSION_CHECK=1
