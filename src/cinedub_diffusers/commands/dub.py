@@ -83,6 +83,21 @@ def register(commands) -> None:
         "--reference-audio", help="voice(s) to clone: A.wav or A.wav,B.wav (packed into 3 s; at most two are used)"
     )
     parser.add_argument(
+        "--voices-from-video",
+        action="store_true",
+        help="with --transcript-file (timed, speaker-labelled): take each speaker's voice from the video's own sound "
+        "track, inside their cues and away from the others'; written as voices/<speaker>.wav and voices/voices.json "
+        "beside the dub",
+    )
+    parser.add_argument(
+        "--voice",
+        metavar="NAME=FILE",
+        action="append",
+        default=[],
+        help="with --transcript-file: the voice of one speaker of the subtitles (repeatable; with "
+        "--voices-from-video it replaces that speaker's voice from the video)",
+    )
+    parser.add_argument(
         "--clip-features",
         metavar="NPY",
         help="precomputed CLIP features [T, 1024] at 8 per second (.npy), with --sync-features: the video frames are "
@@ -129,7 +144,7 @@ class DubRequest:
     transcript: str | list | None  # a bundled transcript, or the segments of a subtitles file
     sound_prompt: str | None
     task: str
-    reference_audio: str | list | None
+    reference_audio: str | list | dict | None  # a dict by speaker with --voice / --voices-from-video
     clip: FeatureFile | None
     sync: FeatureFile | None
     clip_info: VideoInfo
@@ -138,6 +153,9 @@ class DubRequest:
     long_form: dict
     loras: list[tuple[str, float]]
     notes: list[str] = field(default_factory=list)
+    voices: dict = field(default_factory=dict)  # --voices-from-video: each speaker's `VoiceChoice`
+    voice_files: dict = field(default_factory=dict)  # --voice: each named speaker's file
+    voices_folder: Path | None = None  # where `voices` are written, beside the dub
 
 
 def check_request(args: argparse.Namespace, read_at_files: bool = True) -> DubRequest:
@@ -241,6 +259,9 @@ def check_request(args: argparse.Namespace, read_at_files: bool = True) -> DubRe
         references, warnings = check_reference_audio(references, "--reference-audio")
         notes += warnings
     reference_audio = None if not references else references[0] if len(references) == 1 else references
+    voices, voice_files, voices_folder = _speaker_voices(args, segments, references, video, wav_path.parent)
+    if voices or voice_files:
+        reference_audio = {**{k: c.audio for k, c in voices.items()}, **voice_files}
     loras = lora_specs(args)
     from ..utils.torch_utils import check_device
 
@@ -261,6 +282,9 @@ def check_request(args: argparse.Namespace, read_at_files: bool = True) -> DubRe
         long_form,
         loras,
         notes,
+        voices,
+        voice_files,
+        voices_folder,
     )
 
 
@@ -310,6 +334,10 @@ def dub_video(pipe, request: DubRequest, args: argparse.Namespace) -> None:
         request.mp4_path,
         None if clip is None else duration,
     )
+    if request.voices:
+        from ..voices_from_video import write_voices
+
+        write_voices(request.voices_folder, request.voices, request.voice_files)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -330,6 +358,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"error: {error}", file=sys.stderr)
         return 1
     print(f"wrote {request.wav_path}\nwrote {request.mp4_path}")
+    if request.voices:
+        print(f"wrote {request.voices_folder}/ (the voices taken from the video: voices.json says from where)")
     return 0
 
 
@@ -342,6 +372,54 @@ def _subtitles(args: argparse.Namespace, transcript: str | None) -> list | None:
     from ..transcript import read_subtitles
 
     return read_subtitles(args.transcript_file, "--transcript-file")
+
+
+def _speaker_voices(
+    args: argparse.Namespace, segments: list | None, references: list, video: Path, folder: Path
+) -> tuple[dict, dict, Path | None]:
+    """--voice NAME=FILE (checked) and --voices-from-video (each other speaker's voice, taken from the video's track
+    now, before the model loads): (voices from the video, files by speaker, the folder the voices are written to)."""
+    from ..longform import speaker_key
+    from ..validation import check_reference_audio
+
+    from_video = getattr(args, "voices_from_video", False)
+    given = getattr(args, "voice", None) or []
+    if not (from_video or given):
+        return {}, {}, None
+    flag = "--voices-from-video" if from_video else "--voice"
+    if segments is None:
+        raise ValueError(f"{flag}: give the transcript as timed, speaker-labelled subtitles (--transcript-file)")
+    if references:
+        raise ValueError(f"{flag} and --reference-audio: give voices by speaker with --voice NAME=FILE")
+    speakers = list(dict.fromkeys(k for k in map(speaker_key, segments) if k is not None))
+    files = {}
+    for item in given:
+        name, equals, path = item.partition("=")
+        name, path = name.strip(), path.strip()
+        if not equals or not name or not path:
+            raise ValueError(f"--voice {item!r}: give NAME=FILE, e.g. ANNA=anna.wav")
+        if name not in speakers:
+            known = ", ".join(speakers) or "no one: the subtitles name no speaker"
+            raise ValueError(f"--voice {item}: {name} speaks no cue of the subtitles (the speakers: {known})")
+        if not Path(path).is_file():
+            raise FileNotFoundError(f"--voice {item}: no such file: {path}")
+        check_reference_audio([path], f"--voice {name}")
+        files[name] = path
+    if not from_video:
+        return {}, files, None
+    voices_folder = folder / "voices"
+    if voices_folder.exists() and not args.overwrite:
+        raise ValueError(f"{voices_folder} exists; pass --overwrite to replace it")
+    from ..voices_from_video import TooLittleSpeech, voices_from_video
+
+    try:
+        voices = voices_from_video(video, segments, speakers=[k for k in speakers if k not in files], argument="VIDEO")
+    except TooLittleSpeech as error:
+        raise ValueError(f"--voices-from-video: {error}; give their voice with --voice {error.speaker}=FILE") from None
+    except ValueError as error:
+        message = str(error)
+        raise ValueError(message if message.startswith("VIDEO") else f"--voices-from-video: {message}") from None
+    return voices, files, voices_folder
 
 
 def _fits_windows(window: float) -> bool:

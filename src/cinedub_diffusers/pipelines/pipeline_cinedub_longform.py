@@ -46,6 +46,9 @@ EXAMPLE_DOC_STRING = """
         ...     reference_audio={"ANNA": "anna.wav"},
         ... )
         >>> audio = output.audios[0, 0]  # the whole video's length, at output.sample_rate
+
+        >>> # every speaker's voice taken from the scene's own sound track
+        >>> output = long_pipe(video="scene.mp4", transcript=Path("scene.fr.srt"), voices_from_video=True)
         ```
 """
 
@@ -143,6 +146,7 @@ class CineDubLongFormPipeline(CineDubPipeline):
         overlap_seconds: float | None = None,
         words_per_second: float | None = None,
         speaker_descriptions: Mapping[str, str] | None = None,
+        voices_from_video: bool = False,
         window_batch: int = 1,
         num_inference_steps: int = 100,
         guidance_scale: float | None = None,
@@ -169,7 +173,8 @@ class CineDubLongFormPipeline(CineDubPipeline):
                 A sound-effect caption for every window.
             reference_audio (`str`, `list` or `dict`, *optional*):
                 Voices to clone: a dict by speaker, or one voice / a list of voices for the speakers in order of first
-                appearance. A speaker without one takes 3 s of their own speech from an earlier window.
+                appearance. A speaker without one takes 3 s of their own speech from an earlier window (or, with
+                `voices_from_video`, from the video's own sound track).
             task (`str`, *optional*):
                 "v2a", "v2s" or "v2sa"; inferred from the transcript and prompt when omitted. Windows in which no one
                 speaks are dubbed "v2a" with a prompt, else left silent.
@@ -184,6 +189,12 @@ class CineDubLongFormPipeline(CineDubPipeline):
             speaker_descriptions (`dict[str, str]`, *optional*):
                 The description written before each speaker's utterances, by speaker (e.g.
                 `{"ANNA": "A young woman says warmly:"}`).
+            voices_from_video (`bool`, *optional*, defaults to `False`):
+                Take each speaker's voice from the video's own sound track (`voices_from_video.voices_from_video`):
+                up to 3 s of clean speech from inside their cues, at least 0.2 s away from every other cue. Needs a
+                timed, speaker-labelled transcript; speakers given a voice in `reference_audio` keep it. Each window
+                clones the voices of its first two speakers. Raises `ValueError` for a video without an audio track,
+                and `voices_from_video.TooLittleSpeech` for a speaker with less than 1.5 s of clean speech.
             window_batch (`int`, *optional*, defaults to 1):
                 Windows dubbed in one batch (faster where memory allows).
             num_inference_steps, guidance_scale, attention_kwargs, callback_on_step_end,
@@ -216,6 +227,11 @@ class CineDubLongFormPipeline(CineDubPipeline):
         task, segments, windows = self.plan(video, transcript, task, has_prompt, total, max_window, overlap, rate)
         speakers = list(dict.fromkeys(k for k in map(speaker_key, segments) if k is not None))
         given = given_voices(reference_audio, speakers)
+        if voices_from_video:
+            from ..voices_from_video import voices_from_video as take_voices
+
+            taken = take_voices(video, transcript, speakers=[k for k in speakers if k not in given])
+            given = {**{key: choice.audio for key, choice in taken.items()}, **given}
         descriptions = dict(speaker_descriptions or {})
         unknown = [k for k in descriptions if k not in speakers]
         if unknown:
