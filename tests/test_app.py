@@ -65,6 +65,7 @@ def client(server, tmp_path):
 
 def _dub(client: Client, video: Path, transcript: str = TRANSCRIPT, seed: int = 3, **options):
     values = {"subtitles": None, "sound_prompt": "", "voices": [], "steps": 4, "guidance": None, "scheduler": RELEASED}
+    values["voices_from_video"] = False
     values.update(options)
     return client.submit(handle_file(str(video)), transcript, seed=seed, api_name="/dub", **values)
 
@@ -139,6 +140,39 @@ def test_a_bad_video_is_the_clis_one_line_error_and_leaves_nothing(server, clien
         _dub(client, bad).result(timeout=WAIT)
     assert f"error: {caught.value}" == cli_line
     assert {p.name for p in _files(cache) - before} <= {"bad.mp4"}  # Gradio's copy of the upload, nothing of ours
+
+
+def test_voices_from_the_video_through_the_page(server, client, tmp_path, monkeypatch, capsys):
+    """The page's "take each voice from the video" box is `cinedub dub --voices-from-video`: a speaker the track has
+    too little speech of is the CLI's one-line refusal; a CineDub-Synth scene's speaker is cloned from its track."""
+    subtitles = tmp_path / "scene.srt"
+    subtitles.write_text("1\n00:00:00,200 --> 00:00:01,500\nANNA: Bonjour.\n")
+    monkeypatch.chdir(server[2])  # the test clip's track is a 440 Hz tone: no speech to clone
+    argv = ["dub", "clip.mp4", "--transcript-file", str(subtitles), "--voices-from-video", "--model", "tiny-random"]
+    assert main([*argv, "--out", str(tmp_path / "cli")]) == 1
+    cli_line = capsys.readouterr().err.strip()
+    assert "ANNA" in cli_line and "\n" not in cli_line
+    with pytest.raises(AppError) as caught:
+        _dub(client, server[2] / "clip.mp4", "", subtitles=handle_file(str(subtitles)), voices_from_video=True).result(
+            timeout=WAIT
+        )
+    assert f"error: {caught.value}" == cli_line.replace(str(subtitles), subtitles.name)
+
+    from cinedub_diffusers.synthetic import SynthOptions, generate_clip
+
+    row = generate_clip(1, 2, SynthOptions(speakers=(1, 1), duration=(13.0, 15.0), tasks=("v2sa",)), tmp_path)
+    cues = []
+    for n, segment in enumerate(row["segments"], 1):  # the scene's true speech, said in French
+        start, end = (f"00:00:{t:06.3f}".replace(".", ",") for t in (segment["start"], segment["end"]))
+        cues.append(f"{n}\n{start} --> {end}\n{segment['speaker']}: Bonjour.\n")
+    subtitles.write_text("\n".join(cues))
+    before = _files(server[1])
+    video, wav, _, _ = _dub(
+        client, tmp_path / row["video_path"], "", subtitles=handle_file(str(subtitles)), voices_from_video=True
+    ).result(timeout=WAIT)
+    assert soundfile.info(wav).duration == pytest.approx(row["dur"], abs=0.05)
+    cloned = [p for p in _files(server[1]) - before if p.parent.name == "voices"]  # beside the dub, on the server
+    assert sorted(p.name for p in cloned) == [f"{row['speakers'][0]['id']}.wav", "voices.json"]
 
 
 @pytest.mark.parametrize(

@@ -174,10 +174,13 @@ class CineDubApp:
         seed: float,
         guidance: float | None,
         scheduler: str,
+        voices_from_video: bool = False,
         progress=None,
     ):
-        """Dub one request: (the dubbed video, its wav, a spectrogram, the seed used). A bad input raises ValueError
-        with the CLI's one-line message (server paths shown as file names); a failure leaves no file behind."""
+        """Dub one request: (the dubbed video, its wav, a spectrogram, the seed used). With `voices_from_video`, each
+        speaker of the (speaker-labelled) subtitles is cloned from the video's own sound track (`--voices-from-video`).
+        A bad input raises ValueError with the CLI's one-line message (server paths shown as file names); a failure
+        leaves no file behind."""
         import soundfile
 
         from .commands._shared import at_least, guidance_scale, seed_value
@@ -200,6 +203,7 @@ class CineDubApp:
                 transcript_file=_file_path(subtitles),
                 sound_prompt=(sound_prompt or "").strip() or None,
                 reference_audio=voices,
+                voices_from_video=bool(voices_from_video),
                 out=str(folder),
                 **options,
             )
@@ -257,11 +261,22 @@ def build_app(
         seed,
         guidance,
         scheduler,
+        voices_from_video=False,
         progress=gr.Progress(track_tqdm=True),
     ):
         try:
             return app.dub(
-                video, transcript, subtitles, sound_prompt, voices, steps, seed, guidance, scheduler, progress
+                video,
+                transcript,
+                subtitles,
+                sound_prompt,
+                voices,
+                steps,
+                seed,
+                guidance,
+                scheduler,
+                voices_from_video,
+                progress,
             )
         except ValueError as error:
             raise gr.Error(str(error), print_exception=False) from None
@@ -303,8 +318,12 @@ def build_app(
                         file_count="multiple",
                         file_types=["audio"],
                     )
-                    # Voices taken from the video itself come with the voices-from-video issue: a source choice here.
-                    gr.Markdown("Voices taken from the video itself: not yet available.")
+                    from_video = gr.Checkbox(
+                        label="Or take each speaker's voice from the video's own sound track (needs subtitles that "
+                        "name the speakers)",
+                        value=False,
+                        elem_id="voices-from-video",
+                    )
                 task = gr.Textbox(label="Task (inferred)", interactive=False, elem_id="task")
                 with gr.Accordion("Advanced", open=False):
                     steps = gr.Slider(1, 200, value=DEFAULT_STEPS, step=1, label="Steps")
@@ -323,7 +342,7 @@ def build_app(
                 image = gr.Image(label="Spectrogram", type="numpy", interactive=False, format="png")
                 used_seed = gr.Number(label="Seed used", precision=0, interactive=False, elem_id="used-seed")
 
-        inputs = [video, transcript, subtitles, sound_prompt, voices, steps, seed, guidance, scheduler]
+        inputs = [video, transcript, subtitles, sound_prompt, voices, steps, seed, guidance, scheduler, from_video]
         outputs = [result, wav, image, used_seed]
         private = {"api_visibility": "private", "queue": False}
         video.change(app.describe_video, video, video_info, **private)
