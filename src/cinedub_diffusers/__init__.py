@@ -22,6 +22,7 @@ _LAZY = {
     "CineDubTransformer1DModel": "cinedub_diffusers.models.transformers.transformer_cinedub",
     "CineDubConditions": "cinedub_diffusers.models.transformers.conditioning_cinedub",
     "CineDubAutoencoderOobleck": "cinedub_diffusers.models.autoencoders.autoencoder_cinedub",
+    "CineDubMelAutoencoder": "cinedub_diffusers.models.autoencoders.autoencoder_mel",
 }
 
 __all__ = [
@@ -29,6 +30,7 @@ __all__ = [
     "CineDubAutoencoderOobleck",
     "CineDubConditions",
     "CineDubLongFormPipeline",
+    "CineDubMelAutoencoder",
     "CineDubPipeline",
     "CineDubPipelineOutput",
     "CineDubTransformer1DModel",
@@ -38,6 +40,7 @@ __all__ = [
 
 if TYPE_CHECKING:  # pragma: no cover
     from .models.autoencoders.autoencoder_cinedub import CineDubAutoencoderOobleck
+    from .models.autoencoders.autoencoder_mel import CineDubMelAutoencoder
     from .models.synchformer import SynchformerVisionModel
     from .models.transformers.conditioning_cinedub import CineDubConditions
     from .models.transformers.transformer_cinedub import CineDubTransformer1DModel

@@ -66,8 +66,8 @@ def resample_as_released(waves: torch.Tensor, source_rate: int, target_rate: int
     down, up = source_rate // common, target_rate // common
     cutoff = min(down, up) * ROLLOFF
     reach = math.ceil(ZERO_CROSSINGS * down / cutoff)  # input samples each side of an output sample
-    offsets = torch.arange(-reach, reach + down, dtype=waves.dtype)[None, None] / down
-    phases = torch.arange(0, -up, -1, dtype=waves.dtype)[:, None, None] / up
+    offsets = torch.arange(-reach, reach + down, dtype=waves.dtype, device=waves.device)[None, None] / down
+    phases = torch.arange(0, -up, -1, dtype=waves.dtype, device=waves.device)[:, None, None] / up
     t = ((phases + offsets) * cutoff).clamp(-ZERO_CROSSINGS, ZERO_CROSSINGS)  # zero crossings from the output sample
     window = torch.cos(t * math.pi / ZERO_CROSSINGS / 2) ** 2
     t = t * math.pi

@@ -4,6 +4,7 @@ import sys
 
 from .autoencoders import autoencoder_cinedub
 from .autoencoders.autoencoder_cinedub import CineDubAutoencoderOobleck
+from .autoencoders.autoencoder_mel import CineDubMelAutoencoder
 from .synchformer import SynchformerVisionModel
 from .transformers import transformer_cinedub
 from .transformers.conditioning_cinedub import CineDubConditions
@@ -15,4 +16,10 @@ from .transformers.transformer_cinedub import CineDubTransformer1DModel
 sys.modules.setdefault(f"{__name__}.transformer_cinedub", transformer_cinedub)
 sys.modules.setdefault(f"{__name__}.autoencoder_cinedub", autoencoder_cinedub)
 
-__all__ = ["CineDubAutoencoderOobleck", "CineDubConditions", "CineDubTransformer1DModel", "SynchformerVisionModel"]
+__all__ = [
+    "CineDubAutoencoderOobleck",
+    "CineDubConditions",
+    "CineDubMelAutoencoder",
+    "CineDubTransformer1DModel",
+    "SynchformerVisionModel",
+]
