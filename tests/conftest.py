@@ -79,3 +79,20 @@ def one_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def clips(tmp_path_factory) -> Path:
+    """A folder of five 1 s tones and a silent file (skipped by train_vae: nothing to learn), for VAE training."""
+    import numpy as np
+
+    from cinedub_diffusers.media import write_wav
+
+    folder = tmp_path_factory.mktemp("vae_clips")
+    rng = np.random.default_rng(0)
+    t = np.arange(16000) / 16000
+    for i in range(5):
+        tone = 0.3 * np.sin(2 * np.pi * (200 + 100 * i) * t) * (rng.random() + 0.5)
+        write_wav(folder / f"clip{i}.wav", tone.astype(np.float32), 16000)
+    write_wav(folder / "silent.wav", np.zeros(8000, np.float32), 16000)
+    return folder

@@ -85,18 +85,6 @@ def test_auraloss_computes_the_mr_stft_loss_train_vae_trains_on():
     assert abs(float(default(prediction[:, None], target[:, None])) - float(ours)) > 0.1 * float(ours)
 
 
-@pytest.fixture(scope="module")
-def clips(tmp_path_factory) -> Path:
-    folder = tmp_path_factory.mktemp("vae_clips")
-    rng = np.random.default_rng(0)
-    t = np.arange(16000) / 16000
-    for i in range(5):
-        tone = 0.3 * np.sin(2 * np.pi * (200 + 100 * i) * t) * (rng.random() + 0.5)
-        write_wav(folder / f"clip{i}.wav", tone.astype(np.float32), 16000)
-    write_wav(folder / "silent.wav", np.zeros(8000, np.float32), 16000)  # skipped: nothing to learn
-    return folder
-
-
 def test_train_vae_writes_a_vae_its_figures_and_card_and_places_it_into_a_pipeline(clips, tmp_path):
     config = tmp_path / "vae.json"
     config.write_text(json.dumps(dict(tiny_pipeline().vae.config)))

@@ -1,5 +1,5 @@
 # Copyright 2026 The cinedub-diffusers authors. Licensed under the Apache License, Version 2.0.
-"""Train an `AutoencoderOobleck` (the CineDub VAE) on a folder or manifest of audio, with accelerate.
+"""Train an `AutoencoderOobleck` (the CineDub VAE), or a `CineDubMelAutoencoder`, on a folder or manifest of audio.
 
     accelerate launch training/train_vae.py --train_data WAVS_OR_MANIFEST --output_dir OUT \\
         [--vae_config vae.json | --pretrained_model_name_or_path PIPE] --max_train_steps 5000 \\
@@ -13,6 +13,11 @@ are kept out and scored at the end: SI-SDR (dB) and log-mel distance of the post
 `checkpoint-<step>/` folders and `train_log.jsonl` (the loop of `harness.py`, as `train_cinedub.py`'s);
 `--into_pipeline` then puts it into a pipeline folder as its `vae` (the transformer's latent channels must match).
 The released model keeps its own VAE: this is for a new audio domain (and the CineDub-Synth demo).
+
+A `--vae_config` whose `_class_name` is `CineDubMelAutoencoder` trains the mel autoencoder instead (issue 23): the
+loss is the L1 of HiFi-GAN's log mel (`--mel_weight`) + KL, the held-out figure (before and after training) the mean
+absolute log-mel difference of the posterior-mean reconstruction; no discriminator, and no `--into_pipeline` (the
+pipeline has no vocoder component yet).
 """
 
 from __future__ import annotations
@@ -29,7 +34,7 @@ import torch.nn.functional as F
 from accelerate.utils import set_seed
 from diffusers import AutoencoderOobleck
 
-from cinedub_diffusers import CineDubAutoencoderOobleck
+from cinedub_diffusers import CineDubAutoencoderOobleck, CineDubMelAutoencoder
 from cinedub_diffusers._files import staged_folder, write_atomic
 from cinedub_diffusers.media import SAMPLE_RATE, load_audio
 from cinedub_diffusers.model_card import vae_model_card
@@ -37,6 +42,7 @@ from cinedub_diffusers.training_utils import (
     SILENCE_PEAK,
     STFT_RESOLUTIONS,
     EpochSampler,
+    MelAutoencoderTrainingObjective,
     VAETrainingObjective,
     mel_distance,
     random_crop,
@@ -75,6 +81,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--stft_weight", type=float, default=1.0)
     parser.add_argument("--l1_weight", type=float, default=1.0)
     parser.add_argument("--kl_weight", type=float, default=1e-4)
+    parser.add_argument("--mel_weight", type=float, default=1.0, help="the log-mel L1's (a CineDubMelAutoencoder)")
     parser.add_argument("--adversarial_weight", type=float, default=0.0, help="0 (default): no discriminator")
     parser.add_argument("--mixed_precision", choices=("no", "fp16", "bf16"), default=None)
     parser.add_argument("--checkpointing_steps", type=int, default=500)
@@ -161,7 +168,7 @@ class STFTDiscriminator(torch.nn.Module):
 @torch.no_grad()
 def score(vae: AutoencoderOobleck, clips: list[np.ndarray], device) -> dict:
     """SI-SDR (dB) and log-mel distance of posterior-mean reconstructions of whole clips: mean and per clip."""
-    hop = int(np.prod(vae.config.downsampling_ratios))
+    hop = vae.hop_length
     sdr, mel = [], []
     for clip in clips:
         wave = torch.from_numpy(np.pad(clip, (0, -len(clip) % hop)))[None, None].to(device)
@@ -177,8 +184,23 @@ def score(vae: AutoencoderOobleck, clips: list[np.ndarray], device) -> dict:
     }
 
 
-def vae_class(config: dict) -> type[AutoencoderOobleck]:
-    """`CineDubAutoencoderOobleck` for a config with its own encoder output width, else `AutoencoderOobleck`."""
+@torch.no_grad()
+def score_mel(vae: CineDubMelAutoencoder, clips: list[np.ndarray], device) -> dict:
+    """Mean absolute log-mel difference of posterior-mean reconstructions of whole clips: mean and per clip."""
+    errors = []
+    for clip in clips:
+        wave = torch.from_numpy(np.pad(clip, (0, -len(clip) % vae.hop_length)))[None, None].to(device)
+        mel = vae.log_mel(wave)
+        decoded = vae.decode(vae.encode_log_mel(mel).latent_dist.mean).sample
+        errors.append(float((decoded.float() - mel).abs().mean()))
+    return {"mel_l1": float(np.mean(errors)), "clips": len(clips), "mel_l1_per_clip": errors}
+
+
+def vae_class(config: dict) -> type[AutoencoderOobleck | CineDubMelAutoencoder]:
+    """`CineDubMelAutoencoder` for its config; `CineDubAutoencoderOobleck` for a config with its own encoder output
+    width; else `AutoencoderOobleck`."""
+    if config.get("_class_name") == CineDubMelAutoencoder.__name__:
+        return CineDubMelAutoencoder
     return CineDubAutoencoderOobleck if config.get("encoder_output_channels") is not None else AutoencoderOobleck
 
 
@@ -238,14 +260,26 @@ def main(argv: list[str] | None = None) -> int:
         raise ValueError(f"--holdout {args.holdout} leaves no training clip out of {len(clips)}")
     holdout, train = clips[: args.holdout], clips[args.holdout :]
     vae = initial_vae(args).float().train()
-    if vae.config.sampling_rate != SAMPLE_RATE or vae.config.audio_channels != 1:
+    if vae.config.sampling_rate != SAMPLE_RATE or vae.config.get("audio_channels", 1) != 1:
         raise ValueError(f"the VAE must be mono at {SAMPLE_RATE} Hz (CineDub's audio), got {dict(vae.config)}")
+    is_mel = isinstance(vae, CineDubMelAutoencoder)
+    if is_mel and (args.into_pipeline or args.adversarial_weight > 0):
+        raise ValueError(
+            "a CineDubMelAutoencoder trains without --into_pipeline (no vocoder in the pipeline yet) "
+            "and without --adversarial_weight"
+        )
+    latent_channels = vae.config.latent_channels if is_mel else vae.config.decoder_input_channels
     if args.into_pipeline:
-        check_pipeline_target(Path(args.into_pipeline), vae.config.decoder_input_channels, args.overwrite)
+        check_pipeline_target(Path(args.into_pipeline), latent_channels, args.overwrite)
 
     # 1. The objective, the data, the optimisers (the discriminator's with --adversarial_weight)
-    objective = VAETrainingObjective(vae, args.stft_weight, args.l1_weight, args.kl_weight)
-    hop = int(np.prod(vae.config.downsampling_ratios))
+    if is_mel:
+        objective = MelAutoencoderTrainingObjective(vae, args.mel_weight, args.kl_weight)
+        start = {"holdout_at_start": score_mel(vae.eval(), holdout, accelerator.device)}
+        vae.train()
+    else:
+        objective = VAETrainingObjective(vae, args.stft_weight, args.l1_weight, args.kl_weight)
+    hop = vae.hop_length
     crop = math.ceil(args.segment_seconds * SAMPLE_RATE / hop) * hop  # whole latent frames
     sampler = EpochSampler(len(train), args.seed, global_batch_size=args.train_batch_size * accelerator.num_processes)
     dataset = CropDataset(train, crop, args.seed, sampler)
@@ -273,7 +307,7 @@ def main(argv: list[str] | None = None) -> int:
         noise = torch.stack(
             [
                 torch.randn(
-                    vae.config.decoder_input_channels,
+                    latent_channels,
                     latent_frames,
                     generator=row_generator(args.seed + 1, epoch, int(i)),
                 )
@@ -322,14 +356,22 @@ def main(argv: list[str] | None = None) -> int:
     accelerator.wait_for_everyone()
     if accelerator.is_main_process:
         trained = accelerator.unwrap_model(objective).vae.eval()
-        metrics = {"holdout": score(trained, holdout, accelerator.device)}
-        metrics["train_sample"] = score(trained, train[: args.holdout], accelerator.device)
+        scoring = score_mel if is_mel else score
+        metrics = {"holdout": scoring(trained, holdout, accelerator.device)}
+        metrics["train_sample"] = scoring(trained, train[: args.holdout], accelerator.device)
         trained.save_pretrained(str(output_dir))
+        if is_mel:
+            metrics = {**start, **metrics}
+            results = {
+                "held-out log-mel L1 at the start": round(metrics["holdout_at_start"]["mel_l1"], 4),
+                "held-out log-mel L1": round(metrics["holdout"]["mel_l1"], 4),
+            }
+        else:
+            results = {
+                "held-out SI-SDR (dB)": round(metrics["holdout"]["si_sdr_db"], 2),
+                "held-out log-mel distance": round(metrics["holdout"]["mel_distance"], 4),
+            }
         (output_dir / "metrics.json").write_text(json.dumps(metrics, indent=2))
-        results = {
-            "held-out SI-SDR (dB)": round(metrics["holdout"]["si_sdr_db"], 2),
-            "held-out log-mel distance": round(metrics["holdout"]["mel_distance"], 4),
-        }
         hyperparameters = {k: v for k, v in vars(args).items() if isinstance(v, int | float | str | bool | type(None))}
         (output_dir / "README.md").write_text(
             vae_model_card(
@@ -338,12 +380,19 @@ def main(argv: list[str] | None = None) -> int:
                 num_train_clips=len(train),
                 num_steps=global_step,
                 results=results,
+                mel=is_mel,
             )
         )
-        accelerator.print(
-            f"held-out: SI-SDR {results['held-out SI-SDR (dB)']} dB, "
-            f"log-mel distance {results['held-out log-mel distance']}"
-        )
+        if is_mel:
+            accelerator.print(
+                f"held-out log-mel L1: {results['held-out log-mel L1 at the start']} at the start, "
+                f"{results['held-out log-mel L1']} after training"
+            )
+        else:
+            accelerator.print(
+                f"held-out: SI-SDR {results['held-out SI-SDR (dB)']} dB, "
+                f"log-mel distance {results['held-out log-mel distance']}"
+            )
         if args.into_pipeline:
             place_into_pipeline(output_dir, Path(args.into_pipeline))
     accelerator.end_training()

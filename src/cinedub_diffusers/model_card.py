@@ -376,16 +376,42 @@ def _as_list(value: str | list[str] | None) -> list[str]:
 
 
 def vae_model_card(
-    *, base_model: str | None, hyperparameters: dict, num_train_clips: int, num_steps: int, results: dict | None = None
+    *,
+    base_model: str | None,
+    hyperparameters: dict,
+    num_train_clips: int,
+    num_steps: int,
+    results: dict | None = None,
+    mel: bool = False,
 ) -> str:
-    """The README.md of a VAE folder written by `training/train_vae.py` (`results`: its held-out reconstruction)."""
+    """The README.md of a VAE folder written by `training/train_vae.py` (`results`: its held-out reconstruction;
+    `mel`: a `CineDubMelAutoencoder`'s)."""
     origin = f"fine-tuned from the VAE of `{base_model}`" if base_model else "trained from scratch"
+    if mel:
+        title = "CineDub mel autoencoder (CineDubMelAutoencoder)"
+        summary = (
+            f"An autoencoder of HiFi-GAN's 80-band log mel of 16 kHz mono audio, 25 latent frames/s, {origin} with "
+            "`cinedub-diffusers` (`training/train_vae.py`: log-mel L1 + KL). The universal HiFi-GAN vocodes its "
+            "output: `CineDubMelAutoencoder.mel_to_waveform(mel, load_universal_hifigan())`."
+        )
+        snippet = (
+            "from cinedub_diffusers import CineDubMelAutoencoder\n\n"
+            f'vae = CineDubMelAutoencoder.from_pretrained("{MODEL_PATH}")'
+        )
+    else:
+        title = "CineDub VAE (AutoencoderOobleck)"
+        summary = (
+            f"A 16 kHz mono waveform VAE {origin} with `cinedub-diffusers` (`training/train_vae.py`: "
+            "multi-resolution STFT + waveform L1 + KL). Put it into a pipeline with `--into_pipeline`."
+        )
+        snippet = (
+            f'from diffusers import AutoencoderOobleck\n\nvae = AutoencoderOobleck.from_pretrained("{MODEL_PATH}")'
+        )
     return _render(
-        title="CineDub VAE (AutoencoderOobleck)",
-        summary=f"A 16 kHz mono waveform VAE {origin} with `cinedub-diffusers` (`training/train_vae.py`: "
-        "multi-resolution STFT + waveform L1 + KL). Put it into a pipeline with `--into_pipeline`.",
+        title=title,
+        summary=summary,
         facts=[("base model", f"`{base_model}`" if base_model else "none (from scratch)")],
-        snippet=f'from diffusers import AutoencoderOobleck\n\nvae = AutoencoderOobleck.from_pretrained("{MODEL_PATH}")',
+        snippet=snippet,
         licenses=_licenses(["vae"], () if base_model else ("vae",), derived_from=base_model),
         base_model=base_model,
         base_model_relation="finetune",

@@ -596,6 +596,29 @@ class VAETrainingObjective(torch.nn.Module):
         return loss, {k: v.detach() for k, v in parts.items()}, decoded
 
 
+class MelAutoencoderTrainingObjective(torch.nn.Module):
+    """`CineDubMelAutoencoder` reconstruction loss as one module: `mel_weight * |mel - mel_hat| + kl_weight * KL`,
+    the L1 on HiFi-GAN's log mel of the audio, the posterior sampled with `noise`."""
+
+    def __init__(self, vae, mel_weight: float = 1.0, kl_weight: float = 1e-4):
+        super().__init__()
+        self.vae = vae
+        self.mel_weight, self.kl_weight = mel_weight, kl_weight
+
+    def forward(
+        self, waves: torch.Tensor, noise: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, dict, torch.Tensor]:
+        """`(loss, detached parts, reconstructed log mel [B, 80, F])` of `waves` `[B, 1, N]` (N a multiple of 640);
+        `noise` (posterior noise, the latents' shape) makes the draw reproducible."""
+        mel = self.vae.log_mel(waves)
+        posterior = self.vae.encode_log_mel(mel).latent_dist
+        latents = posterior.mean + posterior.std * (noise if noise is not None else torch.randn_like(posterior.mean))
+        decoded = self.vae.decode(latents).sample
+        parts = {"mel_l1": (decoded - mel).abs().mean(), "kl": posterior.kl()}
+        loss = self.mel_weight * parts["mel_l1"] + self.kl_weight * parts["kl"]
+        return loss, {k: v.detach() for k, v in parts.items()}, decoded
+
+
 def random_crop(audio: np.ndarray, samples: int, generator: torch.Generator) -> np.ndarray:
     """A `samples`-long window of `audio` at a random start (zero-padded when shorter)."""
     if len(audio) <= samples:
