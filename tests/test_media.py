@@ -105,3 +105,35 @@ def test_clear_errors(tmp_path):
     corrupt.write_bytes(data[: len(data) // 3])
     with pytest.raises(ValueError, match="corrupt|not a media file|no decodable"):
         read_frames(corrupt, rates=(25,))
+
+
+def test_overlapping_libav_captures_in_two_threads_restore_the_log_level():
+    """libav's log level is process-wide: two dubs in two threads (the web app) whose captures overlap leave it as it
+    was (entered A, B; left A, B: a save/restore per use would leave ERROR set, so later errors read longer)."""
+    import threading
+
+    import av.logging
+
+    from cinedub_diffusers.media import _libav_messages
+
+    before = av.logging.get_level()
+    a_in, b_in, a_out = threading.Event(), threading.Event(), threading.Event()
+
+    def first():
+        with _libav_messages():
+            a_in.set()
+            b_in.wait(5)
+        a_out.set()
+
+    def second():
+        a_in.wait(5)
+        with _libav_messages():
+            b_in.set()
+            a_out.wait(5)
+
+    threads = [threading.Thread(target=first), threading.Thread(target=second)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join(10)
+    assert a_out.is_set() and av.logging.get_level() == before

@@ -6,6 +6,7 @@ import heapq
 import io
 import itertools
 import os
+import threading
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator, Mapping
 from contextlib import contextmanager
@@ -527,17 +528,30 @@ _NO_TIMESTAMPS = "its frames have no timestamps (a raw stream?): remux it into m
 _DUB_SUFFIXES = {**{c: c for c in DUB_CONTAINERS}, "m4v": "mp4"}  # an output suffix: the container it is written in
 
 
+_LIBAV_LEVEL_LOCK = threading.Lock()
+_libav_level = {"depth": 0, "previous": None}  # process-wide: set by the first user, restored by the last
+
+
 @contextmanager
 def _libav_messages() -> Iterator[None]:
-    """Keep libav's error messages (so `_av_problem` can say what went wrong) without printing them."""
-    previous = av.logging.get_level()
-    if previous is None or previous < av.logging.ERROR:
-        av.logging.set_level(av.logging.ERROR)
+    """Keep libav's error messages (so `_av_problem` can say what went wrong) without printing them. Safe across
+    threads (the web app dubs in several): the process-wide level is set on the first entry and restored on the last
+    exit, so overlapping uses cannot leave it changed."""
+    with _LIBAV_LEVEL_LOCK:
+        if _libav_level["depth"] == 0:
+            previous = av.logging.get_level()
+            _libav_level["previous"] = previous
+            if previous is None or previous < av.logging.ERROR:
+                av.logging.set_level(av.logging.ERROR)
+        _libav_level["depth"] += 1
     try:
         with av.logging.Capture():
             yield
     finally:
-        av.logging.set_level(previous)
+        with _LIBAV_LEVEL_LOCK:
+            _libav_level["depth"] -= 1
+            if _libav_level["depth"] == 0:
+                av.logging.set_level(_libav_level["previous"])
 
 
 def _audio_encoder(container: str) -> str | None:
