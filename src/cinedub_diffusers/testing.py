@@ -85,15 +85,28 @@ TINY_SIZES = dict(
     vae_multiples=(1, 2, 2),
 )
 
+# A random HiFi-GAN of the universal one's layout (80 mels in, 256 samples a frame at 22.05 kHz), 13 k parameters.
+TINY_HIFIGAN_CONFIG = dict(
+    model_in_dim=80,
+    sampling_rate=22050,
+    upsample_initial_channel=16,
+    upsample_rates=[8, 8, 4],
+    upsample_kernel_sizes=[16, 16, 8],
+    resblock_kernel_sizes=[3],
+    resblock_dilation_sizes=[[1, 3]],
+    normalize_before=False,
+)
 
-def tiny_pipeline(seed: int = 0, *, tokenizer=None, crop: str = "center_crop", **sizes):
+
+def tiny_pipeline(seed: int = 0, *, tokenizer=None, crop: str = "center_crop", mel: bool = False, **sizes):
     """A `CineDubPipeline` with all seven components small and randomly initialised, built offline in seconds.
 
     Real classes throughout (AutoencoderOobleck with the released 640-sample hop, CineDubTransformer1DModel, the
     released scheduler, T5Gemma and T5 encoders, a CLIP image tower and a Synchformer tower); it generates the same
     10 s window as the released model. Random weights make noise, not speech. `sizes` override `TINY_SIZES` (one
     encoder layer each; the CLIP projection is `cond_dim` wide, as the released conditioner needs); `tokenizer`
-    (default: byte-level ByT5) serves both text encoders.
+    (default: byte-level ByT5) serves both text encoders. With `mel`, the VAE is a tiny `CineDubMelAutoencoder` (the
+    same 640-sample hop) and the pipeline has a tiny random `SpeechT5HifiGan` vocoder (`TINY_HIFIGAN_CONFIG`).
     """
     import torch
     from diffusers import AutoencoderOobleck, CosineDPMSolverMultistepScheduler
@@ -168,16 +181,25 @@ def tiny_pipeline(seed: int = 0, *, tokenizer=None, crop: str = "center_crop", *
         clip_embed_dim=z["cond_dim"],
         sync_embed_dim=z["sync_width"],
     )
-    with legacy_weight_norm():
-        vae = AutoencoderOobleck(
-            encoder_hidden_size=2 * z["latent_channels"],
-            downsampling_ratios=[4, 8, 20],
-            channel_multiples=list(z["vae_multiples"]),
-            decoder_channels=z["vae_width"],
-            decoder_input_channels=z["latent_channels"],
-            audio_channels=1,
-            sampling_rate=16000,
-        )
+    if mel:
+        from transformers import SpeechT5HifiGan, SpeechT5HifiGanConfig
+
+        from .models.autoencoders.autoencoder_mel import CineDubMelAutoencoder
+
+        vae = CineDubMelAutoencoder(latent_channels=z["latent_channels"], hidden_channels=z["vae_width"], num_blocks=1)
+        vocoder = SpeechT5HifiGan(SpeechT5HifiGanConfig(**TINY_HIFIGAN_CONFIG)).eval()
+    else:
+        vocoder = None
+        with legacy_weight_norm():
+            vae = AutoencoderOobleck(
+                encoder_hidden_size=2 * z["latent_channels"],
+                downsampling_ratios=[4, 8, 20],
+                channel_multiples=list(z["vae_multiples"]),
+                decoder_channels=z["vae_width"],
+                decoder_input_channels=z["latent_channels"],
+                audio_channels=1,
+                sampling_rate=16000,
+            )
     pipe = CineDubPipeline(
         vae=vae.eval(),
         transformer=transformer.eval(),
@@ -188,6 +210,7 @@ def tiny_pipeline(seed: int = 0, *, tokenizer=None, crop: str = "center_crop", *
         audio_tokenizer=tokenizer,
         image_encoder=image_encoder.eval(),
         video_encoder=video_encoder.eval(),
+        vocoder=vocoder,
         crop=crop,
     )
     return pipe

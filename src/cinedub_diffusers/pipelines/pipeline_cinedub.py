@@ -18,6 +18,7 @@ from diffusers.callbacks import MultiPipelineCallbacks, PipelineCallback
 from diffusers.models.autoencoders.autoencoder_oobleck import OobleckDiagonalGaussianDistribution
 from diffusers.utils import logging, replace_example_docstring
 from diffusers.utils.torch_utils import randn_tensor
+from transformers import SpeechT5HifiGan
 
 from ..feature_cache import FeatureCache, encoder_fingerprint
 from ..loaders import CineDubLoraLoaderMixin
@@ -155,7 +156,8 @@ class CineDubPipeline(DiffusionPipeline, CineDubLoraLoaderMixin):
     r"""Dub a video: sound effects (v2a), speech from a semantic-bundled transcript (v2s), or both (v2sa).
 
     Components:
-        vae (`AutoencoderOobleck`): 16 kHz mono waveform VAE.
+        vae (`AutoencoderOobleck` or `CineDubMelAutoencoder`): 16 kHz mono VAE; the waveform VAE decodes to audio,
+            the mel autoencoder to HiFi-GAN's log mel, which the `vocoder` turns into audio.
         transformer (`CineDubTransformer1DModel`): the DiT with its condition embedder.
         scheduler: any diffusers scheduler; the released sampler is `CosineDPMSolverMultistepScheduler`. Swap it the
             diffusers way, `pipe.scheduler = XScheduler.from_config(pipe.scheduler.config)`: a discrete scheduler whose
@@ -163,11 +165,14 @@ class CineDubPipeline(DiffusionPipeline, CineDubLoraLoaderMixin):
         text_encoder / tokenizer: T5Gemma encoder for the transcript.
         audio_text_encoder / audio_tokenizer: flan-T5 encoder for the sound prompt.
         image_encoder / video_encoder: CLIP and Synchformer towers (optional when features are passed).
+        vocoder (`SpeechT5HifiGan`, *optional*): the log-mel vocoder a `CineDubMelAutoencoder` needs (as AudioLDM's
+            `vocoder`; `conversion.load_universal_hifigan()`); a component rather than part of the VAE, so that a
+            bundled model can leave its 56 MB out (`pipelines.loading.load_pipeline` supplies it).
         crop (`str`): how video frames reach the Synchformer unless a call says otherwise: "center_crop" (released)
             or "pad" (letterbox; for models trained on it, such as `synth-tiny`). Saved in `model_index.json`.
     """
 
-    model_cpu_offload_seq = "video_encoder->image_encoder->text_encoder->audio_text_encoder->transformer->vae"
+    _offload_seq = "video_encoder->image_encoder->text_encoder->audio_text_encoder->transformer->vae->vocoder"
     _optional_components = [
         "text_encoder",
         "tokenizer",
@@ -175,6 +180,7 @@ class CineDubPipeline(DiffusionPipeline, CineDubLoraLoaderMixin):
         "audio_tokenizer",
         "image_encoder",
         "video_encoder",
+        "vocoder",
     ]
     _callback_tensor_inputs = ["latents", *CONDITION_TENSORS]
 
@@ -194,6 +200,7 @@ class CineDubPipeline(DiffusionPipeline, CineDubLoraLoaderMixin):
         audio_tokenizer=None,
         image_encoder=None,
         video_encoder: SynchformerVisionModel | None = None,
+        vocoder: SpeechT5HifiGan | None = None,
         crop: str = "center_crop",
     ):
         super().__init__()
@@ -208,8 +215,22 @@ class CineDubPipeline(DiffusionPipeline, CineDubLoraLoaderMixin):
             audio_tokenizer=audio_tokenizer,
             image_encoder=image_encoder,
             video_encoder=video_encoder,
+            vocoder=vocoder,
         )
         self.register_to_config(crop=crop)
+
+    @property
+    def model_cpu_offload_seq(self) -> str:
+        """The components in the order a call uses them (diffusers' CPU offload); the vocoder, after the VAE, only
+        where the pipeline has one."""
+        if getattr(self, "vocoder", None) is None:
+            return self._offload_seq.removesuffix("->vocoder")
+        return self._offload_seq
+
+    @property
+    def decodes_mel(self) -> bool:
+        """Whether the VAE decodes to a log mel for the `vocoder` (a `CineDubMelAutoencoder`), not to audio."""
+        return hasattr(self.vae, "mel_to_waveform")
 
     @property
     def sample_rate(self) -> int:
@@ -272,6 +293,12 @@ class CineDubPipeline(DiffusionPipeline, CineDubLoraLoaderMixin):
         """Check every argument before any encoder runs; return each row's task (given or inferred)."""
         if output_type not in ("np", "pt", "latent"):
             raise ValueError(f"`output_type` must be 'np', 'pt' or 'latent', got {output_type!r}")
+        if output_type != "latent" and self.decodes_mel and self.vocoder is None:
+            raise ValueError(
+                f"the VAE ({type(self.vae).__name__}) decodes to a log mel: the pipeline needs a `vocoder` (e.g. "
+                "`CineDubPipeline(..., vocoder=cinedub_diffusers.conversion.load_universal_hifigan())`), or "
+                "`output_type='latent'`"
+            )
         bad = [k for k in callback_on_step_end_tensor_inputs if k not in self._callback_tensor_inputs]
         if bad:
             raise ValueError(
@@ -760,7 +787,7 @@ class CineDubPipeline(DiffusionPipeline, CineDubLoraLoaderMixin):
             audios = latents
         else:
             # one sample at a time, as the released VAE decodes: a row is the same in a batch as alone
-            audios = torch.cat([self.vae.decode(row[None].to(self.vae.dtype)).sample.float() for row in latents])
+            audios = torch.cat([self.decode_latents(row[None]) for row in latents])
             keep = torch.arange(audios.shape[-1], device=audios.device)[None, :] < torch.tensor(lengths)[:, None]
             audios = (audios * keep[:, None].to(audios.device))[..., : max(lengths)]
             audios = audios.cpu().numpy() if output_type == "np" else audios
@@ -769,10 +796,19 @@ class CineDubPipeline(DiffusionPipeline, CineDubLoraLoaderMixin):
             return (audios,)
         return CineDubPipelineOutput(audios=audios, sample_rate=self.sample_rate, audio_lengths=lengths)
 
+    def decode_latents(self, latents: torch.Tensor) -> torch.Tensor:
+        """Latents `[B, C, T]` -> float32 audio `[B, 1, T * hop]`: the VAE's decode, then the vocoder's where the VAE
+        decodes to a log mel."""
+        decoded = self.vae.decode(latents.to(self.vae.dtype)).sample
+        if self.decodes_mel:
+            decoded = self.vae.mel_to_waveform(decoded, self.vocoder)
+        return decoded.float()
+
     @property
     def _window_samples(self) -> int:
         cfg = self.transformer.config
-        return cfg.sample_frames * math.prod(self.vae.config.downsampling_ratios)
+        hop = getattr(self.vae, "hop_length", None) or math.prod(self.vae.config.downsampling_ratios)
+        return cfg.sample_frames * hop
 
     @staticmethod
     def _prompt_generators(generator, takes: int):
