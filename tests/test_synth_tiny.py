@@ -50,8 +50,8 @@ def test_synth_tiny_is_a_small_complete_pipeline_folder():
 
 
 def test_the_shipped_configs_name_no_path_of_the_machine_that_built_them():
-    configs = sorted(FOLDER.rglob("*config.json"))
-    assert len(configs) >= 8
+    configs = sorted(FOLDER.rglob("*.json"))  # model_index.json and every component's config
+    assert len(configs) >= 9 and FOLDER / "model_index.json" in configs
     named = [str(c.relative_to(FOLDER)) for c in configs if "_name_or_path" in json.loads(c.read_text())]
     assert named == []
 

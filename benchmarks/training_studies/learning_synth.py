@@ -411,7 +411,8 @@ def ship(model: Path, dest: Path, results: dict) -> None:
     pipe = CineDubPipeline.from_pretrained(model)
     with staged_folder(dest) as tmp:  # the folder appears whole, or is left as it was
         pipe.save_pretrained(tmp, max_shard_size="4MB")
-        for config in tmp.glob("*/config.json"):  # diffusers records the folder it loaded from: a path of this machine
+        # diffusers records where each part was loaded from (model_index.json, */config.json): a path of this machine
+        for config in tmp.glob("**/*.json"):
             values = json.loads(config.read_text())
             if values.pop("_name_or_path", None) is not None:
                 config.write_text(json.dumps(values, indent=2, sort_keys=True) + "\n")
