@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from ._files import staged_folder
-from .evaluation.audio import HOP_SECONDS, speech_activity
+from .evaluation.audio import HOP_SECONDS, active_runs, speech_activity
 from .longform import VOICE_SECONDS, speaker_key
 from .media import SAMPLE_RATE, load_audio, write_wav
 from .transcript import TranscriptSegment, to_segments
@@ -105,11 +105,6 @@ def _mask(spans: Iterable[tuple[float, float]], count: int, widen: float = 0.0) 
     return mask
 
 
-def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
-    edges = np.flatnonzero(np.diff(np.concatenate([[0], mask.astype(np.int8), [0]])))
-    return list(zip(edges[::2].tolist(), edges[1::2].tolist()))
-
-
 def _speech(audio: np.ndarray, sample_rate: int, count: int) -> np.ndarray:
     """The energy VAD (`evaluation.audio.speech_activity`), its pauses bridged but not widened at a run's ends."""
     active = speech_activity(audio, sample_rate, bridge_seconds=BRIDGE_SECONDS)[:count]
@@ -170,7 +165,7 @@ def choose_voices(
     for key in wanted:
         own = _mask(((s.start, s.end) for s in segments if speaker_key(s) == key), count)
         others = _mask(((s.start, s.end) for s in segments if speaker_key(s) != key), count, widen=guard_seconds)
-        pieces = [(a, b) for a, b in _runs(clean & own & ~others) if b - a >= shortest]
+        pieces = [(a, b) for a, b in active_runs(clean & own & ~others) if b - a >= shortest]
         found = sum(b - a for a, b in pieces) * HOP_SECONDS
         if found < min_seconds - 1e-9:
             raise TooLittleSpeech(key, found, min_seconds)

@@ -10,7 +10,7 @@ import soundfile as sf
 from ..media import SAMPLE_RATE
 from ..utils import import_optional
 
-__all__ = ["SAMPLE_RATE", "load_audio", "resample_for_metrics", "speech_activity"]
+__all__ = ["SAMPLE_RATE", "active_runs", "load_audio", "resample_for_metrics", "speech_activity"]
 HOP_SECONDS = 0.01
 
 
@@ -48,10 +48,15 @@ def speech_activity(
     return np.convolve(active, np.ones(width), mode="same") > 0
 
 
+def active_runs(active: np.ndarray) -> list[tuple[int, int]]:
+    """(first, past-the-last) frame indices of each run of True frames."""
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], active.astype(np.int8), [0]])))
+    return list(zip(edges[::2].tolist(), edges[1::2].tolist()))
+
+
 def segments_from_activity(active: np.ndarray, min_gap: float = 0.1, min_length: float = 0.2) -> list[tuple]:
     """(start, end) seconds of active runs; runs closer than `min_gap` are joined, shorter than `min_length` dropped."""
-    edges = np.flatnonzero(np.diff(np.concatenate([[0], active.astype(np.int8), [0]])))
-    runs = [[a * HOP_SECONDS, b * HOP_SECONDS] for a, b in zip(edges[::2], edges[1::2])]
+    runs = [[a * HOP_SECONDS, b * HOP_SECONDS] for a, b in active_runs(active)]
     joined: list[list[float]] = []
     for run in runs:
         if joined and run[0] - joined[-1][1] < min_gap:
