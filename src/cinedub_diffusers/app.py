@@ -56,9 +56,7 @@ def request_pipeline(pipe, scheduler: str):
         own = diffusers.EDMDPMSolverMultistepScheduler(**released_ode_scheduler_config())
     else:
         own = getattr(diffusers, name).from_config(pipe.scheduler.config)
-    new = type(pipe)(**{**pipe.components, "scheduler": own}, crop=pipe.default_crop(None))
-    new.set_progress_bar_config(**getattr(pipe, "_progress_bar_config", {}))
-    return new
+    return type(pipe).from_pipe(pipe, scheduler=own)
 
 
 def spectrogram(samples: np.ndarray, sample_rate: int, height: int = 256, width: int = 768) -> np.ndarray:

@@ -62,29 +62,6 @@ class CineDubLongFormPipeline(CineDubPipeline):
     window); build it from a loaded pipeline with `CineDubLongFormPipeline.from_pipe(pipe)`, which shares them.
     """
 
-    @classmethod
-    def from_pipe(cls, pipeline: CineDubPipeline, **kwargs) -> CineDubLongFormPipeline:
-        r"""The long-form pipeline over `pipeline`'s components, shared (not copied), with its `crop` and progress bar
-        settings; `kwargs` may replace components or `crop`.
-
-        Unlike diffusers' `DiffusionPipeline.from_pipe`, every component keeps its dtype unless `torch_dtype` is given
-        (diffusers casts them all to `torch_dtype`, float32 by default, which would undo a bfloat16 pipeline).
-        """
-        if kwargs.get("torch_dtype") is not None or kwargs.get("dtype") is not None:
-            return super().from_pipe(pipeline, **kwargs)
-        kwargs.pop("torch_dtype", None), kwargs.pop("dtype", None)
-        crop = kwargs.pop("crop", pipeline.default_crop(None))
-        unknown = sorted(set(kwargs) - set(pipeline.components))
-        if unknown:
-            raise ValueError(
-                f"`from_pipe`: {unknown} are not components of {cls.__name__}: {sorted(pipeline.components)}"
-            )
-        new = cls(**{**pipeline.components, **kwargs}, crop=crop)
-        if "_name_or_path" in pipeline.config:
-            new.register_to_config(_name_or_path=pipeline.config["_name_or_path"])
-        new.set_progress_bar_config(**getattr(pipeline, "_progress_bar_config", {}))
-        return new
-
     def check_long_form_inputs(
         self,
         video,
