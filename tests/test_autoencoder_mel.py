@@ -173,10 +173,30 @@ def test_train_vae_trains_it_lowers_the_held_out_mel_l1_and_resumes_bit_for_bit(
     assert "CineDubMelAutoencoder" in card.text and "held-out log-mel L1" in card.text
 
 
-def test_train_vae_refuses_a_pipeline_target_or_a_discriminator_for_it(clips, tmp_path):
+def test_train_vae_refuses_a_discriminator_for_it(clips, tmp_path):
     config = tmp_path / "mel.json"
     config.write_text(json.dumps({"_class_name": "CineDubMelAutoencoder", **SMALL}))
     argv = ["--train_data", str(clips), "--vae_config", str(config), "--output_dir", str(tmp_path / "o")]
-    for extra in (["--into_pipeline", str(tmp_path)], ["--adversarial_weight", "0.1"]):
-        with pytest.raises(ValueError, match="trains without --into_pipeline .* and without --adversarial_weight"):
-            _main([*argv, "--max_train_steps", "1", *extra])
+    with pytest.raises(ValueError, match="--adversarial_weight: a CineDubMelAutoencoder trains without a discrim"):
+        _main([*argv, "--max_train_steps", "1", "--adversarial_weight", "0.1"])
+
+
+def test_train_vae_puts_it_into_a_pipeline_that_then_loads_with_the_universal_vocoder(clips, tmp_path):
+    from cinedub_diffusers.pipelines.loading import load_pipeline
+    from cinedub_diffusers.testing import tiny_pipeline
+
+    pipeline = tmp_path / "pipe"
+    tiny_pipeline(latent_channels=SMALL["latent_channels"]).save_pretrained(pipeline)  # an Oobleck VAE to replace
+    config = tmp_path / "mel.json"
+    config.write_text(json.dumps({"_class_name": "CineDubMelAutoencoder", **SMALL}))
+    argv = ["--train_data", str(clips), "--vae_config", str(config), "--output_dir", str(tmp_path / "vae")]
+    assert _main([*argv, "--max_train_steps", "1", "--into_pipeline", str(pipeline), "--overwrite"]) == 0
+    index = json.loads((pipeline / "model_index.json").read_text())
+    assert index["vae"] == ["cinedub_diffusers", "CineDubMelAutoencoder"] and not (pipeline / "vocoder").exists()
+    pipe = load_pipeline(str(pipeline))
+    assert pipe.decodes_mel and type(pipe.vocoder).__name__ == "SpeechT5HifiGan"
+    trained = CineDubMelAutoencoder.from_pretrained(tmp_path / "vae")
+    assert all(torch.equal(v, trained.state_dict()[k]) for k, v in pipe.vae.state_dict().items())
+    with torch.no_grad():
+        audio = pipe.decode_latents(torch.randn(1, SMALL["latent_channels"], 7))
+    assert audio.shape == (1, 1, 7 * 640) and torch.isfinite(audio).all()

@@ -437,11 +437,19 @@ def train_features(
 
 
 def validation_wavs(
-    args: argparse.Namespace, accelerator: Accelerator, transformer, vae, scheduler, rows: list[dict], step: int
+    args: argparse.Namespace,
+    accelerator: Accelerator,
+    transformer,
+    vae,
+    scheduler,
+    rows: list[dict],
+    step: int,
+    vocoder=None,
 ) -> None:
     """Dub `rows` from their features (`dub_feature_row`); wavs go to
-    `OUTPUT_DIR/validation/step-<step>_<id>_<task>.wav` and to the tensorboard / wandb tracker."""
-    pipe = CineDubPipeline(vae=vae, transformer=transformer, scheduler=scheduler)
+    `OUTPUT_DIR/validation/step-<step>_<id>_<task>.wav` and to the tensorboard / wandb tracker. `vocoder`: the base
+    pipeline's, which a `CineDubMelAutoencoder` VAE needs."""
+    pipe = CineDubPipeline(vae=vae, transformer=transformer, scheduler=scheduler, vocoder=vocoder)
     pipe.set_progress_bar_config(disable=True)
     folder = Path(args.output_dir) / "validation"
     folder.mkdir(parents=True, exist_ok=True)

@@ -126,7 +126,7 @@ def add_reference_cuts(rows: list[dict], seconds: float = 3.0) -> None:
 
 def _posterior(pipe, audio: np.ndarray, device) -> tuple[torch.Tensor, torch.Tensor]:
     """The VAE posterior (mean, std) `[C, T]` of a mono waveform, padded to a whole number of latent frames."""
-    hop = int(np.prod(pipe.vae.config.downsampling_ratios))
+    hop = pipe.vae.hop_length  # (AutoencoderOobleck and CineDubMelAutoencoder alike)
     audio = np.pad(audio, (0, -len(audio) % hop))
     wave = torch.from_numpy(audio)[None, None].to(device, pipe.vae.dtype)
     posterior = pipe.vae.encode(wave).latent_dist

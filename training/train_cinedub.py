@@ -95,7 +95,7 @@ def main(argv: list[str] | None = None) -> int:
     base = load_pipeline(args.pretrained_model_name_or_path)
     transformer = build_transformer(args, base).float().train()
     transformer.requires_grad_(True)
-    vae, scheduler = base.vae.eval(), base.scheduler
+    vae, scheduler, vocoder = base.vae.eval(), base.scheduler, base.vocoder
     vae.requires_grad_(False)
     window_seconds = transformer.config.sample_frames / transformer.config.latent_frame_rate
     del base
@@ -128,7 +128,7 @@ def main(argv: list[str] | None = None) -> int:
             ema.step(accelerator.unwrap_model(objective).transformer.parameters())
 
     def validate(step: int) -> None:
-        run_validation(args, accelerator, objective, ema, vae, scheduler, validation_rows, step)
+        run_validation(args, accelerator, objective, ema, vae, scheduler, validation_rows, step, vocoder)
 
     global_step = train_features(
         accelerator,
@@ -150,19 +150,19 @@ def main(argv: list[str] | None = None) -> int:
         if ema is not None:
             ema.copy_to(transformer.parameters())
         if not (args.validation_steps and global_step % args.validation_steps == 0):  # not already done
-            run_validation(args, accelerator, objective, None, vae, scheduler, validation_rows, global_step)
+            run_validation(args, accelerator, objective, None, vae, scheduler, validation_rows, global_step, vocoder)
         save_pipeline(args, transformer, output_dir, num_rows=len(dataset), steps=global_step)
     accelerator.end_training()
     return 0
 
 
-def run_validation(args, accelerator, objective, ema, vae, scheduler, rows, step) -> None:
+def run_validation(args, accelerator, objective, ema, vae, scheduler, rows, step, vocoder=None) -> None:
     transformer = accelerator.unwrap_model(objective).transformer
     if ema is not None:  # validate the EMA weights, then put the training weights back
         ema.store(transformer.parameters())
         ema.copy_to(transformer.parameters())
     try:
-        validation_wavs(args, accelerator, transformer, vae, scheduler, rows, step)
+        validation_wavs(args, accelerator, transformer, vae, scheduler, rows, step, vocoder)
     finally:
         if ema is not None:
             ema.restore(transformer.parameters())

@@ -168,7 +168,7 @@ def train(args: argparse.Namespace) -> CineDubTransformer1DModel:
 
     # 1. The frozen base with its adapter, the data, the optimiser
     base = load_pipeline(args.pretrained_model_name_or_path)
-    transformer, vae, scheduler = base.transformer, base.vae.eval(), base.scheduler
+    transformer, vae, scheduler, vocoder = base.transformer, base.vae.eval(), base.scheduler, base.vocoder
     vae.requires_grad_(False)
     add_lora(transformer, args, weight_dtype)
     transformer.train()
@@ -212,7 +212,7 @@ def train(args: argparse.Namespace) -> CineDubTransformer1DModel:
     def validate(step: int) -> None:
         with accelerator.autocast():  # float32 LoRA layers on a half-precision base
             transformer = accelerator.unwrap_model(objective).transformer
-            validation_wavs(args, accelerator, transformer, vae, scheduler, validation_rows, step)
+            validation_wavs(args, accelerator, transformer, vae, scheduler, validation_rows, step, vocoder)
 
     global_step = train_features(
         accelerator,

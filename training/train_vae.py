@@ -16,8 +16,9 @@ The released model keeps its own VAE: this is for a new audio domain (and the Ci
 
 A `--vae_config` whose `_class_name` is `CineDubMelAutoencoder` trains the mel autoencoder instead (issue 23): the
 loss is the L1 of HiFi-GAN's log mel (`--mel_weight`) + KL, the held-out figure (before and after training) the mean
-absolute log-mel difference of the posterior-mean reconstruction; no discriminator, and no `--into_pipeline` (the
-pipeline has no vocoder component yet).
+absolute log-mel difference of the posterior-mean reconstruction; no discriminator. `--into_pipeline` makes it the
+pipeline's `vae`; a pipeline folder without a `vocoder/` then vocodes with the universal HiFi-GAN when it is loaded
+by `pipelines.loading.load_pipeline` (what the `cinedub` commands and the training scripts use).
 """
 
 from __future__ import annotations
@@ -239,7 +240,7 @@ def place_into_pipeline(vae_dir: Path, pipeline: Path) -> None:
     cls = vae_class(json.loads((vae_dir / "config.json").read_text()))
     index_file = pipeline / "model_index.json"
     index = json.loads(index_file.read_text())
-    entry = ["cinedub_diffusers" if cls is CineDubAutoencoderOobleck else "diffusers", cls.__name__]
+    entry = ["diffusers" if cls is AutoencoderOobleck else "cinedub_diffusers", cls.__name__]
     if index.get("vae") != entry:  # the pipeline loads the VAE by the class named here
         index["vae"] = entry
         write_atomic(index_file, lambda tmp: tmp.write_text(json.dumps(index, indent=2, sort_keys=True) + "\n"))
@@ -263,11 +264,8 @@ def main(argv: list[str] | None = None) -> int:
     if vae.config.sampling_rate != SAMPLE_RATE or vae.config.get("audio_channels", 1) != 1:
         raise ValueError(f"the VAE must be mono at {SAMPLE_RATE} Hz (CineDub's audio), got {dict(vae.config)}")
     is_mel = isinstance(vae, CineDubMelAutoencoder)
-    if is_mel and (args.into_pipeline or args.adversarial_weight > 0):
-        raise ValueError(
-            "a CineDubMelAutoencoder trains without --into_pipeline (no vocoder in the pipeline yet) "
-            "and without --adversarial_weight"
-        )
+    if is_mel and args.adversarial_weight > 0:
+        raise ValueError("--adversarial_weight: a CineDubMelAutoencoder trains without a discriminator; leave it 0")
     latent_channels = vae.config.latent_channels if is_mel else vae.config.decoder_input_channels
     if args.into_pipeline:
         check_pipeline_target(Path(args.into_pipeline), latent_channels, args.overwrite)
