@@ -9,8 +9,8 @@ import argparse
 import torch
 
 from cinedub_diffusers import CineDubMelAutoencoder
-from cinedub_diffusers.conversion.hifigan import load_universal_hifigan
 from cinedub_diffusers.media import SAMPLE_RATE, load_audio
+from cinedub_diffusers.models.hifigan import load_universal_hifigan
 
 from .utils import machine, markdown_table, timed
 

@@ -283,9 +283,9 @@ def _authors_and_ours(size: str):
     import torch
 
     from cinedub_diffusers import CineDubTransformer1DModel
-    from cinedub_diffusers.conversion._source import _Source
     from cinedub_diffusers.conversion.cinedub import _convert_transformer, diffusers_configs, unwrap_state_dict
     from cinedub_diffusers.testing import RELEASED_CONFIG, released_conditioner_table
+    from cinedub_diffusers.utils.checkpoints import _Source
 
     os.environ["ENABLE_GRADIENT_CHECKPOINT"] = "0"  # as the authors' demo_infer.sh runs inference
     from stable_audio_tools.models.dit import DiffusionTransformer

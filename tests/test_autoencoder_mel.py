@@ -13,9 +13,9 @@ from huggingface_hub import ModelCard
 import cinedub_diffusers
 from _helpers import run_training_script, training_script
 from cinedub_diffusers import CineDubMelAutoencoder
-from cinedub_diffusers.conversion import load_universal_hifigan
 from cinedub_diffusers.models.autoencoders.autoencoder_mel import latent_frames, mel_frames
 from cinedub_diffusers.models.autoencoders.mel import hifigan_log_mel
+from cinedub_diffusers.models.hifigan import load_universal_hifigan
 from cinedub_diffusers.reference_audio import resample_as_released
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -192,9 +192,13 @@ def test_train_vae_puts_it_into_a_pipeline_that_then_loads_with_the_universal_vo
     argv = ["--train_data", str(clips), "--vae_config", str(config), "--output_dir", str(tmp_path / "vae")]
     assert _main([*argv, "--max_train_steps", "1", "--into_pipeline", str(pipeline), "--overwrite"]) == 0
     index = json.loads((pipeline / "model_index.json").read_text())
-    assert index["vae"] == ["cinedub_diffusers", "CineDubMelAutoencoder"] and not (pipeline / "vocoder").exists()
+    assert index["vae"] == ["cinedub_diffusers", "CineDubMelAutoencoder"]
+    assert (
+        index["vocoder"] == ["cinedub_diffusers.models.hifigan", "UniversalHifiGan"]
+        and not (pipeline / "vocoder").exists()
+    )
     pipe = load_pipeline(str(pipeline))
-    assert pipe.decodes_mel and type(pipe.vocoder).__name__ == "SpeechT5HifiGan"
+    assert pipe.decodes_mel and type(pipe.vocoder).__name__ == "UniversalHifiGan"
     trained = CineDubMelAutoencoder.from_pretrained(tmp_path / "vae")
     assert all(torch.equal(v, trained.state_dict()[k]) for k, v in pipe.vae.state_dict().items())
     with torch.no_grad():

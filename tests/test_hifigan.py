@@ -16,14 +16,14 @@ import soundfile as sf
 import torch
 
 from cinedub_diffusers.conversion import ConversionError
-from cinedub_diffusers.conversion.hifigan import (
+from cinedub_diffusers.media import resample
+from cinedub_diffusers.models.autoencoders.mel import HOP_LENGTH, hifigan_log_mel, hifigan_mel_filterbank
+from cinedub_diffusers.models.hifigan import (
     UNIVERSAL_HIFIGAN_CONFIG,
     convert_hifigan_state_dict,
     load_universal_hifigan,
     universal_hifigan_path,
 )
-from cinedub_diffusers.media import resample
-from cinedub_diffusers.models.autoencoders.mel import HOP_LENGTH, hifigan_log_mel, hifigan_mel_filterbank
 from cinedub_diffusers.synthetic import generate_corpus
 from cinedub_diffusers.utils import MissingExtraError
 

@@ -136,8 +136,8 @@ def systems(work: Path, widths: list[int]) -> dict:
     from diffusers import AutoencoderOobleck
 
     from cinedub_diffusers import CineDubMelAutoencoder
-    from cinedub_diffusers.conversion import load_universal_hifigan
     from cinedub_diffusers.models.autoencoders.autoencoder_cinedub import legacy_weight_norm
+    from cinedub_diffusers.models.hifigan import load_universal_hifigan
 
     vocoder = load_universal_hifigan()
     with legacy_weight_norm():

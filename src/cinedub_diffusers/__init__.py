@@ -23,6 +23,7 @@ _LAZY = {
     "CineDubConditions": "cinedub_diffusers.models.transformers.conditioning_cinedub",
     "CineDubAutoencoderOobleck": "cinedub_diffusers.models.autoencoders.autoencoder_cinedub",
     "CineDubMelAutoencoder": "cinedub_diffusers.models.autoencoders.autoencoder_mel",
+    "UniversalHifiGan": "cinedub_diffusers.models.hifigan",
 }
 
 __all__ = [
@@ -36,11 +37,13 @@ __all__ = [
     "CineDubTransformer1DModel",
     "SynchformerVisionModel",
     "TranscriptSegment",
+    "UniversalHifiGan",
 ]
 
 if TYPE_CHECKING:  # pragma: no cover
     from .models.autoencoders.autoencoder_cinedub import CineDubAutoencoderOobleck
     from .models.autoencoders.autoencoder_mel import CineDubMelAutoencoder
+    from .models.hifigan import UniversalHifiGan
     from .models.synchformer import SynchformerVisionModel
     from .models.transformers.conditioning_cinedub import CineDubConditions
     from .models.transformers.transformer_cinedub import CineDubTransformer1DModel

@@ -398,7 +398,7 @@ def vae_model_card(
         summary = (
             f"An autoencoder of HiFi-GAN's 80-band log mel of 16 kHz mono audio, 25 latent frames/s, {origin} with "
             "`cinedub-diffusers` (`training/train_vae.py`: log-mel L1 + KL). The universal HiFi-GAN vocodes its "
-            "output: `CineDubMelAutoencoder.mel_to_waveform(mel, load_universal_hifigan())`."
+            "output: `CineDubMelAutoencoder.mel_to_waveform(mel, UniversalHifiGan.from_wheel())`."
         )
         snippet = (
             "from cinedub_diffusers import CineDubMelAutoencoder\n\n"
@@ -454,8 +454,7 @@ def synth_tiny_model_card(results: dict) -> str:
     licenses = dict.fromkeys(ALL_COMPONENTS, SYNTH_TINY_LICENSE)
     licenses["vocoder"] = (
         LICENSES["vocoder"][0],
-        f"{LICENSES['vocoder'][1]}; not in this folder: `CineDubPipeline.from_pretrained` loads it from the installed "
-        "wheel",
+        f"{LICENSES['vocoder'][1]}; named, not in this folder: `UniversalHifiGan` loads it from the installed wheel",
     )
     minutes = {k: seconds.get(k, 0) / 60 for k in ("vae", "features_train", "train A->L")}
     return _render(

@@ -15,7 +15,7 @@ from pathlib import Path
 import torch
 
 from .._files import check_output_folder, is_hub_repo_id, staged_folder
-from ._source import MAX_SHARD_SIZE, ConversionError, _Source, _Target, load_checkpoint
+from ..utils.checkpoints import MAX_SHARD_SIZE, ConversionError, _Source, _Target, load_checkpoint
 from .clip import convert_clip_state_dict
 from .synchformer import convert_synchformer_state_dict
 

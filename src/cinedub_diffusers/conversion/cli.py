@@ -10,7 +10,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from .._files import check_output_folder, staged_folder
-from ._source import MAX_SHARD_SIZE, ConversionError, load_checkpoint
+from ..utils.checkpoints import MAX_SHARD_SIZE, ConversionError, load_checkpoint
 from .clip import convert_clip_state_dict
 from .synchformer import convert_synchformer_state_dict
 

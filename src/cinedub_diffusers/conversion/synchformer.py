@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import torch
 
-from ._source import ConversionError, _Source
+from ..utils.checkpoints import ConversionError, _Source
 
 
 def convert_synchformer_state_dict(raw: dict[str, torch.Tensor], num_attention_heads: int = 12):

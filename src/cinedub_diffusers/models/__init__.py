@@ -5,6 +5,7 @@ import sys
 from .autoencoders import autoencoder_cinedub
 from .autoencoders.autoencoder_cinedub import CineDubAutoencoderOobleck
 from .autoencoders.autoencoder_mel import CineDubMelAutoencoder
+from .hifigan import UniversalHifiGan
 from .synchformer import SynchformerVisionModel
 from .transformers import transformer_cinedub
 from .transformers.conditioning_cinedub import CineDubConditions
@@ -22,4 +23,5 @@ __all__ = [
     "CineDubMelAutoencoder",
     "CineDubTransformer1DModel",
     "SynchformerVisionModel",
+    "UniversalHifiGan",
 ]
