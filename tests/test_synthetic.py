@@ -9,11 +9,12 @@ import numpy as np
 import pytest
 import soundfile as sf
 
-from cinedub_diffusers.synthetic import SynthOptions, generate_clip, generate_corpus
-from cinedub_diffusers.synthetic.render import MOUTH_RGB, VOWEL_STARTS
+from cinedub_diffusers.synthetic import CORPUS_VERSION, SynthOptions, generate_clip, generate_corpus
+from cinedub_diffusers.synthetic.render import MOUTH_RGB, PROPS_TOP, VOWEL_STARTS
 from cinedub_diffusers.synthetic.speech import SAMPLE_RATE, Espeak
 from cinedub_diffusers.transcript import BundledTranscript
 from cinedub_diffusers.validation import validate_request
+from cinedub_diffusers.video_processor import resize_for_clip, synchformer_pixel_values
 
 SEED, CLIPS = 7, 6
 
@@ -45,6 +46,7 @@ def test_manifest_rows_are_valid_released_requests(corpus):
     out, rows = corpus
     assert {r["task"] for r in rows} <= {"v2s", "v2a", "v2sa"}
     for row in rows:
+        assert row["corpus_version"] == CORPUS_VERSION == 2
         assert validate_request(row, row["task"]) == row["task"] == validate_request(row)
         assert (out / row["video_path"]).is_file()
         if row["task"] == "v2a":
@@ -142,6 +144,66 @@ def test_open_mouths_in_the_video_overlap_recorded_vowels(corpus):
             assert not open_outside_speech
             checked += len(open_runs)
     assert checked > 5
+
+
+# Least changed-pixel area of each event at the Synchformer's 96 px (letterboxed) and at CLIP's 64 px; version 1 of
+# the drawing measured at most 16 (ball), 16 (lamp), 4 (drum) and 24 (wide-shot mouth) pixels at 96 px.
+MIN_CHANGED = {"ball": (40, 30), "lamp": (300, 200), "drum": (40, 30), "mouth": (40, 30)}
+
+
+def _changed_at_tower_sizes(frames: np.ndarray, i: int, j: int, box: tuple, size: tuple[int, int]) -> tuple[int, int]:
+    """Pixels of source `box` (x0, y0, x1, y1) that differ between frames i and j (by over 10 % of the range in some
+    channel) at the Synchformer's input (one 16-frame segment holding both, as the pipeline makes it: 96 px, `pad`)
+    and at CLIP's 64 px."""
+    start = max(0, min(i, j, len(frames) - 16))
+    segment = synchformer_pixel_values(frames[start : start + 16], size=96, crop="pad")[0].numpy()
+    width, height = size
+    side = max(width, height)
+    left, top = (side - width) // 2, (side - height) // 2
+    x0, y0, x1, y1 = ((v + offset) * 96 / side for v, offset in zip(box, (left, top, left, top)))
+    diff = np.abs(segment[i - start] - segment[j - start]).max(0)  # in [-1, 1]
+    tower = int((diff[int(y0) : int(np.ceil(y1)), int(x0) : int(np.ceil(x1))] > 0.2).sum())
+    a, b = resize_for_clip(frames[[i, j]], 64).astype(int)
+    x0, y0, x1, y1 = (v * 64 / s for v, s in zip(box, (width, height, width, height)))
+    diff = np.abs(a - b).max(-1)
+    return tower, int((diff[int(y0) : int(np.ceil(y1)), int(x0) : int(np.ceil(x1))] > 25).sum())
+
+
+def test_every_event_changes_many_pixels_at_the_towers_input_sizes(corpus):
+    """Decoded frames at each effect's onset against the frame before (inside the prop's third of the props band),
+    and each visible mouth in a wide shot open on a vowel against closed in silence, at the towers' input sizes."""
+    out, rows = corpus
+    changed: dict[str, list[tuple[int, int]]] = {kind: [] for kind in MIN_CHANGED}
+    for row in rows:
+        frames, fps = _decode_video(out / row["video_path"])
+        frames, (width, height) = np.stack(frames), row["size"]
+        times = np.arange(len(frames)) / fps  # as the renderer's t = i / fps
+        for effect in row["effects"]:
+            i = int(np.searchsorted(times, effect["onset"]))  # the first frame drawn at or after the onset
+            if 1 <= i < len(frames):
+                x0 = ("ball", "lamp", "drum").index(effect["type"]) * width / 3
+                box = (x0, PROPS_TOP * height, x0 + width / 3, height)
+                changed[effect["type"]].append(_changed_at_tower_sizes(frames, i, i - 1, box, (width, height)))
+        for shot in (s for s in row["shots"] if s["kind"] == "wide"):
+            in_shot = (times >= shot["start"] + 1e-3) & (times < shot["end"] - 1e-3)
+            for speaker, seen in shot["visible"].items():
+                sounding, vowel = np.zeros(len(frames), bool), np.zeros(len(frames), bool)
+                for p in (p for p in row["phonemes"] if p["speaker"] == speaker):
+                    sounding |= (times >= p["start"] - 1e-3) & (times < p["end"] + 1e-3)
+                    if p["phoneme"][0] in VOWEL_STARTS:
+                        vowel |= (times >= p["start"] + 1e-3) & (times < p["end"] - 1e-3)
+                closed = np.flatnonzero(in_shot & ~sounding)
+                x0, y0, x1, y1 = seen["mouth_box"]
+                for k in np.flatnonzero(in_shot & vowel):
+                    j = closed[np.argmin(np.abs(closed - k))] if len(closed) else k + 99
+                    if abs(j - k) < 16:  # both in one Synchformer segment
+                        box = (x0 - 2, y0 - 2, x1 + 2, y1 + 2)
+                        changed["mouth"].append(_changed_at_tower_sizes(frames, k, j, box, (width, height)))
+    for kind, pairs in changed.items():
+        assert len(pairs) >= 5, kind
+        least = np.min(pairs, axis=0)
+        print(f"\n{kind}: {len(pairs)} events, least changed pixels at 96 px {least[0]}, at CLIP 64 px {least[1]}")
+        assert least[0] >= MIN_CHANGED[kind][0] and least[1] >= MIN_CHANGED[kind][1], (kind, least)
 
 
 def test_energy_speech_activity_agrees_with_word_timings(corpus):

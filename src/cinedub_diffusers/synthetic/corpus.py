@@ -43,6 +43,10 @@ POSITIONS = {
     3: ("on the left", "in the middle", "on the right"),
 }
 REFERENCE_SECONDS = 3.0
+# The drawing's version, in every manifest row: 1 drew the props in a thin floor band (PROPS_TOP 0.78) too small for
+# the towers to see; 2 draws larger props and mouths, with each event visible at the Synchformer's 96 px. The same
+# seed draws different frames (and mouth boxes) under different versions; its sounds, words and onsets are the same.
+CORPUS_VERSION = 2
 _ESPEAK: Espeak | None = None
 
 
@@ -134,13 +138,14 @@ def _schedule_speech(
 
 
 def _placements(kind: str, chars: list[int], width: int, height: int) -> tuple[Placement, ...]:
-    cy = 0.38 * height
+    """Characters centred in the part of the frame above the props band, larger the closer the shot."""
+    cy = 0.5 * PROPS_TOP * height
     if kind == "wide":
-        size = 0.17 * height
+        size = 0.2 * height
         return tuple(Placement(c, width * (i + 1) / (len(chars) + 1), cy, size) for i, c in enumerate(chars))
     if kind == "two-shot":
-        return tuple(Placement(c, width * (i + 1) / 3, cy, 0.2 * height) for i, c in enumerate(chars))
-    return (Placement(chars[0], width / 2, cy, 0.27 * height),)
+        return tuple(Placement(c, width * (i + 1) / 3, cy, 0.24 * height) for i, c in enumerate(chars))
+    return (Placement(chars[0], width / 2, cy, 0.26 * height),)
 
 
 def _shots(rng, turns: list[dict], num_characters: int, duration: float, cuts: bool, size) -> list[Shot]:
@@ -409,6 +414,7 @@ def generate_clip(index: int, seed: int, options: SynthOptions, out_dir: Path) -
         speech_to_effects_db=None if ratio_db is None else round(ratio_db, 2),
         shots=shot_rows,
         props_top=PROPS_TOP,
+        corpus_version=CORPUS_VERSION,
     )
     return row
 

@@ -22,7 +22,9 @@ SHAPES = ("round", "square", "tall", "triangle")
 MOUTH_RGB = (28, 8, 8)
 VOWEL_STARTS = set("aeiouAEIOUV@3")
 BILABIALS = set("pbm")
-PROPS_TOP = 0.78  # props live in the band below this fraction of the height, visible in every shot
+PROPS_TOP = 0.6  # props live in the band below this fraction of the height, visible in every shot
+MOUTH_HALF_WIDTH, MOUTH_HALF_OPEN, MOUTH_Y = 0.4, 0.32, 0.35  # fractions of a character's size, below its centre
+BALL_SQUASH, LAMP_LIT, DRUM_DOWN = 0.08, 0.15, 0.08  # seconds each event stays drawn after its onset
 
 
 def mouth_openness(phoneme: str | None) -> float:
@@ -113,44 +115,54 @@ def draw_eyelids(img: np.ndarray, rgb: tuple, p: Placement) -> None:
 
 def mouth_box(p: Placement) -> tuple[int, int, int, int]:
     """Pixel box (x0, y0, x1, y1) that a fully open mouth fills."""
-    s = p.size
+    s, y = p.size, p.cy + MOUTH_Y * p.size
     return (
-        int(round(p.cx - 0.3 * s)),
-        int(round(p.cy + 0.35 * s - 0.22 * s)),
-        int(round(p.cx + 0.3 * s)),
-        int(round(p.cy + 0.35 * s + 0.22 * s)),
+        int(round(p.cx - MOUTH_HALF_WIDTH * s)),
+        int(round(y - MOUTH_HALF_OPEN * s)),
+        int(round(p.cx + MOUTH_HALF_WIDTH * s)),
+        int(round(y + MOUTH_HALF_OPEN * s)),
     )
 
 
 def draw_mouth(img: np.ndarray, p: Placement, openness: float) -> None:
     s = p.size
-    fill_ellipse(img, p.cx, p.cy + 0.35 * s, 0.3 * s, max(1.0, openness * 0.22 * s), MOUTH_RGB)
+    fill_ellipse(
+        img, p.cx, p.cy + MOUTH_Y * s, MOUTH_HALF_WIDTH * s, max(1.0, openness * MOUTH_HALF_OPEN * s), MOUTH_RGB
+    )
 
 
 def draw_props(img: np.ndarray, t: float, kinds: list[str], motion: dict, onsets: dict[str, list[float]]) -> None:
-    """Ball (left), lamp (middle) and drum (right) in the floor band, in their state at time `t`."""
+    """Ball (left third), lamp (middle third) and drum (right third) in the floor band, in their state at time `t`.
+
+    Each event is drawn for a few frames from its onset: the ball squashed flat on the floor, the lamp lighting a
+    wide glow, the drum's mallet down on a darkened skin."""
     h, w = img.shape[:2]
     floor = 0.97 * h
     unit = h * (1 - PROPS_TOP)
+
+    def since(kind: str, window: float) -> bool:
+        return any(0 <= t - onset < window for onset in onsets.get(kind, ()))
+
     if "ball" in kinds:
         period, first = motion["ball"]["period"], motion["ball"]["first_impact"]
-        radius = 0.18 * unit
-        if t < first - period / 2:
-            height = 1.0
+        radius = 0.24 * unit
+        cx = w * (0.14 + 0.06 * np.sin(2 * np.pi * t / 7.0))
+        if since("ball", BALL_SQUASH):
+            fill_ellipse(img, cx, floor - 0.6 * radius, 1.4 * radius, 0.6 * radius, (230, 90, 40))
         else:
-            height = abs(np.sin(np.pi * (t - first) / period))
-        cx = w * (0.12 + 0.1 * np.sin(2 * np.pi * t / 7.0))
-        fill_ellipse(img, cx, floor - radius - height * 0.55 * unit, radius, radius, (230, 90, 40))
+            height = 1.0 if t < first - period / 2 else abs(np.sin(np.pi * (t - first) / period))
+            fill_ellipse(img, cx, floor - radius - height * 0.42 * unit, radius, radius, (230, 90, 40))
     if "lamp" in kinds:
-        lit = any(0 <= t - onset < 0.15 for onset in onsets.get("lamp", ()))
-        fill_rect(img, 0.5 * w - 2, floor - 0.55 * unit, 0.5 * w + 2, floor, (60, 60, 60))
-        fill_ellipse(
-            img, 0.5 * w, floor - 0.7 * unit, 0.17 * unit, 0.17 * unit, (255, 244, 140) if lit else (90, 90, 80)
-        )
+        cy, lit = floor - 0.5 * unit, since("lamp", LAMP_LIT)
+        if lit:
+            fill_ellipse(img, 0.5 * w, cy, min(0.7 * unit, 0.16 * w), 0.42 * unit, (255, 236, 150))
+        fill_rect(img, 0.5 * w - 0.04 * unit, cy, 0.5 * w + 0.04 * unit, floor, (60, 60, 60))
+        fill_ellipse(img, 0.5 * w, cy, 0.2 * unit, 0.2 * unit, (255, 250, 200) if lit else (90, 90, 80))
     if "drum" in kinds:
-        cx, top = 0.86 * w, floor - 0.45 * unit
+        cx, top = 0.86 * w, floor - 0.35 * unit
         fill_rect(img, cx - 0.3 * unit, top, cx + 0.3 * unit, floor, (170, 40, 40))
-        fill_ellipse(img, cx, top, 0.3 * unit, 0.08 * unit, (235, 225, 205))
-        down = any(0 <= t - onset < 0.08 for onset in onsets.get("drum", ()))
-        stick_bottom = top - (0.02 if down else 0.35) * unit
-        fill_rect(img, cx + 0.05 * unit, stick_bottom - 0.4 * unit, cx + 0.1 * unit, stick_bottom, (90, 60, 30))
+        down = since("drum", DRUM_DOWN)
+        fill_ellipse(img, cx, top, 0.3 * unit, 0.09 * unit, (150, 120, 90) if down else (235, 225, 205))
+        head = top - (0.06 if down else 0.56) * unit  # the mallet's head centre
+        fill_rect(img, cx + 0.02 * unit, head - 0.3 * unit, cx + 0.1 * unit, head, (90, 60, 30))
+        fill_ellipse(img, cx + 0.06 * unit, head, 0.12 * unit, 0.12 * unit, (60, 40, 25))
