@@ -66,7 +66,7 @@ def run(args: argparse.Namespace) -> int:
 
     tqdm.monitor_interval = 0  # no monitor thread: speech synthesis forks, which wants a single-threaded process
 
-    from ..synthetic import SynthOptions, generate_corpus
+    from ..synthetic import CORPUS_VERSION, SynthOptions, generate_corpus
 
     try:
         width, height = (int(x) for x in args.size.lower().split("x"))
@@ -107,5 +107,6 @@ def run(args: argparse.Namespace) -> int:
     except (ValueError, RuntimeError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 1
-    print(f"wrote {args.clips} clips and {manifest} in {time.perf_counter() - start:.1f} s")
+    elapsed = time.perf_counter() - start
+    print(f"wrote {args.clips} clips (corpus version {CORPUS_VERSION}) and {manifest} in {elapsed:.1f} s")
     return 0
