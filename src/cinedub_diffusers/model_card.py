@@ -3,9 +3,9 @@
 
 One code path (`_render`) builds every card, offline, with `huggingface_hub.ModelCard`: a converted model
 (`converted_model_card`), a model trained with `training/train_cinedub.py` (`trained_model_card`), a LoRA adapter
-(`lora_model_card`) and a pipeline with LoRAs fused in (`fused_model_card`). Each card carries the licence of every
-component in its YAML (`component_licenses`) and in its body, a usage snippet that runs, training details and the
-model's limitations.
+(`lora_model_card`), a pipeline with LoRAs fused in (`fused_model_card`), a VAE (`vae_model_card`) and a video
+encoder (`sync_encoder_model_card`). Each card carries the licence of every component in its YAML
+(`component_licenses`) and in its body, a usage snippet that runs, training details and the model's limitations.
 """
 
 from __future__ import annotations
@@ -422,6 +422,40 @@ def vae_model_card(
         base_model=base_model,
         base_model_relation="finetune",
         tags=["diffusers-training", "vae"],
+        training=[("training clips", f"{num_train_clips:,}"), ("optimisation steps", f"{num_steps:,}")],
+        hyperparameters=hyperparameters,
+        results=results,
+    )
+
+
+def sync_encoder_model_card(
+    *,
+    base_model: str | None,
+    hyperparameters: dict,
+    num_train_clips: int,
+    num_steps: int,
+    results: dict | None = None,
+) -> str:
+    """The README.md of a video encoder folder written by `training/train_sync_encoder.py` (`results`: its held-out
+    offset accuracy)."""
+    origin = f"trained from the video encoder of `{base_model}`" if base_model else "trained from scratch"
+    return _render(
+        title="CineDub video encoder (SynchformerVisionModel)",
+        summary=(
+            f"A Synchformer-layout visual tower (16-frame segments at 25 fps, 8 tokens each) {origin} with "
+            "`cinedub-diffusers` (`training/train_sync_encoder.py`) on Synchformer's objective: classify the offset "
+            "of an audio window against a video window. Put it into a pipeline with `--into_pipeline`; the "
+            "audio encoder and offset head of the objective are in `sync_classifier/`."
+        ),
+        facts=[("base model", f"`{base_model}`" if base_model else "none (from scratch)")],
+        snippet=(
+            "from cinedub_diffusers import SynchformerVisionModel\n\n"
+            f'video_encoder = SynchformerVisionModel.from_pretrained("{MODEL_PATH}")'
+        ),
+        licenses=_licenses(["video_encoder"], () if base_model else ("video_encoder",)),
+        base_model=base_model,
+        base_model_relation="finetune",
+        tags=["diffusers-training", "synchformer", "audio-visual-synchrony"],
         training=[("training clips", f"{num_train_clips:,}"), ("optimisation steps", f"{num_steps:,}")],
         hyperparameters=hyperparameters,
         results=results,
