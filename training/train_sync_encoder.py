@@ -24,8 +24,8 @@ start with the video. Frames are decoded once (the package's PyAV reader, 25 fps
 scored at the start and the end: offset accuracy (top-1, and within one class) over every offset at
 `--holdout_windows` positions per clip, with chance level, in `OUT/metrics.json`, the card and the printout.
 
-`OUT` is a `SynchformerVisionModel` folder (the product), with `OUT/sync_classifier/` (the audio encoder, fusion
-transformer and head) beside `checkpoint-<step>/` folders and `train_log.jsonl` (the loop of `harness.py`).
+`OUT` is a `SynchformerVisionModel` folder (the product), with `OUT/sync_classifier/` (the audio encoder and the
+MLP head, `SyncClassifier`) beside `checkpoint-<step>/` folders and `train_log.jsonl` (the loop of `harness.py`).
 `--into_pipeline` makes the trained tower a pipeline folder's `video_encoder` (its transformer must read tokens of
 the tower's width, and frame video with the same crop).
 """
@@ -124,7 +124,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 
 # ----------------------------------------------------------------------------------------------------------------------
-# The classifier beside the tower: audio tokens, fusion, offset head
+# The classifier beside the tower: audio tokens and the offset head
 # ----------------------------------------------------------------------------------------------------------------------
 
 
