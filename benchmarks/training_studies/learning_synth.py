@@ -2,7 +2,7 @@
 """Does CineDub learn? Train the `synth-tiny` pipeline from scratch on CineDub-Synth with our own scripts and score
 it with `cinedub evaluate` on held-out clips (issue 12's learning benchmark).
 
-    python -m benchmarks.training_studies.learning_synth          # the full run (about an hour on 2 CPU cores)
+    python -m benchmarks.training_studies.learning_synth          # the full run (about two hours on 2 CPU cores)
     python -m benchmarks.training_studies.learning_synth --quick  # CI: a few minutes, asserts it learns
     python -m benchmarks.training_studies.learning_synth --work runs/synth \\
         --ship src/cinedub_diffusers/pretrained/synth-tiny
@@ -59,7 +59,7 @@ PRESETS = {
         size="384x216",
         vae_steps=4000,
         stage1_steps=900,
-        stage2_steps=3600,
+        stage2_steps=7200,
         batch=6,
         inference_steps=25,
         curricula="A->L,joint,L->A",
@@ -165,6 +165,7 @@ def make_corpus(args: argparse.Namespace, work: Path) -> tuple[Path, Path, dict]
         paths.append(manifest.parent / f"{name}.jsonl")
         paths[-1].write_text("".join(json.dumps(r) + "\n" for r in part))
     facts = {
+        "corpus_version": train[0].get("corpus_version", 1),  # the drawing (synthetic.CORPUS_VERSION) it was made with
         "train_clips": len(train),
         "test_clips": len(test),
         "shared_sentences": 0,
