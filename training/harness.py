@@ -24,6 +24,7 @@ from diffusers.optimization import get_scheduler
 from tqdm.auto import tqdm
 
 from cinedub_diffusers import CineDubPipeline, CineDubTransformer1DModel
+from cinedub_diffusers._files import staged_folder, write_atomic
 from cinedub_diffusers.media import write_wav
 from cinedub_diffusers.training_utils import (
     CONDITION_GROUPS,
@@ -434,6 +435,20 @@ def train_features(
 # ----------------------------------------------------------------------------------------------------------------------
 # Validation
 # ----------------------------------------------------------------------------------------------------------------------
+
+
+def place_into_pipeline(model_dir: Path, pipeline: Path, component: str, entries: dict[str, list[str]]) -> None:
+    """Copy a trained model folder (its `config.json` and weights) into `pipeline/component`, staged (a failure
+    leaves the old one), and name `entries` (component -> [module, class]) in the pipeline's `model_index.json`: the
+    pipeline loads each component by the class named there."""
+    with staged_folder(pipeline / component) as tmp:
+        for name in ("config.json", "diffusion_pytorch_model.safetensors"):
+            shutil.copy2(model_dir / name, tmp / name)
+    index_file = pipeline / "model_index.json"
+    index = json.loads(index_file.read_text())
+    if any(index.get(name) != entry for name, entry in entries.items()):
+        index.update(entries)
+        write_atomic(index_file, lambda tmp: tmp.write_text(json.dumps(index, indent=2, sort_keys=True) + "\n"))
 
 
 def validation_wavs(

@@ -35,7 +35,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import shutil
 from pathlib import Path
 
 import numpy as np
@@ -47,7 +46,6 @@ from diffusers.configuration_utils import ConfigMixin, register_to_config
 from diffusers.models.modeling_utils import ModelMixin
 
 from cinedub_diffusers import SynchformerVisionModel
-from cinedub_diffusers._files import staged_folder, write_atomic
 from cinedub_diffusers.media import SAMPLE_RATE, load_audio, read_frames
 from cinedub_diffusers.model_card import sync_encoder_model_card
 from cinedub_diffusers.training_utils import EpochSampler, mel_filterbank, row_generator, stft_magnitude
@@ -60,7 +58,7 @@ from cinedub_diffusers.video_processor import (
     resize_for_synchformer,
     synchformer_pixel_values,
 )
-from harness import check_loop_arguments, make_accelerator, make_lr_scheduler, train_loop
+from harness import check_loop_arguments, make_accelerator, make_lr_scheduler, place_into_pipeline, train_loop
 
 FPS = 25
 SAMPLES_PER_FRAME = SAMPLE_RATE // FPS  # 640
@@ -377,19 +375,6 @@ def check_pipeline_target(pipeline: Path, width: int, crop: str, overwrite: bool
         raise ValueError(f"--into_pipeline: {pipeline / 'video_encoder'} exists; pass --overwrite to replace it")
 
 
-def place_into_pipeline(tower_dir: Path, pipeline: Path) -> None:
-    """Copy the trained tower into `pipeline/video_encoder`, staged: a failure leaves the old one."""
-    with staged_folder(pipeline / "video_encoder") as tmp:
-        for name in ("config.json", "diffusion_pytorch_model.safetensors"):
-            shutil.copy2(tower_dir / name, tmp / name)
-    index_file = pipeline / "model_index.json"
-    index = json.loads(index_file.read_text())
-    entry = ["cinedub_diffusers.models.synchformer", SynchformerVisionModel.__name__]
-    if index.get("video_encoder") != entry:  # the pipeline loads the tower by the class named here
-        index["video_encoder"] = entry
-        write_atomic(index_file, lambda tmp: tmp.write_text(json.dumps(index, indent=2, sort_keys=True) + "\n"))
-
-
 # ----------------------------------------------------------------------------------------------------------------------
 # Main
 # ----------------------------------------------------------------------------------------------------------------------
@@ -514,7 +499,8 @@ def main(argv: list[str] | None = None) -> int:
             f"within one class {start['within_one']:.3f} -> {end['within_one']:.3f} (chance {level['within_one']:.3f})"
         )
         if args.into_pipeline:
-            place_into_pipeline(output_dir, Path(args.into_pipeline))
+            entry = ["cinedub_diffusers.models.synchformer", SynchformerVisionModel.__name__]
+            place_into_pipeline(output_dir, Path(args.into_pipeline), "video_encoder", {"video_encoder": entry})
     accelerator.end_training()
     return 0
 

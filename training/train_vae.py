@@ -26,7 +26,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import shutil
 from pathlib import Path
 
 import numpy as np
@@ -36,7 +35,6 @@ from accelerate.utils import set_seed
 from diffusers import AutoencoderOobleck
 
 from cinedub_diffusers import CineDubAutoencoderOobleck, CineDubMelAutoencoder
-from cinedub_diffusers._files import staged_folder, write_atomic
 from cinedub_diffusers.media import SAMPLE_RATE, load_audio
 from cinedub_diffusers.model_card import vae_model_card
 from cinedub_diffusers.training_utils import (
@@ -53,7 +51,7 @@ from cinedub_diffusers.training_utils import (
 )
 from cinedub_diffusers.utils.import_utils import run_script
 from cinedub_diffusers.validation import resolve_path
-from harness import check_loop_arguments, make_accelerator, make_lr_scheduler, train_loop
+from harness import check_loop_arguments, make_accelerator, make_lr_scheduler, place_into_pipeline, train_loop
 
 AUDIO_SUFFIXES = (".wav", ".flac", ".ogg", ".mp3", ".m4a")
 MANIFEST_KEYS = ("wav", "mix_wav", "speech_wav", "sfx_wav")
@@ -232,20 +230,14 @@ def check_pipeline_target(pipeline: Path, latent_channels: int, overwrite: bool)
         raise ValueError(f"--into_pipeline: {pipeline / 'vae'} exists; pass --overwrite to replace it")
 
 
-def place_into_pipeline(vae_dir: Path, pipeline: Path) -> None:
-    """Copy the trained VAE into `pipeline/vae`, staged: a failure leaves the old one."""
-    with staged_folder(pipeline / "vae") as tmp:
-        for name in ("config.json", "diffusion_pytorch_model.safetensors"):
-            shutil.copy2(vae_dir / name, tmp / name)
-    cls = vae_class(json.loads((vae_dir / "config.json").read_text()))
-    index_file = pipeline / "model_index.json"
-    index = json.loads(index_file.read_text())
-    entries = {"vae": ["diffusers" if cls is AutoencoderOobleck else "cinedub_diffusers", cls.__name__]}
-    if cls is CineDubMelAutoencoder and (index.get("vocoder") or [None])[0] is None:  # a mel VAE needs a vocoder
-        entries["vocoder"] = ["cinedub_diffusers.models.hifigan", "UniversalHifiGan"]  # named, not held: from the wheel
-    if any(index.get(name) != entry for name, entry in entries.items()):  # the pipeline loads the classes named here
-        index.update(entries)
-        write_atomic(index_file, lambda tmp: tmp.write_text(json.dumps(index, indent=2, sort_keys=True) + "\n"))
+def pipeline_entries(vae_class_: type, pipeline: Path) -> dict[str, list[str]]:
+    """The `model_index.json` entries that a VAE of `vae_class_` put into `pipeline` needs: its own, and for a mel
+    VAE in a pipeline without a vocoder the universal HiFi-GAN, named, not held (it loads from the wheel)."""
+    entries = {"vae": ["diffusers" if vae_class_ is AutoencoderOobleck else "cinedub_diffusers", vae_class_.__name__]}
+    index = json.loads((pipeline / "model_index.json").read_text())
+    if vae_class_ is CineDubMelAutoencoder and (index.get("vocoder") or [None])[0] is None:
+        entries["vocoder"] = ["cinedub_diffusers.models.hifigan", "UniversalHifiGan"]
+    return entries
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -394,7 +386,9 @@ def main(argv: list[str] | None = None) -> int:
                 f"log-mel distance {results['held-out log-mel distance']}"
             )
         if args.into_pipeline:
-            place_into_pipeline(output_dir, Path(args.into_pipeline))
+            pipeline = Path(args.into_pipeline)
+            cls = vae_class(json.loads((output_dir / "config.json").read_text()))
+            place_into_pipeline(output_dir, pipeline, "vae", pipeline_entries(cls, pipeline))
     accelerator.end_training()
     return 0
 

@@ -46,7 +46,7 @@ def decode(pipe, rows: list[dict], latents: list[torch.Tensor], out: Path) -> Pa
     out.mkdir(parents=True, exist_ok=True)
     for row, latent in zip(rows, latents):
         with torch.no_grad():
-            audio = pipe.vae.decode(latent[None]).sample[0, 0]
+            audio = pipe.decode_latents(latent[None])[0, 0]
         samples = int(min(float(row["meta"]["dur"]), pipe.window_seconds) * pipe.sample_rate)
         write_wav(out / f"{row['meta']['id']}.wav", audio[:samples].numpy(), pipe.sample_rate)
     return out

@@ -137,7 +137,7 @@ def evaluate(args: argparse.Namespace, work: Path, split: dict, base_pipe: Path,
         for row in rows:
             add("real speech", group, load_audio(corpus / by_id[row["meta"]["id"]]["speech_wav"]))
             with torch.no_grad():
-                add("VAE reconstruction", group, pipe.vae.decode(row["speech_mean"][None]).sample[0, 0].numpy())
+                add("VAE reconstruction", group, pipe.decode_latents(row["speech_mean"][None])[0, 0].numpy())
     losses = {}
     for name in ("base", "base + LoRA"):
         if name != "base":
