@@ -563,7 +563,7 @@ def main(argv: list[str] | None = None) -> int:
 def check_learned(results: dict) -> int:
     """--quick's verdict: non-zero unless the held-out loss fell by `LOSS_MARGIN`. The onset F1 against the
     shuffled-video control is printed, not asserted: at this budget, with random frozen visual encoders, the model
-    does not learn effect timing from the picture (the full run's A->L model: F1 0.230 vs 0.227, docs/synth_tiny.md)."""
+    does not learn effect timing from the picture (the full run's A->L model: F1 0.227 vs 0.203, docs/synth_tiny.md)."""
     main = results["curricula"]["A->L"]
     f1, control = main["main"]["onset_f1"], main.get("shuffled_video", {}).get("onset_f1")
     print(f"onset F1 {f1} vs the shuffled-video control {control} (reported, not asserted)")

@@ -491,6 +491,7 @@ def synth_tiny_model_card(results: dict) -> str:
         f"{LICENSES['vocoder'][1]}; named, not in this folder: `UniversalHifiGan` loads it from the installed wheel",
     )
     minutes = {k: seconds.get(k, 0) / 60 for k in ("vae", "features_train", "train A->L")}
+    babble = " (above 1: the recogniser, held to the corpus grammar, hears speech-like sound and inserts words)"
     return _render(
         title="synth-tiny: CineDub trained from scratch on CineDub-Synth",
         summary="A complete, tiny CineDub pipeline trained on CPU with this package's own scripts "
@@ -501,7 +502,8 @@ def synth_tiny_model_card(results: dict) -> str:
         facts=[
             (
                 "data",
-                f"CineDub-Synth, seed {settings['seed']}: {results['corpus']['train_clips']} training clips "
+                f"CineDub-Synth, seed {settings['seed']}, corpus version {results['corpus'].get('corpus_version', 1)}: "
+                f"{results['corpus']['train_clips']} training clips "
                 f"(held-out test: {results['corpus']['test_clips']} clips, no shared sentence)",
             ),
             (
@@ -541,7 +543,8 @@ def synth_tiny_model_card(results: dict) -> str:
             "synth-tiny knows only CineDub-Synth; on other video it makes noise-like audio.",
             f"Measured on held-out clips: effect-onset F1 {main['main']['onset_f1']:.2f} (with the videos shuffled "
             f"between clips: {_number(main.get('shuffled_video', {}).get('onset_f1'))}); speech IoU against the true "
-            f"words {main['main']['speech_iou_words']:.2f}; WER {main['main']['wer']:.2f}; turn accuracy "
+            f"words {main['main']['speech_iou_words']:.2f}; WER {main['main']['wer']:.2f}"
+            f"{babble if main['main']['wer'] > 1 else ''}; turn accuracy "
             f"{_number(main['main']['turn_accuracy'])}. The ceiling, the test audio through the VAE and vocoder "
             f"alone: WER {_number(ceiling.get('wer'))}, turn accuracy {_number(ceiling.get('turn_accuracy'))}, onset "
             f"F1 {_number(ceiling.get('onset_f1'))}. Its Synchformer and other encoders are random and frozen, so it "
