@@ -107,16 +107,21 @@ def add_training_arguments(parser: argparse.ArgumentParser, learning_rate: float
     optim.add_argument("--seed", type=int, default=0)
 
     run = parser.add_argument_group("checkpoints, logs and validation")
-    run.add_argument("--checkpointing_steps", type=int, default=500)
-    run.add_argument(
-        "--checkpoints_total_limit", type=int, default=None, help="keep the newest N checkpoint folders (default: all)"
-    )
-    run.add_argument("--resume_from_checkpoint", default=None, help="a checkpoint folder, or 'latest'")
+    add_checkpoint_arguments(run)
     run.add_argument("--validation_steps", type=int, default=0, help="every N steps (0: only at the end)")
     run.add_argument("--num_validation_rows", type=int, default=2)
     run.add_argument("--validation_inference_steps", type=int, default=25)
-    run.add_argument("--report_to", choices=("tensorboard", "wandb", "none"), default="none")
     return {"data": data, "optim": optim, "run": run}
+
+
+def add_checkpoint_arguments(parser: argparse.ArgumentParser | argparse._ArgumentGroup) -> None:
+    """The checkpoint and tracker flags of `train_loop`, which every training script shares."""
+    parser.add_argument("--checkpointing_steps", type=int, default=500)
+    parser.add_argument(
+        "--checkpoints_total_limit", type=int, default=None, help="keep the newest N checkpoint folders (default: all)"
+    )
+    parser.add_argument("--resume_from_checkpoint", default=None, help="a checkpoint folder, or 'latest'")
+    parser.add_argument("--report_to", choices=("tensorboard", "wandb", "none"), default="none")
 
 
 def check_loop_arguments(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:

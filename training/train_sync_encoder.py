@@ -58,7 +58,14 @@ from cinedub_diffusers.video_processor import (
     resize_for_synchformer,
     synchformer_pixel_values,
 )
-from harness import check_loop_arguments, make_accelerator, make_lr_scheduler, place_into_pipeline, train_loop
+from harness import (
+    add_checkpoint_arguments,
+    check_loop_arguments,
+    make_accelerator,
+    make_lr_scheduler,
+    place_into_pipeline,
+    train_loop,
+)
 
 FPS = 25
 SAMPLES_PER_FRAME = SAMPLE_RATE // FPS  # 640
@@ -94,12 +101,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--lr_warmup_steps", type=int, default=0)
     parser.add_argument("--max_grad_norm", type=float, default=1.0)
     parser.add_argument("--mixed_precision", choices=("no", "fp16", "bf16"), default=None)
-    parser.add_argument("--checkpointing_steps", type=int, default=500)
-    parser.add_argument(
-        "--checkpoints_total_limit", type=int, default=None, help="keep the newest N checkpoint folders (default: all)"
-    )
-    parser.add_argument("--resume_from_checkpoint", default=None, help="a checkpoint folder, or 'latest'")
-    parser.add_argument("--report_to", choices=("tensorboard", "wandb", "none"), default="none")
+    add_checkpoint_arguments(parser)
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
     check_loop_arguments(parser, args)

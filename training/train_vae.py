@@ -51,7 +51,14 @@ from cinedub_diffusers.training_utils import (
 )
 from cinedub_diffusers.utils.import_utils import run_script
 from cinedub_diffusers.validation import resolve_path
-from harness import check_loop_arguments, make_accelerator, make_lr_scheduler, place_into_pipeline, train_loop
+from harness import (
+    add_checkpoint_arguments,
+    check_loop_arguments,
+    make_accelerator,
+    make_lr_scheduler,
+    place_into_pipeline,
+    train_loop,
+)
 
 AUDIO_SUFFIXES = (".wav", ".flac", ".ogg", ".mp3", ".m4a")
 MANIFEST_KEYS = ("wav", "mix_wav", "speech_wav", "sfx_wav")
@@ -83,12 +90,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--mel_weight", type=float, default=1.0, help="the log-mel L1's (a CineDubMelAutoencoder)")
     parser.add_argument("--adversarial_weight", type=float, default=0.0, help="0 (default): no discriminator")
     parser.add_argument("--mixed_precision", choices=("no", "fp16", "bf16"), default=None)
-    parser.add_argument("--checkpointing_steps", type=int, default=500)
-    parser.add_argument(
-        "--checkpoints_total_limit", type=int, default=None, help="keep the newest N checkpoint folders (default: all)"
-    )
-    parser.add_argument("--resume_from_checkpoint", default=None, help="a checkpoint folder, or 'latest'")
-    parser.add_argument("--report_to", choices=("tensorboard", "wandb", "none"), default="none")
+    add_checkpoint_arguments(parser)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--overwrite", action="store_true", help="replace a non-empty --into_pipeline vae")
     args = parser.parse_args(argv)
