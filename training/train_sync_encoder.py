@@ -128,10 +128,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 # ----------------------------------------------------------------------------------------------------------------------
 
 
-def log_mel(waves: torch.Tensor) -> torch.Tensor:
-    """`[B, N]` 16 kHz audio -> natural-log mel `[B, 64, N // 160]` (512-point STFT, 10 ms hop, HTK bands)."""
-    filters = mel_filterbank(SAMPLE_RATE, MEL_FFT, MEL_BANDS).to(waves)
-    mel = filters @ stft_magnitude(waves, MEL_FFT, MEL_HOP)[..., : waves.shape[-1] // MEL_HOP]
+def log_mel(waves: torch.Tensor, filters: torch.Tensor) -> torch.Tensor:
+    """`[B, N]` 16 kHz audio -> natural-log mel `[B, 64, N // 160]` (512-point STFT, 10 ms hop, HTK bands `filters`:
+    `mel_filterbank(SAMPLE_RATE, MEL_FFT, MEL_BANDS)`)."""
+    mel = filters.to(waves) @ stft_magnitude(waves, MEL_FFT, MEL_HOP)[..., : waves.shape[-1] // MEL_HOP]
     return torch.log(mel.clamp_min(1e-5))
 
 
@@ -155,12 +155,14 @@ class SyncClassifier(ModelMixin, ConfigMixin):
         self.video_proj = nn.Sequential(nn.LayerNorm(video_dim), nn.Linear(video_dim, width))
         tokens = num_segments * TOKENS_PER_SEGMENT
         self.head = nn.Sequential(nn.Linear(2 * tokens * width, hidden), nn.GELU(), nn.Linear(hidden, num_classes))
+        # built once, not per step (not saved: it is a function of the constants)
+        self.register_buffer("mel_filters", mel_filterbank(SAMPLE_RATE, MEL_FFT, MEL_BANDS), persistent=False)
 
     def audio_tokens(self, waves: torch.Tensor) -> torch.Tensor:
         """`[B, N]` audio of `num_segments` segments' span -> `[B, S * 8, width]`."""
         frames_per_segment = SEGMENT_FRAMES * SAMPLES_PER_FRAME // MEL_HOP  # 64
         stride = SEGMENT_STRIDE * SAMPLES_PER_FRAME // MEL_HOP  # 32
-        mel = log_mel(waves).unfold(-1, frames_per_segment, stride)  # [B, M, S, 64]
+        mel = log_mel(waves, self.mel_filters).unfold(-1, frames_per_segment, stride)  # [B, M, S, 64]
         batch, bands, segments, _ = mel.shape
         tokens = self.audio_conv(mel.permute(0, 2, 1, 3).flatten(0, 1))  # [B * S, width, 8]
         return tokens.transpose(1, 2).reshape(batch, segments * TOKENS_PER_SEGMENT, -1)
