@@ -54,7 +54,7 @@ from .lora_speaker import v_loss
 LOSS_MARGIN = 0.2  # --quick: the held-out loss must fall by at least this fraction of the random model's
 PRESETS = {
     "full": dict(
-        clips=360,
+        clips=1440,
         test_clips=32,
         size="384x216",
         vae_steps=4000,
@@ -129,7 +129,7 @@ def synth_tiny_pipeline(tokenizer, seed: int = 0):
     from cinedub_diffusers import CineDubMelAutoencoder, UniversalHifiGan
     from cinedub_diffusers.testing import tiny_pipeline
 
-    pipe = tiny_pipeline(seed, tokenizer=tokenizer, crop="pad", **SYNTH_TINY_SIZES)
+    pipe = tiny_pipeline(seed, tokenizer=tokenizer, crop="pad", transcript_position_embedding=True, **SYNTH_TINY_SIZES)
     torch.manual_seed(seed)
     pipe.register_modules(vae=CineDubMelAutoencoder(**SYNTH_TINY_VAE).eval(), vocoder=UniversalHifiGan.from_wheel())
     return pipe

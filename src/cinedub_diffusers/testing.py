@@ -98,7 +98,15 @@ TINY_HIFIGAN_CONFIG = dict(
 )
 
 
-def tiny_pipeline(seed: int = 0, *, tokenizer=None, crop: str = "center_crop", mel: bool = False, **sizes):
+def tiny_pipeline(
+    seed: int = 0,
+    *,
+    tokenizer=None,
+    crop: str = "center_crop",
+    mel: bool = False,
+    transcript_position_embedding: bool = False,
+    **sizes,
+):
     """A `CineDubPipeline` with all seven components small and randomly initialised, built offline in seconds.
 
     Real classes throughout (AutoencoderOobleck with the released 640-sample hop, CineDubTransformer1DModel, the
@@ -107,6 +115,7 @@ def tiny_pipeline(seed: int = 0, *, tokenizer=None, crop: str = "center_crop", m
     encoder layer each; the CLIP projection is `cond_dim` wide, as the released conditioner needs); `tokenizer`
     (default: byte-level ByT5) serves both text encoders. With `mel`, the VAE is a tiny `CineDubMelAutoencoder` (the
     same 640-sample hop) and the pipeline has a tiny random `SpeechT5HifiGan` vocoder (`TINY_HIFIGAN_CONFIG`).
+    `transcript_position_embedding` is the transformer's option of that name (off in the released model).
     """
     import torch
     from diffusers import AutoencoderOobleck, CosineDPMSolverMultistepScheduler
@@ -180,6 +189,7 @@ def tiny_pipeline(seed: int = 0, *, tokenizer=None, crop: str = "center_crop", m
         transcript_embed_dim=z["text_width"],
         clip_embed_dim=z["cond_dim"],
         sync_embed_dim=z["sync_width"],
+        transcript_position_embedding=transcript_position_embedding,
     )
     if mel:
         from transformers import SpeechT5HifiGan, SpeechT5HifiGanConfig

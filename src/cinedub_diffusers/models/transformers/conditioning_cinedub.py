@@ -222,6 +222,7 @@ class CineDubConditionEmbedder(nn.Module):
         latent_frame_rate: float,
         sample_frames: int,
         seconds_max: float,
+        transcript_position_embedding: bool = False,
     ):
         super().__init__()
         if clip_embed_dim != cond_dim:
@@ -246,6 +247,11 @@ class CineDubConditionEmbedder(nn.Module):
         self.clip_pos_embed = nn.Embedding(clip_max_frames, cond_dim)
         self.sync_mask_token = nn.Parameter(torch.zeros(1, sync_embed_dim))
         self.sync_proj = nn.Linear(sync_embed_dim, cond_dim)
+        # Not in the released model (its trained T5Gemma states carry word order): for a stand-in encoder whose
+        # states do not, e.g. synth-tiny's random one, the transcript tokens get an absolute position embedding.
+        self.transcript_pos_embed = (
+            nn.Embedding(transcript_max_length, cond_dim) if transcript_position_embedding else None
+        )
 
     def _embed_text(
         self,
@@ -257,8 +263,10 @@ class CineDubConditionEmbedder(nn.Module):
         max_length: int,
         batch_size: int,
         name: str,
+        pos_embed: nn.Embedding | None = None,
     ) -> torch.Tensor:
-        """proj(encoder states) * mask, padded to `max_length`; null rows take the meta token at every position."""
+        """(proj(encoder states) [+ scaled `pos_embed`]) * mask, padded to `max_length`; null rows take the meta token
+        at every position."""
         device, dtype = meta_token.device, meta_token.dtype
         if embeds is None:
             tokens = torch.zeros(batch_size, max_length, meta_token.shape[-1], device=device, dtype=dtype)
@@ -270,6 +278,9 @@ class CineDubConditionEmbedder(nn.Module):
                     "tokenize with truncation to the encoder's max_length"
                 )
             tokens = proj(embeds.to(device=device, dtype=dtype))  # [B, L, cond_dim]
+            if pos_embed is not None:
+                positions = torch.arange(tokens.shape[1], device=device)
+                tokens = tokens + pos_embed(positions).to(tokens.dtype) * pos_embed.embedding_dim**-0.5
             if attention_mask is not None:
                 tokens = tokens * attention_mask.to(device=device, dtype=tokens.dtype)[..., None]
             tokens = pad_or_truncate(tokens, max_length)  # [B, max_length, cond_dim]
@@ -335,6 +346,7 @@ class CineDubConditionEmbedder(nn.Module):
             self.transcript_max_length,
             batch_size,
             "transcript",
+            self.transcript_pos_embed,
         )  # [B, 196, cond_dim]
 
         start = self.seconds_start_embedder(

@@ -427,6 +427,9 @@ class CineDubTransformer1DModel(ModelMixin, ConfigMixin, PeftAdapterMixin, Atten
         shared_cross_attention (`bool`, defaults to `False`):
             The paper's "shared branch" ablation (one cross-attention over the concatenated audio and transcript
             tokens); off in the released model.
+        transcript_position_embedding (`bool`, defaults to `False`):
+            An absolute position embedding on the transcript tokens, for a transcript encoder whose states carry no
+            word order (synth-tiny's random one); off in the released model, whose T5Gemma states carry it.
     """
 
     _supports_gradient_checkpointing = True
@@ -456,6 +459,7 @@ class CineDubTransformer1DModel(ModelMixin, ConfigMixin, PeftAdapterMixin, Atten
         latent_frame_rate: int = 25,
         seconds_max: float = 512.0,
         shared_cross_attention: bool = False,
+        transcript_position_embedding: bool = False,
     ):
         super().__init__()
         if embed_dim % num_attention_heads:
@@ -483,6 +487,7 @@ class CineDubTransformer1DModel(ModelMixin, ConfigMixin, PeftAdapterMixin, Atten
             latent_frame_rate=latent_frame_rate,
             sample_frames=sample_frames,
             seconds_max=seconds_max,
+            transcript_position_embedding=transcript_position_embedding,
         )
 
         # Model time: Fourier features (cos | sin) of t in [0, 1], then an MLP.
