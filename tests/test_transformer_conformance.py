@@ -263,9 +263,13 @@ def _training_loss(model: CineDubTransformer1DModel, seed: int = 1) -> torch.Ten
     return torch.nn.functional.mse_loss(model(x, torch.rand(2, generator=generator), conditions).sample, target)
 
 
-@pytest.mark.parametrize("shared_cross_attention", [False, True], ids=["released", "shared-branch"])
-def test_training_step_reaches_every_parameter(shared_cross_attention):
-    model = tiny_model(shared_cross_attention=shared_cross_attention).train()
+@pytest.mark.parametrize(
+    "options",
+    [{}, {"shared_cross_attention": True}, {"transcript_position_embedding": True}],
+    ids=["released", "shared-branch", "transcript-positions"],
+)
+def test_training_step_reaches_every_parameter(options):
+    model = tiny_model(**options).train()
     _training_loss(model).backward()
     no_grad = [n for n, p in model.named_parameters() if p.grad is None or not p.grad.abs().sum() > 0]
     assert no_grad == []  # meta tokens, mask tokens, seconds embedders and every block included
@@ -273,6 +277,25 @@ def test_training_step_reaches_every_parameter(shared_cross_attention):
     before = _training_loss(model).item()
     optimizer.step()
     assert _training_loss(model).item() != before
+
+
+@torch.no_grad()
+def test_transcript_word_order_reaches_the_output_only_with_the_position_embedding():
+    """Cross-attention is blind to the order of its keys: without the option, a transcript whose encoder states are
+    reversed gives the same output (the states must carry the order, as T5Gemma's do); with it, the output moves."""
+    inputs = raw_condition_inputs(reference=False)
+    inputs["transcript_is_null"] = torch.zeros(2, dtype=torch.bool)
+    reversed_inputs = {**inputs, "transcript_embeds": inputs["transcript_embeds"].flip(1)}
+    generator = torch.Generator().manual_seed(5)
+    x, t = torch.randn(2, 8, 50, generator=generator), torch.rand(2, generator=generator)
+    moved = {}
+    for option in (False, True):
+        model = tiny_model(transcript_position_embedding=option)
+        outputs = [model(x, t, model.embed_conditions(**kwargs)).sample for kwargs in (inputs, reversed_inputs)]
+        moved[option] = relative_error(outputs[1], outputs[0])
+    assert moved[False] < 1e-5
+    assert moved[True] > 1e-3
+    assert "condition_embedder.transcript_pos_embed.weight" not in tiny_model().state_dict()  # the released layout
 
 
 def test_gradient_checkpointing_recomputes_blocks_and_gives_the_same_gradients():
