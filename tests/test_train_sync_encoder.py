@@ -113,7 +113,8 @@ def test_a_short_run_writes_the_tower_its_classifier_figures_and_card_and_places
     start = SynchformerVisionModel.from_pretrained(data["pipe"] / "video_encoder")
     assert any(not torch.equal(a, b) for a, b in zip(_weights(tower).values(), _weights(start).values()))
     classifier = script.SyncClassifier.from_pretrained(out / "sync_classifier")
-    assert classifier.config.num_classes == 9 and classifier.config.video_dim == tower.config.embed_dim
+    assert classifier.config.offset_frames == [-20, -15, -10, -5, 0, 5, 10, 15, 20]
+    assert classifier.config.video_dim == tower.config.embed_dim
     pipe = CineDubPipeline.from_pretrained(pipe_dir)
     placed = _weights(pipe.video_encoder)
     assert placed.keys() == _weights(tower).keys()
@@ -165,7 +166,7 @@ def test_a_bad_manifest_or_a_missing_key_is_a_clear_error_naming_the_argument(da
         script.parse_args(
             "--train_data m --output_dir o --max_train_steps 1 --video_encoder_config c --offsets 0.1,0.10001".split()
         )
-    assert "--offsets: give at least two distinct shifts, each a whole number of samples" in capsys.readouterr().err
+    assert "--offsets: give at least two distinct shifts, each a whole number of 25 fps frames" in capsys.readouterr().err
 
 
 def test_a_resumed_run_continues_bit_for_bit(data, tmp_path):

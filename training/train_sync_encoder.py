@@ -90,8 +90,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--window_segments", type=int, default=4, help="Synchformer segments per video window")
     parser.add_argument("--holdout", type=int, default=4, help="clips kept out of training and scored")
     parser.add_argument("--holdout_windows", type=int, default=4, help="scored window positions per held-out clip")
-    parser.add_argument("--classifier_width", type=int, default=32, help="the classifier's width per token")
-    parser.add_argument("--classifier_hidden", type=int, default=256, help="the classifier MLP's hidden width")
+    parser.add_argument("--classifier_width", type=int, default=64, help="the matching head's feature width")
     parser.add_argument("--max_train_steps", type=int, required=True)
     parser.add_argument("--train_batch_size", type=int, default=16)
     parser.add_argument("--gradient_accumulation_steps", type=int, default=1)
@@ -105,7 +104,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
     check_loop_arguments(parser, args)
-    for name in ("window_segments", "holdout_windows", "classifier_width", "classifier_hidden"):
+    for name in ("window_segments", "holdout_windows", "classifier_width"):
         if getattr(args, name) < 1:
             parser.error(f"--{name} must be at least 1")
     if args.holdout < 1:
@@ -114,12 +113,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         args.offset_seconds = [float(v) for v in args.offsets.split(",")]
     except ValueError:
         parser.error(f"--offsets: expected seconds separated by commas, got {args.offsets!r}")
-    samples = [v * SAMPLE_RATE for v in args.offset_seconds]
-    if len(set(samples)) < 2 or any(abs(s - round(s)) > 1e-6 for s in samples):
-        parser.error(
-            f"--offsets: give at least two distinct shifts, each a whole number of samples at {SAMPLE_RATE} Hz"
-        )
-    args.offset_samples = sorted(round(s) for s in samples)
+    frames = [v * FPS for v in args.offset_seconds]
+    if len(set(frames)) < 2 or any(abs(f - round(f)) > 1e-6 for f in frames):
+        parser.error(f"--offsets: give at least two distinct shifts, each a whole number of {FPS} fps frames (40 ms)")
+    args.offset_samples = sorted(round(f) * SAMPLES_PER_FRAME for f in frames)
     return args
 
 
@@ -135,42 +132,72 @@ def log_mel(waves: torch.Tensor, filters: torch.Tensor) -> torch.Tensor:
     return torch.log(mel.clamp_min(1e-5))
 
 
+def token_frames(num_segments: int) -> torch.Tensor:
+    """`[F, S * 8]`: the mean over the tower tokens that cover each of the window's F frames (token j of segment s
+    covers frames 8s + 2j and 8s + 2j + 1; overlapping segments cover a frame twice)."""
+    frames = SEGMENT_FRAMES + SEGMENT_STRIDE * (num_segments - 1)
+    tubelet = SEGMENT_FRAMES // TOKENS_PER_SEGMENT
+    cover = torch.zeros(frames, num_segments * TOKENS_PER_SEGMENT)
+    for s in range(num_segments):
+        for j in range(TOKENS_PER_SEGMENT):
+            first = s * SEGMENT_STRIDE + j * tubelet
+            cover[first : first + tubelet, s * TOKENS_PER_SEGMENT + j] = 1.0
+    return cover / cover.sum(dim=1, keepdim=True)
+
+
 class SyncClassifier(ModelMixin, ConfigMixin):
     """The audio side and the offset head of the synchrony objective (saved beside the tower, not part of a
-    pipeline): audio segments laid out as the video's (0.64 s, 0.32 s apart) -> 8 tokens each from the log mel; the
-    video tokens projected to the same width; an MLP over both whole token sequences gives one logit per offset.
+    pipeline), a matching head in the manner of SyncNet: the tower's tokens become one feature per video frame, the
+    audio's 64-band log mel one feature per frame's 40 ms, each through a small temporal convolution, centred over
+    the window's time and unit-normalised; the logit of offset k (`offset_frames[k]` frames) is a learned scale
+    times the mean cosine of video frame f with audio frame f - k, over the frames both windows hold.
 
-    (An MLP, not a transformer: on a flash-and-click corpus, over a frozen random tower, it reached 0.85 held-out
-    top-1 in 600 steps of 32 pairs, where a 2-layer transformer with a CLS head stayed at chance.)"""
+    (The head shares its weights over time: an MLP over the whole flattened token sequences learnt the flash-and-
+    click corpus but stayed at chance on CineDub-Synth, docs/training.md.)"""
 
     @register_to_config
-    def __init__(self, video_dim: int, num_classes: int, num_segments: int, width: int = 32, hidden: int = 256):
+    def __init__(self, video_dim: int, offset_frames: list[int], num_segments: int, width: int = 64):
         super().__init__()
+        self.offset_frames = [int(k) for k in offset_frames]
+        self.video_proj = nn.Sequential(nn.LayerNorm(video_dim), nn.Linear(video_dim, width))
+        self.video_conv = nn.Sequential(nn.GELU(), nn.Conv1d(width, width, 5, padding=2))
+        mel_per_frame = SAMPLES_PER_FRAME // MEL_HOP  # 4
         self.audio_conv = nn.Sequential(
             nn.Conv1d(MEL_BANDS, width, 3, padding=1),
             nn.GroupNorm(1, width),
             nn.GELU(),
-            nn.Conv1d(width, width, 8, stride=8),  # 64 mel frames of a segment -> its 8 tokens
+            nn.Conv1d(width, width, mel_per_frame, stride=mel_per_frame),  # 4 mel frames (40 ms) -> 1
+            nn.GELU(),
+            nn.Conv1d(width, width, 5, padding=2),
         )
-        self.video_proj = nn.Sequential(nn.LayerNorm(video_dim), nn.Linear(video_dim, width))
-        tokens = num_segments * TOKENS_PER_SEGMENT
-        self.head = nn.Sequential(nn.Linear(2 * tokens * width, hidden), nn.GELU(), nn.Linear(hidden, num_classes))
-        # built once, not per step (not saved: it is a function of the constants)
+        self.logit_scale = nn.Parameter(torch.tensor(math.log(10.0)))
+        # built once, not per step (not saved: functions of the constants)
         self.register_buffer("mel_filters", mel_filterbank(SAMPLE_RATE, MEL_FFT, MEL_BANDS), persistent=False)
+        self.register_buffer("token_frames", token_frames(num_segments), persistent=False)
 
-    def audio_tokens(self, waves: torch.Tensor) -> torch.Tensor:
-        """`[B, N]` audio of `num_segments` segments' span -> `[B, S * 8, width]`."""
-        frames_per_segment = SEGMENT_FRAMES * SAMPLES_PER_FRAME // MEL_HOP  # 64
-        stride = SEGMENT_STRIDE * SAMPLES_PER_FRAME // MEL_HOP  # 32
-        mel = log_mel(waves, self.mel_filters).unfold(-1, frames_per_segment, stride)  # [B, M, S, 64]
-        batch, bands, segments, _ = mel.shape
-        tokens = self.audio_conv(mel.permute(0, 2, 1, 3).flatten(0, 1))  # [B * S, width, 8]
-        return tokens.transpose(1, 2).reshape(batch, segments * TOKENS_PER_SEGMENT, -1)
+    def video_frames(self, video_tokens: torch.Tensor) -> torch.Tensor:
+        """The tower's tokens `[B, S, 8, D]` -> `[B, width, F]`, one feature per frame."""
+        video = self.token_frames.to(video_tokens) @ self.video_proj(video_tokens.flatten(1, 2))  # [B, F, width]
+        return self.video_conv(video.transpose(1, 2))
+
+    def audio_frames(self, waves: torch.Tensor) -> torch.Tensor:
+        """`[B, F * 640]` audio -> `[B, width, F]`, one feature per video frame's 40 ms."""
+        return self.audio_conv(log_mel(waves, self.mel_filters))
 
     def forward(self, video_tokens: torch.Tensor, waves: torch.Tensor) -> torch.Tensor:
-        """Offset logits `[B, num_classes]` of the tower's tokens `[B, S, 8, D]` and the audio `[B, N]`."""
-        video = self.video_proj(video_tokens.flatten(1, 2))  # [B, S * 8, width]
-        return self.head(torch.cat([video, self.audio_tokens(waves)], dim=-1).flatten(1))
+        """Offset logits `[B, len(offset_frames)]` of the tower's tokens `[B, S, 8, D]` and the audio `[B, N]`."""
+        video, audio = self.video_frames(video_tokens), self.audio_frames(waves)
+        frames = min(video.shape[-1], audio.shape[-1])
+        video, audio = (
+            F.normalize(x[..., :frames] - x[..., :frames].mean(-1, keepdim=True), dim=1) for x in (video, audio)
+        )
+        scores = []
+        for shift in self.offset_frames:  # audio frame f - shift is video frame f
+            if shift >= 0:
+                scores.append((video[..., shift:] * audio[..., : frames - shift]).sum(1).mean(-1))
+            else:
+                scores.append((video[..., :shift] * audio[..., -shift:]).sum(1).mean(-1))
+        return self.logit_scale.exp() * torch.stack(scores, dim=-1)
 
 
 class SyncObjective(nn.Module):
@@ -412,10 +439,9 @@ def main(argv: list[str] | None = None) -> int:
     classes = len(args.offset_samples)
     classifier = SyncClassifier(
         video_dim=tower.config.embed_dim,
-        num_classes=classes,
+        offset_frames=[s // SAMPLES_PER_FRAME for s in args.offset_samples],
         num_segments=args.window_segments,
         width=args.classifier_width,
-        hidden=args.classifier_hidden,
     )
     objective = SyncObjective(tower, classifier)
     device = accelerator.device
