@@ -166,7 +166,8 @@ def test_a_bad_manifest_or_a_missing_key_is_a_clear_error_naming_the_argument(da
         script.parse_args(
             "--train_data m --output_dir o --max_train_steps 1 --video_encoder_config c --offsets 0.1,0.10001".split()
         )
-    assert "--offsets: give at least two distinct shifts, each a whole number of 25 fps frames" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "--offsets: give at least two distinct shifts, each a whole number of 25 fps frames" in err
 
 
 def test_a_resumed_run_continues_bit_for_bit(data, tmp_path):
