@@ -485,12 +485,24 @@ def synth_tiny_model_card(results: dict) -> str:
         "held-out v-loss": main["v_loss"],
         "held-out v-loss, random init": results["held_out_v_loss_random"],
     }
+    sync = results.get("sync_encoder")
+    if sync:
+        figures["video encoder: held-out audio-visual offset accuracy (top-1)"] = sync["holdout"]["top1"]
+        figures["video encoder: the same at random init"] = sync["holdout_at_start"]["top1"]
     licenses = dict.fromkeys(ALL_COMPONENTS, SYNTH_TINY_LICENSE)
     licenses["vocoder"] = (
         LICENSES["vocoder"][0],
         f"{LICENSES['vocoder'][1]}; named, not in this folder: `UniversalHifiGan` loads it from the installed wheel",
     )
-    minutes = {k: seconds.get(k, 0) / 60 for k in ("vae", "features_train", "train A->L")}
+    minutes = {k: seconds.get(k, 0) / 60 for k in ("vae", "sync_encoder", "features_train", "train A->L")}
+    tower = (
+        "Its video encoder is trained on audio-visual synchrony (held-out offset accuracy "
+        f"{sync['holdout']['top1']:.2f}, chance {sync['chance']['top1']:.2f}); its other encoders are random and "
+        "frozen."
+        if sync
+        else "Its Synchformer and other encoders are random and frozen, so it does not learn to time effects to the "
+        "picture."
+    )
     babble = " (above 1: the recogniser, held to the corpus grammar, hears speech-like sound and inserts words)"
     return _render(
         title="synth-tiny: CineDub trained from scratch on CineDub-Synth",
@@ -508,7 +520,9 @@ def synth_tiny_model_card(results: dict) -> str:
             ),
             (
                 "stages",
-                f"mel VAE {settings['vae_steps']} steps (batch 8 x 1 s); Stage 1 ambient "
+                f"mel VAE {settings['vae_steps']} steps (batch 8 x 1 s); "
+                + (f"video encoder {settings['sync_steps']} steps (batch 16); " if sync else "")
+                + f"Stage 1 ambient "
                 f"{settings['stage1_steps']} steps, then Stage 2 linguistic {settings['stage2_steps']} steps "
                 f"(batch {settings['batch']}), the DiT from random weights",
             ),
@@ -534,7 +548,9 @@ def synth_tiny_model_card(results: dict) -> str:
             ("command", "`python -m benchmarks.training_studies.learning_synth --ship DIR`"),
             (
                 "time on 2 CPU cores",
-                f"VAE {minutes['vae']:.0f} min, features {minutes['features_train']:.0f} "
+                f"VAE {minutes['vae']:.0f} min, "
+                + (f"video encoder {minutes['sync_encoder']:.0f} min, " if sync else "")
+                + f"features {minutes['features_train']:.0f} "
                 f"min, DiT (both stages) {minutes['train A->L']:.0f} min",
             ),
         ],
@@ -547,7 +563,6 @@ def synth_tiny_model_card(results: dict) -> str:
             f"{babble if main['main']['wer'] > 1 else ''}; turn accuracy "
             f"{_number(main['main']['turn_accuracy'])}. The ceiling, the test audio through the VAE and vocoder "
             f"alone: WER {_number(ceiling.get('wer'))}, turn accuracy {_number(ceiling.get('turn_accuracy'))}, onset "
-            f"F1 {_number(ceiling.get('onset_f1'))}. Its Synchformer and other encoders are random and frozen, so it "
-            "does not learn to time effects to the picture.",
+            f"F1 {_number(ceiling.get('onset_f1'))}. {tower}",
         ],
     )
