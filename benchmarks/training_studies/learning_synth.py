@@ -462,7 +462,8 @@ def main(argv: list[str] | None = None) -> int:
 
     def stage(name: str, fn, *a):
         took, out = timed(fn, *a)
-        seconds[name] = round(took, 1)
+        # a resumed stage that finds its work done takes a moment: keep the time of the run that did it
+        seconds[name] = round(max(took, seconds.get(name, 0.0) if args.resume else 0.0), 1)
         (work / "seconds.json").write_text(json.dumps(seconds))
         print(f"[{time.perf_counter() - started:6.0f} s] {name} done ({seconds[name]:.0f} s)", flush=True)
         return out
@@ -554,9 +555,21 @@ def main(argv: list[str] | None = None) -> int:
     ceiling = stage("score VAE", lambda: figures(evaluate(reconstructions, test_manifest)))
     curricula, models = {}, {}
     results: dict = {}
+    scored = {}  # a resumed run keeps the scores of the models it does not retrain
+    if args.resume and (work / "results.json").is_file():
+        scored = json.loads((work / "results.json").read_text())["curricula"]
     for name in args.curricula:
         models[name], train_seconds = stage(f"train {name}", train_curriculum, args, work, name, random_pipe)
-        curricula[name] = stage(f"score {name}", score_model, args, work, name, models[name], test_manifest, test_rows)
+        if (
+            name in scored
+            and scored[name]["model"] == str(models[name])
+            and round(train_seconds, 1) == scored[name].get("train_seconds")
+        ):
+            curricula[name] = scored[name]
+        else:
+            curricula[name] = stage(
+                f"score {name}", score_model, args, work, name, models[name], test_manifest, test_rows
+            )
         curricula[name]["train_seconds"] = round(train_seconds, 1)
         curricula[name]["train_loss"] = loss_curve(models[name])
         results = {
