@@ -11,10 +11,10 @@ from benchmarks.training_studies import learning_synth
 
 
 def test_quick_learning_benchmark_learns(tmp_path):
-    """`python -m benchmarks.training_studies.learning_synth --quick`: corpus, tokenizer, VAE, features, Stage 1 +
-    Stage 2 and `cinedub evaluate` end to end; it exits non-zero unless the held-out loss falls by its margin. The
-    effect-onset F1 and its shuffled-video control are measured and reported (the model does not learn effect timing at
-    this budget)."""
+    """`python -m benchmarks.training_studies.learning_synth --quick`: corpus, tokenizer, VAE, sync encoder, features,
+    Stage 1 + Stage 2 and `cinedub evaluate` end to end; it exits non-zero unless the held-out loss falls by its
+    margin. The effect-onset F1 and its shuffled-video control are measured and reported (the model does not learn
+    effect timing at this budget)."""
     done = subprocess.run(
         [sys.executable, "-m", "benchmarks.training_studies.learning_synth", "--quick", "--work", str(tmp_path)],
         cwd=REPO_ROOT,
@@ -27,6 +27,8 @@ def test_quick_learning_benchmark_learns(tmp_path):
     assert main["v_loss"] <= 0.8 * results["held_out_v_loss_random"]
     assert 0 <= main["main"]["onset_f1"] <= 1 and 0 <= main["shuffled_video"]["onset_f1"] <= 1
     assert results["corpus"]["shared_sentences"] == 0
+    sync = results["sync_encoder"]  # the tower trained on audio-visual synchrony before the features
+    assert sync["holdout"]["windows"] > 0 and sync["chance"]["top1"] == 1 / 9
     assert results["tokenizer"]["longest_transcript_tokens"] <= results["tokenizer"]["transcript_window"]
     assert "| A->L |" in (tmp_path / "results.md").read_text() and (tmp_path / "truth_vs_generated.png").is_file()
 
