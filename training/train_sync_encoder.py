@@ -8,9 +8,10 @@
 The objective is audio-visual synchrony (Iashin et al., "Synchformer", ICASSP 2024): a video window and an audio
 window of the same clip, the audio shifted by one of `--offsets` seconds, and a classifier names the shift. The
 video window is `--window_segments` Synchformer segments (16 frames at 25 fps, stride 8: the pipeline's layout), the
-tower gives its 8 tokens per segment; the audio window is cut into the same segments, a small audio encoder gives
-8 tokens per segment from a 64-band log mel (10 ms hop); an MLP over both token sequences names the offset. The
-tower keeps its class, segment layout and token count, so a pipeline's DiT reads it as before.
+tower gives its 8 tokens per segment, made one feature per frame; a small audio encoder gives one feature per 40 ms
+from a 64-band log mel (10 ms hop); a matching head (`SyncClassifier`: the mean cosine of video frame f and audio
+frame f - k, per offset k) names the offset. The tower keeps its class, segment layout and token count, so a
+pipeline's DiT reads it as before.
 
 Defaults: 4-segment windows (40 frames, 1.6 s) and 9 offsets from -0.8 to +0.8 s in 0.2 s steps (Synchformer's step;
 its +-2 s over 4.8 s windows does not fit CineDub-Synth's 2-10 s clips). A pair needs `window + max |offset|`
@@ -25,7 +26,7 @@ scored at the start and the end: offset accuracy (top-1, and within one class) o
 `--holdout_windows` positions per clip, with chance level, in `OUT/metrics.json`, the card and the printout.
 
 `OUT` is a `SynchformerVisionModel` folder (the product), with `OUT/sync_classifier/` (the audio encoder and the
-MLP head, `SyncClassifier`) beside `checkpoint-<step>/` folders and `train_log.jsonl` (the loop of `harness.py`).
+matching head, `SyncClassifier`) beside `checkpoint-<step>/` folders and `train_log.jsonl` (the loop of `harness.py`).
 `--into_pipeline` makes the trained tower a pipeline folder's `video_encoder` (its transformer must read tokens of
 the tower's width, and frame video with the same crop).
 """
