@@ -117,7 +117,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     frames = [v * FPS for v in args.offset_seconds]
     if len(set(frames)) < 2 or any(abs(f - round(f)) > 1e-6 for f in frames):
         parser.error(f"--offsets: give at least two distinct shifts, each a whole number of {FPS} fps frames (40 ms)")
-    args.offset_samples = sorted(round(f) * SAMPLES_PER_FRAME for f in frames)
+    args.offset_frames = sorted(round(f) for f in frames)
+    args.offset_samples = [f * SAMPLES_PER_FRAME for f in args.offset_frames]
     return args
 
 
@@ -131,6 +132,11 @@ def log_mel(waves: torch.Tensor, filters: torch.Tensor) -> torch.Tensor:
     `mel_filterbank(SAMPLE_RATE, MEL_FFT, MEL_BANDS)`)."""
     mel = filters.to(waves) @ stft_magnitude(waves, MEL_FFT, MEL_HOP)[..., : waves.shape[-1] // MEL_HOP]
     return torch.log(mel.clamp_min(1e-5))
+
+
+def _centred_unit(features: torch.Tensor) -> torch.Tensor:
+    """`[B, C, T]` minus its mean over time, each frame then unit-normalised over `C`."""
+    return F.normalize(features - features.mean(-1, keepdim=True), dim=1)
 
 
 def token_frames(num_segments: int) -> torch.Tensor:
@@ -189,9 +195,7 @@ class SyncClassifier(ModelMixin, ConfigMixin):
         """Offset logits `[B, len(offset_frames)]` of the tower's tokens `[B, S, 8, D]` and the audio `[B, N]`."""
         video, audio = self.video_frames(video_tokens), self.audio_frames(waves)
         frames = min(video.shape[-1], audio.shape[-1])
-        video, audio = (
-            F.normalize(x[..., :frames] - x[..., :frames].mean(-1, keepdim=True), dim=1) for x in (video, audio)
-        )
+        video, audio = (_centred_unit(x[..., :frames]) for x in (video, audio))
         scores = []
         for shift in self.offset_frames:  # audio frame f - shift is video frame f
             if shift >= 0:
@@ -440,7 +444,7 @@ def main(argv: list[str] | None = None) -> int:
     classes = len(args.offset_samples)
     classifier = SyncClassifier(
         video_dim=tower.config.embed_dim,
-        offset_frames=[s // SAMPLES_PER_FRAME for s in args.offset_samples],
+        offset_frames=args.offset_frames,
         num_segments=args.window_segments,
         width=args.classifier_width,
     )
