@@ -529,13 +529,19 @@ def test_released_gt_schema_rows(corpus, backends, tmp_path):
     assert clip["sim"] == pytest.approx(1.0, abs=1e-4) and 0 < clip["sim_ref"] < 1
 
 
-def test_turn_accuracy_follows_who_speaks(corpus, backends, truth_report, tmp_path):
-    """Turn accuracy: each true segment's audio closest to its own speaker's reference. The truth gets the turns
+def test_turn_accuracy_and_own_reference_share_follow_who_speaks(corpus, backends, truth_report, tmp_path):
+    """Turn accuracy: each true segment's audio closest to its own speaker's reference; the own-reference share: the
+    clips whose speech is more like its own speakers' references than like the other speaker's. The truth gets both
     right; the same lines re-spoken each in the other speaker's voice get them wrong."""
     swapped = _respeak(corpus, lambda row, speaker: _voice(row, _other_speaker(row, speaker)))
     generated = _generated(tmp_path / "swapped", corpus, swapped)
     report = evaluate(generated, corpus[0] / "manifest.jsonl", ("sim",), None, backends[1])
-    _record("turn accuracy, voices swapped", report, ("turn_accuracy",))
+    _record("turn accuracy, voices swapped", report, ("turn_accuracy", "own_reference_share"))
     assert truth_report["corpus"]["turn_accuracy"] >= 0.8
     assert report["corpus"]["turn_accuracy"] <= 0.3
     assert all(0 <= c["turn_accuracy"] <= 1 for c in report["clips"])
+    assert truth_report["corpus"]["own_reference_share"] >= 0.8
+    assert report["corpus"]["own_reference_share"] <= 0.2
+    for clip in report["clips"]:
+        if "own_reference" in clip:
+            assert clip["own_reference"] == float(clip["sim_ref"] > clip["sim_other_ref"])

@@ -273,6 +273,19 @@ def test_clear_errors():
         SynthOptions(speakers=(1, 4))
     with pytest.raises(ValueError, match="--size must be even"):
         SynthOptions(size=(383, 216))
+    with pytest.raises(ValueError, match="--voices must be distinct, among .*en\\+grandma.*got xx-nope"):
+        SynthOptions(voices=("xx-nope",), speakers=(1, 1))
+    with pytest.raises(ValueError, match="--speakers up to 3 needs at least 3 --voices, got 1"):
+        SynthOptions(voices=("en+grandma",))
+
+
+def test_voices_option_casts_only_the_named_voices(tmp_path):
+    """`SynthOptions(voices=...)` (`cinedub synth --voices`): a corpus of a voice the default cast lacks, with its
+    description in the transcript; the default cast draws exactly as before (the v2 bytes, checked by hand)."""
+    options = SynthOptions(voices=("en+grandma",), speakers=(1, 1), tasks=("v2s",), duration=(2.0, 3.0))
+    rows = [json.loads(line) for line in generate_corpus(tmp_path, 2, options=options, workers=1).open()]
+    assert {s["voice"] for r in rows for s in r["speakers"]} == {"en+grandma"}
+    assert all("an elderly woman with a shaky voice" in r["trans_cap"] for r in rows)
 
 
 def test_missing_espeak_says_how_to_install(monkeypatch):

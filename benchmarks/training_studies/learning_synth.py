@@ -52,7 +52,6 @@ import numpy as np
 import torch
 
 from ..utils import script, timed
-from .lora_speaker import v_loss
 
 LOSS_MARGIN = 0.2  # --quick: the held-out loss must fall by at least this fraction of the random model's
 PRESETS = {
@@ -229,6 +228,16 @@ def sync_event_contrast(rows: list[dict], manifest: Path) -> dict:
     }
 
 
+def v_loss(transformer, rows: list[dict], window_seconds: float, draws: int = 8) -> float:
+    """The v-objective loss of `rows` (v2s, no condition dropout), averaged over `draws` fixed draws of time/noise."""
+    from cinedub_diffusers.training_utils import CONDITION_GROUPS, CineDubTrainingObjective, ObjectiveConfig
+
+    config = ObjectiveConfig(task_probs={"v2s": 1.0}, dropout_probs=dict.fromkeys(CONDITION_GROUPS, 0.0), seed=1234)
+    objective = CineDubTrainingObjective(transformer, config, window_seconds).eval()
+    with torch.no_grad():
+        return float(np.mean([float(objective(rows, epoch)[0]) for epoch in range(draws)]))
+
+
 def train_curriculum(args: argparse.Namespace, work: Path, name: str, start: Path) -> tuple[Path, float]:
     """Train `name`'s stages in order from `start`; returns (the final pipeline folder, seconds)."""
     steps = {"ambient": args.stage1_steps, "linguistic": args.stage2_steps}
@@ -339,7 +348,8 @@ def evaluate(generated: Path, manifest: Path, metrics: str = METRICS) -> dict:
 
 def figures(report: dict) -> dict:
     corpus = report["corpus"]
-    keys = ("onset_f1", "speech_iou_words", "wer", "cpwer", "sim", "sim_ref", "turn_accuracy", "lip_lag_abs_ms")
+    keys = ("onset_f1", "speech_iou_words", "wer", "cpwer", "sim", "sim_ref", "turn_accuracy", "own_reference_share")
+    keys += ("lip_lag_abs_ms",)
     return {k: corpus.get(k) for k in keys}
 
 
@@ -628,30 +638,33 @@ def _f(value, digits: int = 3) -> str:
 
 
 def report(results: dict) -> str:
-    goals = {"onset_f1": ">= 0.8", "speech_iou_words": ">= 0.7", "turn_accuracy": ">= 0.8"}
     lines = [
         "| curriculum | held-out loss | onset F1 | onset F1, shuffled video | speech IoU (words) | WER | cpWER | "
-        "turn accuracy | turn accuracy, flat transcript | cpWER, flat | train s |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
-        f"| random init | {_f(results['held_out_v_loss_random'], 4)} | | | | | | | | | |",
+        "turn accuracy | own reference preferred | turn accuracy, flat transcript | cpWER, flat | train s |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        f"| random init | {_f(results['held_out_v_loss_random'], 4)} | | | | | | | | | | |",
     ]
     r = results["vae_reconstruction"]
     lines.append(
         f"| (the test audio through the VAE: the ceiling) | | {_f(r['onset_f1'])} | | "
-        f"{_f(r['speech_iou_words'])} | {_f(r['wer'])} | {_f(r['cpwer'])} | {_f(r['turn_accuracy'])} | | | |"
+        f"{_f(r['speech_iou_words'])} | {_f(r['wer'])} | {_f(r['cpwer'])} | {_f(r['turn_accuracy'])} | "
+        f"{_f(r.get('own_reference_share'))} | | | |"
     )
     for name, c in results["curricula"].items():
         m, s, fl = c["main"], c.get("shuffled_video", {}), c.get("flat_transcript", {})
         lines.append(
             f"| {name} | {_f(c['v_loss'], 4)} | {_f(m['onset_f1'])} | {_f(s.get('onset_f1'))} | "
             f"{_f(m['speech_iou_words'])} | {_f(m['wer'])} | {_f(m['cpwer'])} | {_f(m['turn_accuracy'])} | "
-            f"{_f(fl.get('turn_accuracy'))} | {_f(fl.get('cpwer'))} | {c['train_seconds']:.0f} |"
+            f"{_f(m.get('own_reference_share'))} | {_f(fl.get('turn_accuracy'))} | {_f(fl.get('cpwer'))} | "
+            f"{c['train_seconds']:.0f} |"
         )
     t, v, sy = results["tokenizer"], results["vae"], results["sync_encoder"]
     lines += [
         "",
-        f"Goals: onset F1 {goals['onset_f1']} (shuffled <= 0.3), speech IoU {goals['speech_iou_words']}, turn "
-        f"accuracy {goals['turn_accuracy']}. Corpus: {results['corpus']['train_clips']} training and "
+        f"Goals (issue 24): onset F1 >= 0.6 and >= 0.3 above the shuffled video; speech IoU >= 0.8; WER <= 0.6; turn "
+        f"accuracy >= 0.8 and >= 0.1 above the flat transcript; own reference preferred in >= 80 % of the 2-speaker "
+        f"clips (sim_ref above the similarity to the other speaker's reference). Corpus: "
+        f"{results['corpus']['train_clips']} training and "
         f"{results['corpus']['test_clips']} test clips {results['corpus']['test_tasks']}, no shared sentence.",
         f"Tokenizer: BPE, {t['vocab_size']} pieces; longest transcript {t['longest_transcript_tokens']} tokens "
         f"(3-speaker: {t['longest_3_speaker_tokens']}; window {t['transcript_window']}; the byte-level tokenizer: "

@@ -1,24 +1,27 @@
 #!/usr/bin/env python
-"""Speaker adaptation with `training/train_lora.py` on CineDub-Synth: does a LoRA move generated speech towards a
-voice the base model never heard? (issue 13's proof)
+"""Speaker adaptation with `training/train_lora.py`: does a LoRA move synth-tiny's speech towards a voice it never
+heard, without losing sync? (issue 24's LoRA proof)
 
-    python -m benchmarks.training_studies.lora_speaker --quick    # CPU, a few minutes: tiny models, 20 clips
-    python -m benchmarks.training_studies.lora_speaker --work runs/lora --clips 400 --base_steps 20000 \\
-        --lora_steps 2000 --inference_steps 25 [--base PIPELINE]  # a real run (a GPU)
+    python -m benchmarks.training_studies.lora_speaker            # the full run (about 10 minutes on 2 CPU cores)
+    python -m benchmarks.training_studies.lora_speaker --quick    # CI: a couple of minutes, asserts the direction
+    python -m benchmarks.training_studies.lora_speaker --base PIPELINE --voice en+klatt --work runs/lora
 
-1. A single-speaker speech corpus (CineDub-Synth, `--clips` clips, five espeak-ng voices); `--held_out_voice`'s
-   clips are kept out of the base model's data: `--lora_clips` of them train the LoRA, the rest are the test.
-2. The base: the tiny random pipeline trained with `train_cinedub.py` (stage linguistic, v2s) on the other voices'
-   clips for `--base_steps`, or `--base PIPELINE` (which must not have seen the held-out voice).
-3. The LoRA: `train_lora.py` on the held-out voice's clips (rank `--rank`, the base's rows as the prior).
-4. Before and after: each test clip dubbed (v2s, its transcript and reference voice, from its features), and the
-   cosine similarity (`cinedub_diffusers.evaluation.speaker`, Resemblyzer) of the dub to the held-out voice and to
-   `--other_voice` (each the mean embedding of that voice's reference recordings); the same for the real speech and
-   its reconstruction by the pipeline's VAE (what the VAE lets a dub reach); the v-objective loss of the test clips
-   (fixed draws, no condition dropout); the adapter's size and the training time.
+1. Two CineDub-Synth corpora (`cinedub synth`): `--clips` one-speaker clips (speech, and speech with effects) of
+   `--voice`, one of `UNHEARD_VOICES` (espeak-ng voices no default corpus casts: the bundled synth-tiny never heard
+   them), split by sentence; and `--prior_clips` clips of the default cast (what the base was trained on).
+2. Features of both (`precompute_features.py`, the base's encoders).
+3. The LoRA: `train_lora.py` on `--lora_clips` training clips of the voice (rank `--rank`), the default cast's clips
+   as the prior against forgetting.
+4. Before and after, on the same prompts: each of `--test_clips` held-out clips (sentences the LoRA never saw) dubbed
+   from its features (its video, transcript and reference recording of the voice; the same seed), scored by
+   `cinedub evaluate`: similarity to the clip's reference recording at the true speech times (`sim_ref`) and to
+   the true audio (`sim`), speech IoU against the true word spans, effect-onset F1 (+-40 ms); also the share of
+   dubs whose voice is closer to the voice than to every voice of the default cast (Resemblyzer, each voice the
+   mean embedding of its reference recordings), and the test clips' v-objective loss. The test audio through the
+   VAE is the ceiling.
 
-Writes `WORK/results.json` and prints the tables. With tiny random models (a random VAE) the similarities measure
-the encoder on noise-like audio, not voice cloning: the loss is the figure that shows what the adapter learned.
+The goal: `sim_ref` up by at least `SIMILARITY_GOAL` over the base, onset F1 and speech IoU down by at most
+`SYNC_TOLERANCE`. Writes `WORK/results.json` and `WORK/results.md`; `--quick` exits non-zero unless `sim_ref` rises.
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -33,214 +37,195 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..utils import markdown_table, script
+from ..utils import markdown_table, script, timed
+from .learning_synth import dub_test, evaluate, figures, reconstruct_test, v_loss
 
-QUICK = {
-    "clips": 20,
-    "lora_clips": 3,
-    "base_steps": 100,
-    "lora_steps": 60,
-    "inference_steps": 10,
-    "rank": 8,
-    "held_out_voice": "en-us+m3",
-    "other_voice": "en+f3",
-}  # seed 0's 20 clips: 6 of en-us+m3, 3 of en+f3
+SIMILARITY_GOAL, SYNC_TOLERANCE = 0.05, 0.05
+PRESETS = {
+    "full": dict(
+        clips=200,
+        prior_clips=120,
+        lora_clips=120,
+        test_clips=24,
+        lora_steps=800,
+        rank=16,
+        size="384x216",
+        duration="2-8",
+        inference_steps=25,
+    ),
+    "quick": dict(
+        clips=30,
+        prior_clips=8,
+        lora_clips=16,
+        test_clips=4,
+        lora_steps=80,
+        rank=8,
+        size="192x108",
+        duration="2-4",
+        inference_steps=10,
+    ),
+}
+METRICS = "sim,sync,onset"
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--quick", action="store_true", help=f"the CI-sized run: {QUICK}")
+    parser.add_argument("--quick", action="store_true", help=f"the CI-sized run: {PRESETS['quick']}")
     parser.add_argument("--work", default=None, help="working folder (default: a temporary one)")
-    parser.add_argument("--base", default=None, help="a trained pipeline folder instead of training the tiny base")
-    parser.add_argument("--clips", type=int, default=200)
-    parser.add_argument("--lora_clips", type=int, default=5, help="clips of the held-out voice the LoRA trains on")
-    parser.add_argument("--held_out_voice", default="en+f3")
-    parser.add_argument("--other_voice", default="en-us")
-    parser.add_argument("--base_steps", type=int, default=2000)
-    parser.add_argument("--lora_steps", type=int, default=500)
-    parser.add_argument("--rank", type=int, default=16)
+    parser.add_argument("--overwrite", action="store_true", help="replace a non-empty --work folder")
+    parser.add_argument("--base", default="synth-tiny", help="the base pipeline (default: the bundled synth-tiny)")
+    parser.add_argument("--voice", default="en+grandma", help="the voice to adapt to (one the base never heard)")
+    for key, value in PRESETS["full"].items():
+        parser.add_argument(f"--{key}", type=type(value), default=None, help=f"default {value}")
     parser.add_argument("--learning_rate", type=float, default=1e-3)
-    parser.add_argument("--inference_steps", type=int, default=25)
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
-    if args.quick:
-        for key, value in QUICK.items():
+    for key, value in PRESETS["quick" if args.quick else "full"].items():
+        if getattr(args, key) is None:
             setattr(args, key, value)
     return args
 
 
-def split_corpus(args: argparse.Namespace, manifest: Path) -> dict[str, list[dict]]:
-    """The base rows (every voice but the held-out one), the LoRA rows and the test rows of the held-out voice, and
-    test rows of the other voice (which the base trains on)."""
-    rows = [json.loads(line) for line in manifest.read_text().splitlines() if line.strip()]
-    voice = {row["id"]: row["speakers"][0]["voice"] for row in rows}
-    held = [r for r in rows if voice[r["id"]] == args.held_out_voice]
-    other = [r for r in rows if voice[r["id"]] == args.other_voice]
-    if len(held) < args.lora_clips + 1 or len(other) < 2:
-        counts = {v: list(voice.values()).count(v) for v in sorted(set(voice.values()))}
-        raise SystemExit(f"too few clips per voice for --lora_clips {args.lora_clips}: {counts}; raise --clips")
-    return {
-        "base": [r for r in rows if voice[r["id"]] != args.held_out_voice],
-        "lora": held[: args.lora_clips],
-        "test_held": held[args.lora_clips :][:4],
-        "test_other": other[:2],
+def make_corpora(args: argparse.Namespace, work: Path) -> tuple[Path, dict[str, list[dict]]]:
+    """The voice's corpus and the default cast's; returns the voice corpus's folder and the rows by role."""
+    from cinedub_diffusers.synthetic import SynthOptions, generate_corpus
+    from cinedub_diffusers.synthetic.speech import UNHEARD_VOICES
+
+    if args.voice not in UNHEARD_VOICES:
+        raise ValueError(f"--voice must be a voice the default corpus never casts, one of {', '.join(UNHEARD_VOICES)}")
+    width, height = (int(x) for x in args.size.split("x"))
+    lo, hi = (float(x) for x in args.duration.split("-"))
+    common = dict(duration=(lo, hi), size=(width, height), speakers=(1, 1), tasks=("v2s", "v2sa"))
+    voice = generate_corpus(
+        work / "voice",
+        args.clips,
+        seed=args.seed,
+        options=SynthOptions(voices=(args.voice,), test_fraction=0.25, **common),
+        overwrite=True,
+    )
+    prior = generate_corpus(
+        work / "prior", args.prior_clips, seed=args.seed + 1, options=SynthOptions(**common), overwrite=True
+    )
+    rows = [json.loads(line) for line in voice.read_text().splitlines()]
+    split = {
+        "lora": [r for r in rows if r["split"] == "train"][: args.lora_clips],
+        "test": [r for r in rows if r["split"] == "test"][: args.test_clips],
+        "prior": [json.loads(line) for line in prior.read_text().splitlines()],
     }
+    if len(split["lora"]) < args.lora_clips or len(split["test"]) < args.test_clips:
+        raise ValueError(
+            f"--clips {args.clips} gave {len(split['lora'])} training and {len(split['test'])} test clips of the "
+            f"voice; --lora_clips {args.lora_clips} and --test_clips {args.test_clips} need more --clips"
+        )
+    for name, part in split.items():  # manifests beside the clips, so their relative paths resolve
+        folder = voice.parent if name != "prior" else prior.parent
+        (folder / f"{name}.jsonl").write_text("".join(json.dumps(r) + "\n" for r in part))
+    return voice.parent, split
 
 
-def voice_anchor(encoder, rows: list[dict], base: Path) -> np.ndarray:
-    """The mean speaker embedding of the rows' reference recordings (one voice)."""
+def voice_anchors(encoder, corpus: Path, rows: list[dict]) -> dict[str, np.ndarray]:
+    """{voice: the mean speaker embedding of its reference recordings in `rows`}."""
     from cinedub_diffusers.evaluation.audio import load_audio
 
-    embeddings = [encoder.embed(load_audio(base / row["ref_wav"])) for row in rows]
-    return np.mean(embeddings, axis=0)
+    by_voice: dict[str, list[np.ndarray]] = {}
+    for row in rows:
+        for speaker in row["speakers"]:
+            by_voice.setdefault(speaker["voice"], []).append(encoder.embed(load_audio(corpus / speaker["ref_wav"])))
+    return {voice: np.mean(embeddings, axis=0) for voice, embeddings in by_voice.items()}
 
 
-def v_loss(transformer, rows: list[dict], window_seconds: float, draws: int = 8) -> float:
-    """The v-objective loss of `rows` (v2s, no condition dropout), averaged over `draws` fixed draws of time/noise."""
-    from cinedub_diffusers.training_utils import CONDITION_GROUPS, CineDubTrainingObjective, ObjectiveConfig
+def identified(encoder, folder: Path, anchors: dict[str, np.ndarray], voice: str) -> float:
+    """The share of `folder`'s wavs whose voice is closer to `voice` than to every other voice of `anchors`."""
+    from cinedub_diffusers.evaluation.audio import load_audio
+    from cinedub_diffusers.evaluation.speaker import similarity
 
-    config = ObjectiveConfig(task_probs={"v2s": 1.0}, dropout_probs=dict.fromkeys(CONDITION_GROUPS, 0.0), seed=1234)
-    objective = CineDubTrainingObjective(transformer, config, window_seconds).eval()
-    with torch.no_grad():
-        return float(np.mean([float(objective(rows, epoch)[0]) for epoch in range(draws)]))
+    hits = []
+    for wav in sorted(folder.glob("*.wav")):
+        embedding = encoder.embed(load_audio(wav))
+        hits.append(max(anchors, key=lambda v: similarity(embedding, anchors[v])) == voice)
+    return float(np.mean(hits))
 
 
-def evaluate(args: argparse.Namespace, work: Path, split: dict, base_pipe: Path, lora: Path, corpus: Path) -> dict:
+def score(args: argparse.Namespace, work: Path, corpus: Path, split: dict, lora: Path) -> dict:
+    """The ceiling, the base and the base with the LoRA on the test clips (see the module docstring)."""
     from cinedub_diffusers import CineDubPipeline
-    from cinedub_diffusers.evaluation.audio import load_audio
-    from cinedub_diffusers.evaluation.speaker import Resemblyzer, similarity
-    from cinedub_diffusers.training_utils import FeatureDataset, dub_feature_row
+    from cinedub_diffusers.evaluation.speaker import Resemblyzer
+    from cinedub_diffusers.training_utils import FeatureDataset
+    from cinedub_diffusers.validation import resolve_model
 
     encoder = Resemblyzer()
-    held_voice = voice_anchor(encoder, split["lora"], corpus)  # the voice the LoRA learns, from its own clips
-    other_voice = voice_anchor(encoder, split["test_other"], corpus)
-
-    def sims(audio) -> tuple[float, float]:
-        embedding = encoder.embed(np.asarray(audio, np.float32))
-        return similarity(embedding, held_voice), similarity(embedding, other_voice)
-
-    pipe = CineDubPipeline.from_pretrained(base_pipe)
-    pipe.set_progress_bar_config(disable=True)
+    anchors = voice_anchors(encoder, work / "prior", split["prior"])
+    anchors[args.voice] = voice_anchors(encoder, corpus, split["lora"])[args.voice]
     test = FeatureDataset(work / "features_test")
-    test_rows = [test[i] for i in range(len(test))]
-    groups = {
-        name: [r for r in test_rows if r["meta"]["id"] in {row["id"] for row in split[name]}]
-        for name in ("test_held", "test_other")
-    }
-    by_id = {r["id"]: r for r in split["test_held"] + split["test_other"]}
-    table: dict[str, dict[str, list[tuple[float, float]]]] = {}
+    rows = [test[i] for i in range(len(test))]
+    manifest = corpus / "test.jsonl"
+    pipe = CineDubPipeline.from_pretrained(resolve_model(args.base))
+    pipe.set_progress_bar_config(disable=True)
+    results = {}
+    for name in ("ceiling", "base", "base + LoRA"):
+        folder = work / "dubs" / name.replace(" + ", "_")
+        if name == "ceiling":
+            reconstruct_test(pipe, rows, folder)
+        else:
+            if name == "base + LoRA":
+                pipe.load_lora_weights(lora)
+            dub_test(pipe, rows, folder, args.inference_steps, args.seed)
+        results[name] = figures(evaluate(folder, manifest, METRICS))
+        results[name]["identified"] = identified(encoder, folder, anchors, args.voice)
+        if name != "ceiling":
+            results[name]["v_loss"] = v_loss(pipe.transformer, rows, pipe.window_seconds)
+    return results
 
-    def add(name: str, group: str, audio) -> None:
-        table.setdefault(name, {}).setdefault(group, []).append(sims(audio))
 
-    for group, rows in groups.items():
-        for row in rows:
-            add("real speech", group, load_audio(corpus / by_id[row["meta"]["id"]]["speech_wav"]))
-            with torch.no_grad():
-                add("VAE reconstruction", group, pipe.decode_latents(row["speech_mean"][None])[0, 0].numpy())
-    losses = {}
-    for name in ("base", "base + LoRA"):
-        if name != "base":
-            pipe.load_lora_weights(lora)
-        for group, rows in groups.items():
-            losses.setdefault(name, {})[group] = v_loss(pipe.transformer, rows, pipe.window_seconds)
-            for row in rows:
-                _, audio = dub_feature_row(
-                    pipe, row, task_probs={"v2s": 1.0}, num_inference_steps=args.inference_steps, seed=args.seed
-                )
-                add(name, group, audio)
-    return {
-        "similarity": {
-            name: {
-                g: {
-                    "to_held_out": float(np.mean([s[0] for s in v])),
-                    "to_other": float(np.mean([s[1] for s in v])),
-                    "clips": len(v),
-                }
-                for g, v in groups_.items()
-            }
-            for name, groups_ in table.items()
-        },
-        "v_loss": losses,
-    }
+def verdict(results: dict) -> dict:
+    """The goal's three checks: similarity up by SIMILARITY_GOAL, onset F1 and speech IoU down by at most
+    SYNC_TOLERANCE."""
+    base, adapted = results["base"], results["base + LoRA"]
+    gain = adapted["sim_ref"] - base["sim_ref"]
+    checks = {"similarity_gain": gain, "similarity_goal_met": gain >= SIMILARITY_GOAL}
+    for key in ("onset_f1", "speech_iou_words"):
+        if base.get(key) is not None and adapted.get(key) is not None:
+            checks[f"{key}_change"] = adapted[key] - base[key]
+            checks[f"{key}_kept"] = adapted[key] - base[key] >= -SYNC_TOLERANCE
+    return checks
 
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
-    from cinedub_diffusers.synthetic import SynthOptions, generate_corpus
-    from cinedub_diffusers.testing import tiny_pipeline
+    from diffusers.utils import logging as diffusers_logging
 
+    from cinedub_diffusers._files import check_output_folder
+    from cinedub_diffusers.validation import resolve_model
+
+    diffusers_logging.disable_progress_bar()
     work = Path(args.work or tempfile.mkdtemp(prefix="lora_speaker_"))
-    work.mkdir(parents=True, exist_ok=True)
-    started = time.perf_counter()
-
-    # 1. Corpus and features
-    options = SynthOptions(duration=(2.0, 3.0), size=(64, 64), speakers=(1, 1), tasks=("v2s",), test_fraction=0.0)
-    manifest = generate_corpus(
-        work / "synth", clips=args.clips, seed=args.seed, options=options, workers=2, overwrite=True
-    )
-    split = split_corpus(args, manifest)
-    tiny = work / "tiny"
-    tiny_pipeline().save_pretrained(tiny)
-    encoder_pipe = Path(args.base) if args.base else tiny
-    for name, rows in (
-        ("base", split["base"]),
-        ("lora", split["lora"]),
-        ("test", split["test_held"] + split["test_other"]),
-    ):
-        part = manifest.parent / f"{name}.jsonl"
-        part.write_text("".join(json.dumps(r) + "\n" for r in rows))
-        script(
+    try:
+        check_output_folder(work, args.overwrite, flag="--work")
+        base = resolve_model(args.base)
+        seconds, (corpus, split) = timed(make_corpora, args, work)
+    except (ValueError, FileNotFoundError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 1
+    started, timings = time.perf_counter() - seconds, {"corpora": round(seconds, 1)}
+    for name, folder in (("lora", corpus), ("test", corpus), ("prior", work / "prior")):
+        timings[f"features {name}"] = script(
             "precompute_features",
             "--manifest",
-            str(part),
+            str(folder / f"{name}.jsonl"),
             "--pretrained_model_name_or_path",
-            str(encoder_pipe),
+            base,
             "--output_dir",
             str(work / f"features_{name}"),
         )
-
-    # 2. The base, without the held-out voice; 3. the LoRA on it
-    common = [
-        "--task_probs",
-        "v2s=1",
-        "--learning_rate",
-        str(args.learning_rate),
-        "--num_validation_rows",
-        "0",
-        "--seed",
-        str(args.seed),
-    ]
-    base_seconds = None
-    base = Path(args.base) if args.base else work / "base"
-    if not args.base:
-        base_seconds = script(
-            "train_cinedub",
-            "--pretrained_model_name_or_path",
-            str(tiny),
-            "--train_data_dir",
-            str(work / "features_base"),
-            "--output_dir",
-            str(base),
-            "--stage",
-            "linguistic",
-            "--max_train_steps",
-            str(args.base_steps),
-            "--train_batch_size",
-            "4",
-            "--checkpointing_steps",
-            str(args.base_steps),
-            *common,
-        )
     lora = work / "lora"
-    lora_seconds = script(
+    timings["lora"] = script(
         "train_lora",
         "--pretrained_model_name_or_path",
-        str(base),
+        base,
         "--train_data_dir",
         str(work / "features_lora"),
         "--prior_data_dir",
-        str(work / "features_base"),
+        str(work / "features_prior"),
         "--output_dir",
         str(lora),
         "--rank",
@@ -248,62 +233,88 @@ def main(argv: list[str] | None = None) -> int:
         "--max_train_steps",
         str(args.lora_steps),
         "--train_batch_size",
-        "2",
+        "4",
+        "--learning_rate",
+        str(args.learning_rate),
         "--checkpointing_steps",
         str(args.lora_steps),
-        *common,
+        "--num_validation_rows",
+        "0",
+        "--seed",
+        str(args.seed),
     )
-
-    # 4. Before and after
-    results = evaluate(args, work, split, base, lora, manifest.parent)
-    adapter = sorted(lora.glob("*.safetensors"))
+    timings["score"], results = timed(score, args, work, corpus, split, lora)
     from safetensors import safe_open
 
     with safe_open(str(lora / "pytorch_lora_weights.safetensors"), framework="pt") as f:
         parameters = sum(math.prod(f.get_slice(k).get_shape()) for k in f.keys())
-    results.update(
-        settings={k: v for k, v in vars(args).items() if k not in ("work",)},
-        clips={k: len(v) for k, v in split.items()},
-        adapter={"files": {p.name: p.stat().st_size for p in adapter}, "parameters": parameters},
-        training_seconds={"base": base_seconds, "lora": lora_seconds, "lora_steps": args.lora_steps},
-        total_seconds=time.perf_counter() - started,
-        torch_threads=torch.get_num_threads(),
-    )
-    (work / "results.json").write_text(json.dumps(results, indent=2))
-    print(report(results))
+    summary = {
+        "settings": {k: v for k, v in vars(args).items() if k not in ("work", "overwrite")},
+        "clips": {k: len(v) for k, v in split.items()},
+        "scores": results,
+        "verdict": verdict(results),
+        "adapter": {"parameters": parameters, "bytes": (lora / "pytorch_lora_weights.safetensors").stat().st_size},
+        "seconds": {k: round(v, 1) for k, v in timings.items()},
+        "total_seconds": round(time.perf_counter() - started, 1),
+        "torch_threads": torch.get_num_threads(),
+    }
+    (work / "results.json").write_text(json.dumps(summary, indent=2))
+    (work / "results.md").write_text(report(summary) + "\n")
+    print(report(summary))
     print(f"\n(results in {work / 'results.json'})")
+    if args.quick and not summary["verdict"]["similarity_gain"] > 0:
+        print("FAIL: the LoRA did not move the dubs towards the voice", file=sys.stderr)
+        return 1
     return 0
 
 
-def report(results: dict) -> str:
-    held, other = results["settings"]["held_out_voice"], results["settings"]["other_voice"]
-    similarity = []
-    for name, groups in results["similarity"].items():
-        for group, s in groups.items():
-            voice = held if group == "test_held" else other
-            margin = s["to_held_out"] - s["to_other"]
-            similarity.append(
-                [name, f"{voice} ({s['clips']})", f"{s['to_held_out']:.3f}", f"{s['to_other']:.3f}", f"{margin:+.3f}"]
-            )
-    losses = [[name, f"{g['test_held']:.4f}", f"{g['test_other']:.4f}"] for name, g in results["v_loss"].items()]
-    lines = [
-        f"Speaker similarity (Resemblyzer cosine) to the held-out voice {held} and to {other}:",
-        "",
-        markdown_table(["audio", "clips of", f"sim to {held}", f"sim to {other}", "margin"], similarity, "llrrr"),
-        "",
-        "v-objective loss of the test clips (8 fixed draws):",
-        "",
-        markdown_table(["model", held, other], losses, "lrr"),
+def _f(value, digits: int = 3) -> str:
+    return "" if value is None else f"{value:.{digits}f}"
+
+
+def report(summary: dict) -> str:
+    s, v = summary["settings"], summary["verdict"]
+    rows = [
+        [
+            name,
+            _f(r["sim_ref"]),
+            _f(r["sim"]),
+            _f(r["identified"]),
+            _f(r["onset_f1"]),
+            _f(r["speech_iou_words"]),
+            _f(r.get("v_loss"), 4),
+        ]
+        for name, r in summary["scores"].items()
     ]
-    size = sum(results["adapter"]["files"].values())
-    t = results["training_seconds"]
-    lines += [
-        "",
-        f"adapter: {results['adapter']['parameters']:,} parameters, {size / 1024:.1f} KiB "
-        f"({', '.join(results['adapter']['files'])}); LoRA training {t['lora']:.0f} s for {t['lora_steps']} "
-        f"steps (process wall time), base {t['base'] or 0:.0f} s; total {results['total_seconds']:.0f} s",
-    ]
-    return "\n".join(lines)
+    c, t, nan = summary["clips"], summary["seconds"], float("nan")
+    met = v["similarity_goal_met"] and v.get("onset_f1_kept", True) and v.get("speech_iou_words_kept", True)
+    return "\n".join(
+        [
+            f"{c['test']} held-out clips of {s['voice']} (a voice {s['base']} never heard), dubbed from the same "
+            f"prompts and seed before and after a rank-{s['rank']} LoRA ({summary['adapter']['parameters']:,} "
+            f"parameters) trained {s['lora_steps']} steps on {c['lora']} clips of it ({c['prior']} prior clips of the "
+            "default cast):",
+            "",
+            markdown_table(
+                [
+                    "audio",
+                    "sim to reference",
+                    "sim to truth",
+                    f"identified as {s['voice']}",
+                    "onset F1",
+                    "speech IoU",
+                    "v-loss",
+                ],
+                rows,
+                "lrrrrrr",
+            ),
+            "",
+            f"Similarity to the reference {v['similarity_gain']:+.3f} (goal >= +{SIMILARITY_GOAL}); onset F1 "
+            f"{v.get('onset_f1_change', nan):+.3f}, speech IoU {v.get('speech_iou_words_change', nan):+.3f} "
+            f"(goal: down by at most {SYNC_TOLERANCE}): goal {'met' if met else 'not met'}.",
+            f"Seconds: {t} (total {summary['total_seconds']:.0f} s on {summary['torch_threads']} torch threads).",
+        ]
+    )
 
 
 if __name__ == "__main__":

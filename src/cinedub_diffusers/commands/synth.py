@@ -35,6 +35,12 @@ def register(commands) -> None:
         "--ambience", action=argparse.BooleanOptionalAction, default=True, help="a quiet room hum under the effects"
     )
     parser.add_argument("--tasks", default="v2s,v2a,v2sa", help="comma-separated tasks to draw from")
+    parser.add_argument(
+        "--voices",
+        default=None,
+        help="comma-separated espeak-ng voices to cast from (default: the five synth-tiny was trained on: en-us, "
+        "en+f3, en-us+m3, en-gb-x-rp, en-us+f4); en+grandma and en+klatt are voices it never heard",
+    )
     parser.add_argument("--fps", type=int, default=25, help="video frame rate")
     parser.add_argument("--size", default="384x216", help="frame size WxH (even numbers)")
     parser.add_argument(
@@ -85,6 +91,7 @@ def run(args: argparse.Namespace) -> int:
             test_fraction=args.test_fraction,
             speech_to_effects_db=_range(args.speech_to_effects_db, "speech-to-effects-db"),
             tasks=tuple(t.strip() for t in args.tasks.split(",") if t.strip()),
+            **({"voices": tuple(v.strip() for v in args.voices.split(",") if v.strip())} if args.voices else {}),
         )
         from pathlib import Path
 

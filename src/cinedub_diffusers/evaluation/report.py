@@ -180,6 +180,9 @@ def evaluate(
         "reference voice (clips with two or more voices)",
         "sim_ref": "per speaker: the generated audio at their true segment times vs their reference voice, averaged "
         "(without true segments: the whole clip vs each reference)",
+        "sim_other_ref": "with two or more voices: per speaker, the same audio's highest similarity to another "
+        "speaker's reference, averaged",
+        "own_reference_share": "share of clips with two or more voices whose sim_ref is above their sim_other_ref",
     }
     return {"corpus": corpus, "clips": clips, "settings": settings, "not_computed": not_computed, "missing": missing}
 
@@ -223,7 +226,9 @@ def _score_clip(row: _Row, path: Path, metrics, recogniser, encoder, audio_model
         if truth is not None:
             clip["sim"] = similarity(embedding, encoder.embed(truth))  # the truth is not trimmed, as released
         if voices:
-            clip["sim_ref"] = _similarity_to_references(row, audio, embedding, encoder, voices)
+            clip["sim_ref"], other = _similarity_to_references(row, audio, embedding, encoder, voices)
+            if other is not None:
+                clip["sim_other_ref"], clip["own_reference"] = other, float(clip["sim_ref"] > other)
         if len(voices) >= 2:
             clip["turn_accuracy"] = _turn_accuracy(row, audio, encoder, voices)
     if speech and truth is not None and "mcd" in metrics:
@@ -250,17 +255,25 @@ def _score_clip(row: _Row, path: Path, metrics, recogniser, encoder, audio_model
     return {k: _round(v) for k, v in clip.items()}
 
 
-def _similarity_to_references(row: _Row, audio: np.ndarray, embedding, encoder, voices: dict) -> float:
-    """Mean over speakers of the cosine between their reference voice and the generated audio at their true segment
-    times; without true segments, the whole clip against each reference."""
+def _similarity_to_references(
+    row: _Row, audio: np.ndarray, embedding, encoder, voices: dict
+) -> tuple[float, float | None]:
+    """`(sim_ref, sim_other_ref)`: the mean over speakers of the cosine between their reference voice and the
+    generated audio at their true segment times (without true segments: the whole clip against each reference), and,
+    with two or more voices, the mean over speakers of that audio's highest cosine to another speaker's reference."""
     spans: dict[str, list[np.ndarray]] = {}
     for segment in row.row.get("segments") or []:
         piece = audio[int(segment["start"] * SAMPLE_RATE) : int(segment["end"] * SAMPLE_RATE)]
         if segment.get("speaker") in voices and len(piece):
             spans.setdefault(segment["speaker"], []).append(piece)
     if not spans:
-        return float(np.mean([similarity(embedding, v) for v in voices.values()]))
-    return float(np.mean([similarity(encoder.embed(np.concatenate(p)), voices[s]) for s, p in spans.items()]))
+        return float(np.mean([similarity(embedding, v) for v in voices.values()])), None
+    own, other = [], []
+    for speaker, pieces in spans.items():
+        spoken = encoder.embed(np.concatenate(pieces))
+        own.append(similarity(spoken, voices[speaker]))
+        other += [max(similarity(spoken, v) for s, v in voices.items() if s != speaker)] if len(voices) > 1 else []
+    return float(np.mean(own)), (float(np.mean(other)) if other else None)
 
 
 def _turn_accuracy(row: _Row, audio: np.ndarray, encoder, voices: dict, min_seconds: float = 0.3) -> float | None:
@@ -308,6 +321,7 @@ def _corpus(clips: list[dict], dist, metrics, audio_model, not_computed: dict) -
     means = (
         "sim",
         "sim_ref",
+        "sim_other_ref",
         "turn_accuracy",
         "mcd_dtw",
         "mcd_dtw_sl",
@@ -322,6 +336,9 @@ def _corpus(clips: list[dict], dist, metrics, audio_model, not_computed: dict) -
         values = [c[name] for c in clips if c.get(name) is not None]
         if values:
             corpus[name] = float(np.mean(values))
+    own = [c["own_reference"] for c in clips if c.get("own_reference") is not None]
+    if own:
+        corpus["own_reference_share"] = float(np.mean(own))
     lags = [abs(c["lip_lag_ms"]) for c in clips if c.get("lip_lag_ms") is not None]
     if lags:
         corpus["lip_lag_abs_ms"] = float(np.mean(lags))
@@ -345,7 +362,8 @@ def _corpus(clips: list[dict], dist, metrics, audio_model, not_computed: dict) -
 # ----------------------------------------------------------------------------------------------------------------------
 
 TABLE_ORDER = (
-    *("wer", "cer", "cpwer", "sa_wer", "sim", "sim_ref", "turn_accuracy", "mcd_dtw", "mcd_dtw_sl", "speech_iou"),
+    *("wer", "cer", "cpwer", "sa_wer", "sim", "sim_ref", "sim_other_ref", "own_reference_share", "turn_accuracy"),
+    *("mcd_dtw", "mcd_dtw_sl", "speech_iou"),
     *("speech_iou_words", "onset_f1", "lip_lag_ms", "lip_lag_abs_ms", "lip_corr", "kl", "fd", "is"),
 )
 
@@ -355,6 +373,7 @@ def format_table(report: dict) -> str:
     corpus = report["corpus"]
     counts = {name: sum(1 for c in report["clips"] if c.get(name) is not None) for name in TABLE_ORDER}
     counts["lip_lag_abs_ms"], counts["cer"] = counts["lip_lag_ms"], counts["wer"]
+    counts["own_reference_share"] = sum(1 for c in report["clips"] if c.get("own_reference") is not None)
     lines = [f"{'metric':<18} {'value':>10}  clips", "-" * 36]
     for name in TABLE_ORDER:
         if name in corpus:

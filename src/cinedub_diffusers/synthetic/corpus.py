@@ -34,7 +34,7 @@ from .render import (
     mouth_box,
     mouth_openness,
 )
-from .speech import SAMPLE_RATE, VOICES, Espeak, draw_sentence
+from .speech import ALL_VOICES, SAMPLE_RATE, VOICES, Espeak, draw_sentence
 
 TASKS = ("v2s", "v2a", "v2sa")
 POSITIONS = {
@@ -71,6 +71,7 @@ class SynthOptions:
     test_fraction: float = 0.2
     speech_to_effects_db: tuple[float, float] = (0.0, 12.0)
     tasks: tuple[str, ...] = field(default=TASKS)
+    voices: tuple[str, ...] = field(default=tuple(VOICES))  # the cast to draw from (speech.ALL_VOICES)
 
     def __post_init__(self):
         lo, hi = self.speakers
@@ -85,6 +86,14 @@ class SynthOptions:
         unknown = set(self.tasks) - set(TASKS)
         if unknown or not self.tasks:
             raise ValueError(f"--tasks must be among {', '.join(TASKS)}, got {', '.join(self.tasks)}")
+        unknown = [v for v in self.voices if v not in ALL_VOICES]
+        if unknown or len(set(self.voices)) != len(self.voices):
+            raise ValueError(f"--voices must be distinct, among {', '.join(ALL_VOICES)}, got {', '.join(self.voices)}")
+        if hi > len(self.voices):
+            raise ValueError(
+                f"--speakers up to {hi} needs at least {hi} --voices, got {len(self.voices)}: name more voices or ask "
+                f"for fewer --speakers"
+            )
         if not self.sfx and set(self.tasks) != {"v2s"}:
             object.__setattr__(self, "tasks", ("v2s",))
 
@@ -111,7 +120,7 @@ def _describe(character: Character, rate: int, pitch: int) -> str:
     manner = "speaks quickly" if rate > 182 else "speaks slowly" if rate < 152 else "says"
     manner += " in a high voice" if pitch > 60 else " in a low voice" if pitch < 38 else ""
     who = character.appearance[0].upper() + character.appearance[1:]
-    return f"{who}, {VOICES[character.voice].description}, {manner}:"
+    return f"{who}, {ALL_VOICES[character.voice].description}, {manner}:"
 
 
 def _schedule_speech(
@@ -279,7 +288,7 @@ def generate_clip(index: int, seed: int, options: SynthOptions, out_dir: Path) -
             for attempt in range(6):
                 colors = rng.choice(list(COLORS), k, replace=False)
                 shapes = rng.choice(SHAPES, k, replace=False)
-                voices = rng.choice(list(VOICES), k, replace=False)
+                voices = rng.choice(list(options.voices), k, replace=False)
                 characters = [
                     Character(i, str(colors[i]), str(shapes[i]), str(voices[i]), POSITIONS[k][i]) for i in range(k)
                 ]
@@ -339,7 +348,7 @@ def generate_clip(index: int, seed: int, options: SynthOptions, out_dir: Path) -
                 "shape": c.shape,
                 "position": c.position,
                 "voice": c.voice,
-                "voice_description": VOICES[c.voice].description,
+                "voice_description": ALL_VOICES[c.voice].description,
                 "ref_wav": rel + f"ref_{c.speaker_id}.wav",
                 "ref_text": " ".join(ref_texts),
                 "text": " ".join(t["utterance"].text for t in turns if t["character"] == c.index),

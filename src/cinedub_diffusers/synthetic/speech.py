@@ -42,7 +42,15 @@ VOICES = {
         Voice("en-gb-x-rp", "man", "a British man with a crisp accent"),
         Voice("en-us+f4", "woman", "an American woman with a soft voice"),
     )
-}
+}  # the corpus's default cast (what the bundled synth-tiny was trained on)
+UNHEARD_VOICES = {
+    v.name: v
+    for v in (
+        Voice("en+grandma", "woman", "an elderly woman with a shaky voice"),
+        Voice("en+klatt", "man", "a man with a buzzing, synthetic voice"),
+    )
+}  # voices no default corpus uses: a speaker the bundled synth-tiny never heard (the LoRA benchmark's)
+ALL_VOICES = {**VOICES, **UNHEARD_VOICES}
 
 
 @dataclass(frozen=True)
@@ -106,7 +114,7 @@ class Espeak:
         error, samples, self._events = reply
         if error is not None:
             if error.startswith("unknown voice"):
-                raise ValueError(f"unknown espeak-ng voice {voice!r}; known voices: {', '.join(VOICES)}")
+                raise ValueError(f"unknown espeak-ng voice {voice!r}; known voices: {', '.join(ALL_VOICES)}")
             raise RuntimeError(error)
         native = np.frombuffer(samples, dtype=np.int16)
         audio = resample(native.astype(np.float32) / 32768.0, self.native_rate, SAMPLE_RATE)
