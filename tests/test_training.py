@@ -319,6 +319,55 @@ def test_precompute_stores_each_row_and_reports_bad_rows(data):
             np.testing.assert_array_equal(row["reference_wave"].numpy(), packed)
 
 
+def test_precompute_stores_the_tokens_and_times_of_each_timed_word(data):
+    """`transcript_word_spans`: each CineDub-Synth word's times (ms) and the transcript tokens that spell it."""
+    pipe = _Pipeline.from_pretrained(data["pipe"])
+    manifest = [json.loads(line) for line in data["manifest"].read_text().splitlines()[:6]]
+    dataset = FeatureDataset(data["features"])
+    checked = 0
+    for i, truth in enumerate(manifest):
+        row = dataset[i]
+        assert ("transcript_word_spans" in row) == (bool(truth["words"]) and row["meta"]["has_transcript"])
+        if "transcript_word_spans" not in row:
+            continue
+        token_ids = pipe.tokenizer(truth["trans_cap"])["input_ids"]
+        spans = row["transcript_word_spans"].tolist()
+        window = pipe.transformer.config.transcript_max_length  # the words of a truncated transcript's tail are cut
+        assert len(spans) == len(truth["words"]) if len(token_ids) <= window else 0 < len(spans) < len(truth["words"])
+        assert all(end <= window for *_, end in spans)
+        for (start_ms, end_ms, first, end), word in zip(spans, truth["words"]):
+            assert (start_ms, end_ms) == (round(word["start"] * 1000), round(word["end"] * 1000))
+            spelt = pipe.tokenizer.decode(token_ids[first:end]).strip()
+            assert spelt.strip(".,!?'") == word["word"].strip(".,!?'")
+            checked += 1
+    assert checked >= 4
+
+
+def test_alignment_loss_keeps_the_v_loss_and_teaches_the_attention_the_words(data):
+    """`alignment_loss_weight`: the recording processor changes no prediction (the same per-row v-losses), the
+    attention loss is finite and, minimised alone for a few steps, falls: the words' tokens draw the attention."""
+    rows = [r for r in (FeatureDataset(data["features"])[i] for i in range(6)) if "transcript_word_spans" in r]
+    config = ObjectiveConfig(task_probs={"v2s": 1.0}, dropout_probs=dict.fromkeys(CONDITION_GROUPS, 0.0), seed=5)
+    transformer = tiny_pipeline(transcript_position_embedding=True).transformer  # byte tokens: tell them apart
+    _, plain_losses, _ = CineDubTrainingObjective(transformer, config, 3.0)(rows, 0)
+    aligned = CineDubTrainingObjective(
+        transformer, ObjectiveConfig(**{**vars(config), "alignment_loss_weight": 1.0}), 3.0
+    )
+    _, losses, _ = aligned(rows, 0)
+    torch.testing.assert_close(losses, plain_losses, rtol=1e-5, atol=1e-6)
+    first = aligned.last_alignment_loss
+    assert np.isfinite(first) and first > 0
+    optimizer = torch.optim.Adam(transformer.parameters(), lr=1e-2)
+    for _ in range(40):
+        aligned(rows, 0)
+        recorded = aligned._alignment_loss(rows, [aligned.draw(r, 0) for r in rows])
+        optimizer.zero_grad()
+        recorded.backward()
+        optimizer.step()
+    aligned(rows, 0)
+    assert aligned.last_alignment_loss < 0.5 * first
+
+
 def test_precompute_resumes_keeping_finished_shards(data, tmp_path):
     features = tmp_path / "features"
     features.mkdir()
@@ -670,6 +719,15 @@ def test_gradient_accumulation_gives_the_weights_of_the_whole_batch(data, tmp_pa
     )
     a, b = _weights(tmp_path / "whole"), _weights(tmp_path / "accumulated")
     assert max(float((a[k] - b[k]).abs().max()) for k in a) < 1e-4
+
+
+def test_alignment_loss_weight_trains_and_logs_the_attention_loss(data, tmp_path):
+    out = _train(
+        data, tmp_path / "out", "--max_train_steps", "2", "--task_probs", "v2s=1", "--alignment_loss_weight", "0.1"
+    )
+    log = _log(out)  # a step whose rows have no timed word (v2a, a dropped transcript) has no alignment loss
+    assert len(log) == 2 and all(r.get("loss_alignment", 1.0) > 0 and np.isfinite(r["loss"]) for r in log)
+    assert any("loss_alignment" in r for r in log)
 
 
 def test_the_other_flags_run_together(data, tmp_path):

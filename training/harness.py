@@ -76,6 +76,14 @@ def add_training_arguments(parser: argparse.ArgumentParser, learning_rate: float
         f"{','.join(g + '=P' for g in CONDITION_GROUPS)}",
     )
     data.add_argument("--timestep_sampling", choices=("uniform", "logit_normal"), default="uniform")
+    data.add_argument(
+        "--alignment_loss_weight",
+        type=float,
+        default=0.0,
+        help="> 0 adds this times an attention loss: each audio frame inside a timed word makes the first head of "
+        "every transcript cross-attention look at that word's tokens (rows with `transcript_word_spans`, which "
+        "precompute_features.py stores for CineDub-Synth's timed words); 0 (default) trains as released",
+    )
     data.add_argument("--num_workers", type=int, default=0, help="DataLoader worker processes")
 
     optim = parser.add_argument_group("optimisation")
@@ -186,6 +194,7 @@ def training_objective(
         snr_range=args.snr_range,
         timestep_sampling=args.timestep_sampling,
         seed=args.seed,
+        alignment_loss_weight=args.alignment_loss_weight,
     )
     return CineDubTrainingObjective(transformer, config, window_seconds)
 
@@ -375,9 +384,13 @@ class TaskLosses:
         self.objective, self.accelerator, self.sources = objective, accelerator, tuple(sources)
         self.labels = [*TASKS, *self.sources]
         self.sums = torch.zeros(2, len(self.labels), device=accelerator.device)  # loss sums and row counts
+        self.alignment = torch.zeros(2, device=accelerator.device)  # --alignment_loss_weight: sum and count
 
     def __call__(self, rows: list[dict], epoch: int) -> torch.Tensor:
         loss, row_losses, tasks = self.objective(rows, epoch)
+        aligned = getattr(self.accelerator.unwrap_model(self.objective), "last_alignment_loss", None)
+        if aligned is not None:
+            self.alignment += torch.tensor([aligned, 1.0], device=self.alignment.device)
         for value, task in zip(row_losses, tasks):
             self.sums[0, TASKS.index(task)] += value
             self.sums[1, TASKS.index(task)] += 1
@@ -397,6 +410,10 @@ class TaskLosses:
         record.update(
             {f"loss_{t}": float(totals[0, i] / totals[1, i]) for i, t in enumerate(self.labels) if totals[1, i]}
         )
+        alignment = self.accelerator.reduce(self.alignment, reduction="sum").cpu()
+        self.alignment.zero_()
+        if alignment[1]:
+            record["loss_alignment"] = float(alignment[0] / alignment[1])
         return record
 
 

@@ -12,9 +12,10 @@ features are all-zero frames, i.e. the learned mask tokens.
 Per row it stores the Synchformer and CLIP features, the T5Gemma and flan-T5 states of its real tokens, the VAE
 posteriors (mean, std) of the wav, each stem and synthetic speech + effects mixtures at `--mix_snr_db_grid` (the
 VAE is not linear, so mixtures are mixed as waveforms and encoded: one more VAE encode per ratio per row), the
-packed reference voice and its posterior, and the row's metadata. A single-speaker row without `ref_wav` whose
-speaker (`speaker`, or CineDub-Synth's `speakers`) has another row takes the first 3 s of that row's speech as its
-reference (voice cloning by infilling from another utterance).
+packed reference voice and its posterior, and the row's metadata; with timed `words` (CineDub-Synth's), the tokens of
+each word and its times (`transcript_word_spans`, for `train_cinedub.py --alignment_loss_weight`).
+A single-speaker row without `ref_wav` whose speaker (`speaker`, or CineDub-Synth's `speakers`) has another row takes
+the first 3 s of that row's speech as its reference (voice cloning by infilling from another utterance).
 
 Rows are cut into chunks of `--rows_per_shard`; chunk k is `shard-<k>.safetensors`, written atomically, and its
 rows' metadata (failed rows with their reason) is in the shard's header. A re-run skips finished shards; the main
@@ -38,8 +39,8 @@ from tqdm.auto import tqdm
 from cinedub_diffusers.media import load_audio, probed_duration
 from cinedub_diffusers.pipelines.loading import load_pipeline
 from cinedub_diffusers.reference_audio import pack_multi, pack_single
-from cinedub_diffusers.training_utils import INDEX_NAME, SILENCE_PEAK, mix_at_snr
-from cinedub_diffusers.transcript import is_no_sound_prompt, is_no_transcript
+from cinedub_diffusers.training_utils import INDEX_NAME, SILENCE_PEAK, mix_at_snr, word_token_spans
+from cinedub_diffusers.transcript import BundledTranscript, is_no_sound_prompt, is_no_transcript
 from cinedub_diffusers.utils.import_utils import run_script
 from cinedub_diffusers.validation import resolve_path
 from cinedub_diffusers.video_processor import SEGMENT_FRAMES, SEGMENT_STRIDE
@@ -169,6 +170,10 @@ def encode_row(pipe, row: dict, base: Path, snr_grid: list[float], device) -> tu
     if has_transcript:
         states, mask = pipe.encode_transcript([trans_cap], device)
         tensors["transcript_embeds"] = states[0, : int(mask[0].sum())].cpu()  # real tokens only
+        if row.get("words") and pipe.tokenizer is not None:  # timed words (CineDub-Synth): --alignment_loss_weight
+            text = str(BundledTranscript.from_value(trans_cap))
+            max_length = pipe.transformer.config.transcript_max_length
+            tensors["transcript_word_spans"] = word_token_spans(text, row["words"], pipe.tokenizer, max_length)
     if has_prompt:
         states, mask = pipe.encode_audio_prompt([text_prompt], device)
         tensors["audio_prompt_embeds"] = states[0, : int(mask[0].sum())].cpu()

@@ -29,7 +29,7 @@ from auraloss.freq import MultiResolutionSTFTLoss
 from safetensors import safe_open
 
 from .models.transformers.conditioning_cinedub import CineDubConditions
-from .models.transformers.transformer_cinedub import CineDubTransformer1DModel
+from .models.transformers.transformer_cinedub import CineDubAttnProcessor, CineDubTransformer1DModel
 
 TASKS = ("v2a", "v2s", "v2sa")
 CONDITION_GROUPS = ("audio", "transcript", "sync", "reference")  # what `--condition_dropout_prob` drops, per row
@@ -369,6 +369,76 @@ class PriorPreservationSampler(torch.utils.data.Sampler):
 
 
 # ----------------------------------------------------------------------------------------------------------------------
+# Word alignment (an optional auxiliary loss for models that must learn to read the transcript)
+# ----------------------------------------------------------------------------------------------------------------------
+
+
+def word_token_spans(text: str, words: Sequence[dict], tokenizer, max_length: int) -> torch.Tensor:
+    """`[N, 4]` int32 rows `(start_ms, end_ms, first_token, end_token)`: each timed word (`{"word", "start", "end"}`,
+    seconds, in spoken order, as CineDub-Synth's manifest gives them) and the tokens of `text` (the string the pipeline
+    tokenizes) that spell it, found in order from the last word on. Words not found, or truncated away, are left out.
+    """
+    offsets = _token_offsets(tokenizer, text, max_length)
+    spans, position = [], 0
+    for word in words:
+        start = text.find(word["word"], position)
+        if start < 0:
+            continue
+        end = position = start + len(word["word"])
+        tokens = [i for i, (a, b) in enumerate(offsets) if b > a and a < end and b > start]
+        if tokens:
+            spans.append([round(word["start"] * 1000), round(word["end"] * 1000), tokens[0], tokens[-1] + 1])
+    return torch.tensor(spans, dtype=torch.int32).reshape(-1, 4)
+
+
+def _token_offsets(tokenizer, text: str, max_length: int) -> list[tuple[int, int]]:
+    """The character span of each token of `text` (empty for special tokens): the fast tokenizers' offset mapping,
+    else (a slow tokenizer, e.g. ByT5's) the lengths of the decoded prefixes."""
+    if getattr(tokenizer, "is_fast", False):
+        return tokenizer(text, truncation=True, max_length=max_length, return_offsets_mapping=True)["offset_mapping"]
+    ids = tokenizer(text, truncation=True, max_length=max_length)["input_ids"]
+    ends = [len(tokenizer.decode(ids[: k + 1], skip_special_tokens=True)) for k in range(len(ids))]
+    return list(zip([0, *ends[:-1]], ends))
+
+
+def word_alignment_targets(spans: torch.Tensor, num_frames: int, frame_rate: float, num_tokens: int) -> torch.Tensor:
+    """`[num_frames, num_tokens]` bool: for each latent frame whose centre lies in a word, that word's tokens."""
+    centres_ms = (torch.arange(num_frames) + 0.5) * 1000.0 / frame_rate
+    targets = torch.zeros(num_frames, num_tokens, dtype=torch.bool)
+    for start_ms, end_ms, first, end in spans.tolist():
+        frames = (centres_ms >= start_ms) & (centres_ms < end_ms)
+        targets[frames, first : min(end, num_tokens)] = True
+    return targets
+
+
+def alignment_loss(probs: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
+    """Mean over the aligned frames (`targets.any(-1)`; at least one) of `-log` (the attention mass `probs`
+    `[B, T, L]` puts on the frame's word tokens, `targets` `[B, T, L]`)."""
+    mass = (probs * targets).sum(-1)
+    return -torch.log(mass[targets.any(-1)].clamp_min(1e-6)).mean()
+
+
+class TranscriptAttentionRecorder(CineDubAttnProcessor):
+    """`CineDubAttnProcessor` for a transcript cross-attention that also keeps its first head's attention
+    probabilities `[B, S, L]` (`self.probs`) for `alignment_loss`: computed explicitly, the same output."""
+
+    def __init__(self):
+        self.probs: torch.Tensor | None = None
+
+    def __call__(self, attn, hidden_states, encoder_hidden_states=None, rotary_emb=None, context_kv=None):
+        if encoder_hidden_states is None or context_kv is not None:
+            return super().__call__(attn, hidden_states, encoder_hidden_states, rotary_emb, context_kv=context_kv)
+        query = attn.to_q(hidden_states).unflatten(-1, (attn.heads, -1)).transpose(1, 2)  # [B, heads, S, d]
+        key, value = (
+            t.unflatten(-1, (attn.heads, -1)).transpose(1, 2) for t in attn.project_context(encoder_hidden_states)
+        )
+        probs = torch.softmax(query @ key.transpose(-1, -2) * query.shape[-1] ** -0.5, dim=-1)  # [B, heads, S, L]
+        self.probs = probs[:, 0]
+        attended = (probs @ value).transpose(1, 2).flatten(2, 3).type_as(query)
+        return attn.to_out[1](attn.to_out[0](attended))
+
+
+# ----------------------------------------------------------------------------------------------------------------------
 # One training loss
 # ----------------------------------------------------------------------------------------------------------------------
 
@@ -383,6 +453,7 @@ class ObjectiveConfig:
     snr_range: tuple[float, float] = (-5.0, 10.0)
     timestep_sampling: str = "uniform"
     seed: int = 0
+    alignment_loss_weight: float = 0.0  # > 0: supervise transcript cross-attention with word timings (see below)
 
 
 def _pad_tokens(rows: list[torch.Tensor | None], max_length: int) -> tuple[torch.Tensor | None, torch.Tensor | None]:
@@ -429,6 +500,18 @@ class CineDubTrainingObjective(torch.nn.Module):
         self.transformer = transformer
         self.config = config
         self.window_seconds = window_seconds
+        self.recorders: list[TranscriptAttentionRecorder] = []
+        self.last_alignment_loss: float | None = None
+        if config.alignment_loss_weight > 0:
+            attentions = [b.transcript_cross_attn for b in transformer.transformer_blocks]
+            attentions = [a for a in attentions if a is not None]
+            if not attentions:
+                raise ValueError(
+                    "--alignment_loss_weight needs a transcript cross-attention (shared_cross_attention off)"
+                )
+            for attn in attentions:
+                self.recorders.append(TranscriptAttentionRecorder())
+                attn.set_processor(self.recorders[-1])
 
     def draw(self, row: dict, epoch: int) -> dict | None:
         """One row's random choices (task, target latents, time, noise, dropped groups, reference), or None."""
@@ -488,6 +571,7 @@ class CineDubTrainingObjective(torch.nn.Module):
         noised, target = v_objective(x, noise, t)
         lengths = torch.tensor([d["length"] for d in draws])
         losses = torch.zeros(len(draws), device=device)
+        alignment = []
         for has_reference in (False, True):
             group = [i for i, d in enumerate(draws) if ("reference" in d) == has_reference]
             if not group:
@@ -500,11 +584,43 @@ class CineDubTrainingObjective(torch.nn.Module):
             index = torch.tensor(group, device=device)
             prediction = self.transformer(noised[index], t[index], group_conditions).sample
             losses = losses.index_put((index,), masked_mse(prediction, target[index], lengths[group]))
+            if self.recorders:
+                aligned = self._alignment_loss([chosen[i] for i in group], [draws[i] for i in group])
+                alignment += [] if aligned is None else [aligned]
         weights = [row.get("loss_weight") for row in chosen]
         if any(w is not None for w in weights):  # e.g. prior-preservation rows: the mean of the weighted losses
-            weighted = losses * torch.tensor([1.0 if w is None else float(w) for w in weights], device=device)
-            return weighted.mean(), losses.detach(), tasks
-        return losses.mean(), losses.detach(), tasks
+            loss = (losses * torch.tensor([1.0 if w is None else float(w) for w in weights], device=device)).mean()
+        else:
+            loss = losses.mean()
+        self.last_alignment_loss = None
+        if alignment:
+            aligned = torch.stack(alignment).mean()
+            self.last_alignment_loss = float(aligned.detach())
+            loss = loss + self.config.alignment_loss_weight * aligned
+        return loss, losses.detach(), tasks
+
+    def _alignment_loss(self, rows: list[dict], draws: list[dict]) -> torch.Tensor | None:
+        """`alignment_loss` of the recorded transcript attention of one pass, averaged over the blocks: each audio
+        frame inside a timed word (`transcript_word_spans`) should look at that word's tokens. Rows without word
+        timings, without the transcript (v2a) or with it dropped add nothing; None when no row has an aligned frame."""
+        cfg = self.transformer.config
+        probs = [recorder.probs[:, -cfg.sample_frames :] for recorder in self.recorders]  # [b, T, L] each
+        num_tokens = probs[0].shape[-1]
+        frames = cfg.sample_frames
+        empty = torch.zeros(frames, num_tokens, dtype=torch.bool)
+        targets = torch.stack(
+            [
+                word_alignment_targets(
+                    row["transcript_word_spans"], cfg.sample_frames, cfg.latent_frame_rate, num_tokens
+                )
+                if "transcript_word_spans" in row and draw["task"] != "v2a" and not draw["dropped"]["transcript"]
+                else empty
+                for row, draw in zip(rows, draws)
+            ]
+        ).to(probs[0].device)
+        if not bool(targets.any()):
+            return None
+        return torch.stack([alignment_loss(p, targets) for p in probs]).mean()
 
 
 def _to(value: torch.Tensor | None, device) -> torch.Tensor | None:
