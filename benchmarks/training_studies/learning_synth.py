@@ -23,6 +23,8 @@ it with `cinedub evaluate` on held-out clips (issue 12's learning benchmark).
 6. `training/precompute_features.py` on both splits.
 7. Curricula, each with the same total steps: A->L (`--stage ambient`, then `--stage linguistic`: the paper's),
    joint (linguistic from the start) and L->A (linguistic, then ambient); each from the same random transformer.
+   `--alignment_loss_weight W` adds `train_cinedub.py`'s word-alignment loss to the linguistic stages (off by
+   default, as synth-tiny was trained).
 8. Every test clip dubbed from its features (its own task, transcript and reference voices), and scored by
    `cinedub evaluate` (pocketsphinx with the corpus grammar, Resemblyzer): effect-onset F1 (+-40 ms), speech IoU
    against the true word spans, WER, cpWER, similarity and turn accuracy (the share of true segments whose dub is
@@ -63,6 +65,7 @@ PRESETS = {
         sync_steps=800,
         stage1_steps=900,
         stage2_steps=7200,
+        alignment_loss_weight=0.0,
         batch=6,
         inference_steps=25,
         curricula="A->L,joint,L->A",
@@ -75,6 +78,7 @@ PRESETS = {
         sync_steps=20,
         stage1_steps=120,
         stage2_steps=60,
+        alignment_loss_weight=0.0,
         batch=4,
         inference_steps=10,
         curricula="A->L",
@@ -269,6 +273,11 @@ def train_curriculum(args: argparse.Namespace, work: Path, name: str, start: Pat
                 "50",
                 "--condition_dropout_prob",
                 "0.1",
+                *(
+                    ["--alignment_loss_weight", str(args.alignment_loss_weight)]
+                    if stage == "linguistic" and args.alignment_loss_weight > 0
+                    else []
+                ),
                 "--checkpointing_steps",
                 str(steps[stage]),
                 "--num_validation_rows",
@@ -421,8 +430,14 @@ def plot_truth_vs_generated(corpus: Path, row: dict, generated: Path, path: Path
 
 def loss_curve(folder: Path, last: int = 50) -> dict:
     """Mean training loss of the first and the last `last` steps of every stage under `folder`'s curriculum."""
-    losses = [json.loads(line)["loss"] for line in (folder / "train_log.jsonl").read_text().splitlines()]
-    return {"first": float(np.mean(losses[:last])), "last": float(np.mean(losses[-last:])), "steps": len(losses)}
+    log = [json.loads(line) for line in (folder / "train_log.jsonl").read_text().splitlines()]
+    losses = [r["loss"] for r in log]
+    curve = {"first": float(np.mean(losses[:last])), "last": float(np.mean(losses[-last:])), "steps": len(losses)}
+    aligned = [r["loss_alignment"] for r in log if "loss_alignment" in r]  # --alignment_loss_weight
+    if aligned:
+        curve["alignment_first"] = float(np.mean(aligned[:last]))
+        curve["alignment_last"] = float(np.mean(aligned[-last:]))
+    return curve
 
 
 def ship(model: Path, dest: Path, results: dict) -> None:

@@ -78,6 +78,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     for key, value in PRESETS["full"].items():
         parser.add_argument(f"--{key}", type=type(value), default=None, help=f"default {value}")
     parser.add_argument("--learning_rate", type=float, default=1e-3)
+    parser.add_argument(
+        "--target_modules", default="to_q,to_k,to_v,to_out.0", help="the LoRA's layers (train_lora.py's flag)"
+    )
+    parser.add_argument("--prior_loss_weight", type=float, default=1.0, help="train_lora.py's flag")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
     for key, value in PRESETS["quick" if args.quick else "full"].items():
@@ -226,10 +230,14 @@ def main(argv: list[str] | None = None) -> int:
         str(work / "features_lora"),
         "--prior_data_dir",
         str(work / "features_prior"),
+        "--prior_loss_weight",
+        str(args.prior_loss_weight),
         "--output_dir",
         str(lora),
         "--rank",
         str(args.rank),
+        "--target_modules",
+        args.target_modules,
         "--max_train_steps",
         str(args.lora_steps),
         "--train_batch_size",

@@ -376,7 +376,7 @@ class PriorPreservationSampler(torch.utils.data.Sampler):
 def word_token_spans(text: str, words: Sequence[dict], tokenizer, max_length: int) -> torch.Tensor:
     """`[N, 4]` int32 rows `(start_ms, end_ms, first_token, end_token)`: each timed word (`{"word", "start", "end"}`,
     seconds, in spoken order, as CineDub-Synth's manifest gives them) and the tokens of `text` (the string the pipeline
-    tokenizes) that spell it, found in order from the last word on. Words not found, or truncated away, are left out.
+    tokenizes) that spell it, each searched for after the one before. Words not found, or truncated away, are left out.
     """
     offsets = _token_offsets(tokenizer, text, max_length)
     spans, position = [], 0
