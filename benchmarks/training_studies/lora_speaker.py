@@ -13,15 +13,18 @@ heard, without losing sync? (issue 24's LoRA proof)
 3. The LoRA: `train_lora.py` on `--lora_clips` training clips of the voice (rank `--rank`), the default cast's clips
    as the prior against forgetting.
 4. Before and after, on the same prompts: each of `--test_clips` held-out clips (sentences the LoRA never saw) dubbed
-   from its features (its video, transcript and reference recording of the voice; the same seed), scored by
-   `cinedub evaluate`: similarity to the clip's reference recording at the true speech times (`sim_ref`) and to
-   the true audio (`sim`), speech IoU against the true word spans, effect-onset F1 (+-40 ms); also the share of
-   dubs whose voice is closer to the voice than to every voice of the default cast (Resemblyzer, each voice the
-   mean embedding of its reference recordings), and the test clips' v-objective loss. The test audio through the
-   VAE is the ceiling.
+   from its features (its video, transcript and reference recording of the voice) with each of `--sampling_seeds`
+   seeds (the same seeds before and after; a clip's onset F1 moves by about 0.1 from seed to seed), scored by
+   `cinedub evaluate` and averaged over the seeds: similarity to the clip's reference recording at the true speech
+   times (`sim_ref`) and to the true audio (`sim`), speech IoU against the true word spans, effect-onset F1 (+-40
+   ms); also the share of dubs whose voice is closer to the voice than to every voice of the default cast
+   (Resemblyzer, each voice the mean embedding of its reference recordings), and the test clips' v-objective loss.
+   The test audio through the VAE is the ceiling.
 
 The goal: `sim_ref` up by at least `SIMILARITY_GOAL` over the base, onset F1 and speech IoU down by at most
-`SYNC_TOLERANCE`. Writes `WORK/results.json` and `WORK/results.md`; `--quick` exits non-zero unless `sim_ref` rises.
+`SYNC_TOLERANCE`. Writes `WORK/results.json` and `WORK/results.md`; `--quick` exits non-zero unless more dubs are
+identified as the voice after than before (on 4 clips and one seed, `sim_ref` itself moves by a few hundredths
+either way: it is reported).
 """
 
 from __future__ import annotations
@@ -41,17 +44,20 @@ from ..utils import markdown_table, script, timed
 from .learning_synth import dub_test, evaluate, figures, reconstruct_test, v_loss
 
 SIMILARITY_GOAL, SYNC_TOLERANCE = 0.05, 0.05
+TARGETS = "to_q,to_k,to_v,to_out.0,ff.net.0.proj,ff.net.2"  # attention and feed-forward: timbre is not only attention
 PRESETS = {
     "full": dict(
         clips=200,
         prior_clips=120,
         lora_clips=120,
         test_clips=24,
-        lora_steps=800,
+        lora_steps=1500,
         rank=16,
         size="384x216",
         duration="2-8",
         inference_steps=25,
+        sampling_seeds=3,
+        target_modules=TARGETS,
     ),
     "quick": dict(
         clips=30,
@@ -63,6 +69,8 @@ PRESETS = {
         size="192x108",
         duration="2-4",
         inference_steps=10,
+        sampling_seeds=1,
+        target_modules=TARGETS,
     ),
 }
 METRICS = "sim,sync,onset"
@@ -78,9 +86,6 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     for key, value in PRESETS["full"].items():
         parser.add_argument(f"--{key}", type=type(value), default=None, help=f"default {value}")
     parser.add_argument("--learning_rate", type=float, default=1e-3)
-    parser.add_argument(
-        "--target_modules", default="to_q,to_k,to_v,to_out.0", help="the LoRA's layers (train_lora.py's flag)"
-    )
     parser.add_argument("--prior_loss_weight", type=float, default=1.0, help="train_lora.py's flag")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
@@ -167,18 +172,29 @@ def score(args: argparse.Namespace, work: Path, corpus: Path, split: dict, lora:
     pipe.set_progress_bar_config(disable=True)
     results = {}
     for name in ("ceiling", "base", "base + LoRA"):
-        folder = work / "dubs" / name.replace(" + ", "_")
-        if name == "ceiling":
-            reconstruct_test(pipe, rows, folder)
+        folders = []
+        if name == "ceiling":  # deterministic: one pass
+            folders.append(reconstruct_test(pipe, rows, work / "dubs" / "ceiling"))
         else:
             if name == "base + LoRA":
                 pipe.load_lora_weights(lora)
-            dub_test(pipe, rows, folder, args.inference_steps, args.seed)
-        results[name] = figures(evaluate(folder, manifest, METRICS))
-        results[name]["identified"] = identified(encoder, folder, anchors, args.voice)
+            for seed in range(args.seed, args.seed + args.sampling_seeds):
+                folder = work / "dubs" / f"{name.replace(' + ', '_')}_seed{seed}"
+                folders.append(dub_test(pipe, rows, folder, args.inference_steps, seed))
+        scored = [
+            {**figures(evaluate(f, manifest, METRICS)), "identified": identified(encoder, f, anchors, args.voice)}
+            for f in folders
+        ]
+        results[name] = {k: _mean([s[k] for s in scored]) for k in scored[0]}
         if name != "ceiling":
             results[name]["v_loss"] = v_loss(pipe.transformer, rows, pipe.window_seconds)
     return results
+
+
+def _mean(values: list) -> float | None:
+    """The mean over sampling seeds (None where a figure was not computed)."""
+    present = [v for v in values if v is not None]
+    return float(np.mean(present)) if present else None
 
 
 def verdict(results: dict) -> dict:
@@ -270,7 +286,8 @@ def main(argv: list[str] | None = None) -> int:
     (work / "results.md").write_text(report(summary) + "\n")
     print(report(summary))
     print(f"\n(results in {work / 'results.json'})")
-    if args.quick and not summary["verdict"]["similarity_gain"] > 0:
+    scores = summary["scores"]
+    if args.quick and not scores["base + LoRA"]["identified"] > scores["base"]["identified"]:
         print("FAIL: the LoRA did not move the dubs towards the voice", file=sys.stderr)
         return 1
     return 0
@@ -299,9 +316,9 @@ def report(summary: dict) -> str:
     return "\n".join(
         [
             f"{c['test']} held-out clips of {s['voice']} (a voice {s['base']} never heard), dubbed from the same "
-            f"prompts and seed before and after a rank-{s['rank']} LoRA ({summary['adapter']['parameters']:,} "
-            f"parameters) trained {s['lora_steps']} steps on {c['lora']} clips of it ({c['prior']} prior clips of the "
-            "default cast):",
+            f"prompts and {s['sampling_seeds']} seed(s) before and after a rank-{s['rank']} LoRA "
+            f"({summary['adapter']['parameters']:,} parameters on {s['target_modules']}) trained {s['lora_steps']} "
+            f"steps on {c['lora']} clips of it ({c['prior']} prior clips of the default cast):",
             "",
             markdown_table(
                 [
