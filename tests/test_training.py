@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -341,6 +342,26 @@ def test_precompute_stores_the_tokens_and_times_of_each_timed_word(data):
             assert spelt.strip(".,!?'") == word["word"].strip(".,!?'")
             checked += 1
     assert checked >= 4
+
+
+def test_word_token_spans_look_for_spoken_words_inside_the_speech_spans_only():
+    """A spoken word that also stands in the next segment's description ("The") is found in its own `<S>...<E>` span,
+    and the words after it keep their places."""
+    from transformers import AutoTokenizer
+
+    from cinedub_diffusers.training_utils import word_token_spans
+
+    tokenizer = AutoTokenizer.from_pretrained(ROOT / "src/cinedub_diffusers/pretrained/synth-tiny/tokenizer")
+    text = "A man says: <S>Open the door.<E> The woman says: <S>The door, please.<E>"
+    spoken = ["Open", "the", "door", "The", "door", "please"]
+    words = [{"word": w, "start": i / 10, "end": (i + 1) / 10} for i, w in enumerate(spoken)]
+    spans = word_token_spans(text, words, tokenizer, 196)
+    token_ids = tokenizer(text)["input_ids"]
+    assert [tokenizer.decode(token_ids[a:b]).strip(" .,") for *_, a, b in spans.tolist()] == spoken
+    speech = {i for m in re.finditer(r"<S>.*?<E>", text) for i in range(m.start(), m.end())}
+    offsets = tokenizer(text, return_offsets_mapping=True)["offset_mapping"]
+    assert all(offsets[a][0] in speech for *_, a, _ in spans.tolist())
+    assert spans[:, :2].tolist() == [[i * 100, (i + 1) * 100] for i in range(6)]
 
 
 def test_alignment_loss_keeps_the_v_loss_and_teaches_the_attention_the_words(data):

@@ -18,6 +18,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import re
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -376,16 +377,21 @@ class PriorPreservationSampler(torch.utils.data.Sampler):
 def word_token_spans(text: str, words: Sequence[dict], tokenizer, max_length: int) -> torch.Tensor:
     """`[N, 4]` int32 rows `(start_ms, end_ms, first_token, end_token)`: each timed word (`{"word", "start", "end"}`,
     seconds, in spoken order, as CineDub-Synth's manifest gives them) and the tokens of `text` (the string the pipeline
-    tokenizes) that spell it, each searched for after the one before. Words not found, or truncated away, are left out.
+    tokenizes) that spell it. Words are searched for in order inside the `<S>...<E>` spans only (never in a
+    description), in the current span or the next. Words not found, or truncated away, are left out.
     """
     offsets = _token_offsets(tokenizer, text, max_length)
-    spans, position = [], 0
+    spoken = [(m.start(1), m.end(1)) for m in re.finditer(r"<S>(.*?)<E>", text, flags=re.S)] or [(0, len(text))]
+    spans, current, position = [], 0, spoken[0][0]
     for word in words:
-        start = text.find(word["word"], position)
-        if start < 0:
+        for k in range(current, min(current + 2, len(spoken))):
+            start = text.find(word["word"], max(position, spoken[k][0]), spoken[k][1])
+            if start >= 0:
+                current, position = k, start + len(word["word"])
+                break
+        else:
             continue
-        end = position = start + len(word["word"])
-        tokens = [i for i, (a, b) in enumerate(offsets) if b > a and a < end and b > start]
+        tokens = [i for i, (a, b) in enumerate(offsets) if b > a and a < position and b > start]
         if tokens:
             spans.append([round(word["start"] * 1000), round(word["end"] * 1000), tokens[0], tokens[-1] + 1])
     return torch.tensor(spans, dtype=torch.int32).reshape(-1, 4)
