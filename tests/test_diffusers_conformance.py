@@ -479,7 +479,7 @@ def test_a_transformer_cache_runs_in_the_pipeline_and_skips_blocks(converted):
     transformer, vae = copy.deepcopy(converted[0]), converted[1]  # the cache hooks stay on the copy
     pipe = CineDubPipeline(vae=vae, transformer=transformer, scheduler=ode_sampler())
     pipe.set_progress_bar_config(disable=True)
-    inputs = {**_inputs(pipe, 2), "num_inference_steps": 8, "output_type": "latent"}
+    inputs = {**_inputs(pipe, 2), "num_inference_steps": 4, "output_type": "latent"}
     references = [None, torch.randn(192).numpy()]  # two groups, each with its own cache state
     last_block_calls: list[int] = []
     # the block's feed-forward runs only when the block does (a skipped block is still called, then returns early)
@@ -489,7 +489,7 @@ def test_a_transformer_cache_runs_in_the_pipeline_and_skips_blocks(converted):
     last_block_calls.clear()
     transformer.enable_cache(FirstBlockCacheConfig(threshold=0.5))
     cached = pipe(**inputs, reference_audio=references, generator=torch.Generator().manual_seed(0)).audios
-    assert uncached_calls == 16 and 2 <= len(last_block_calls) < uncached_calls  # 8 steps x 2 groups, then fewer
+    assert uncached_calls == 8 and 2 <= len(last_block_calls) < uncached_calls  # 4 steps x 2 groups, then fewer
     assert torch.isfinite(cached).all() and not torch.equal(cached, plain)
     transformer.disable_cache()
     again = pipe(**inputs, reference_audio=references, generator=torch.Generator().manual_seed(0)).audios

@@ -31,6 +31,23 @@ def test_quick_learning_benchmark_learns(tmp_path):
     assert sync["holdout"]["windows"] > 0 and sync["chance"]["top1"] == 1 / 9
     assert results["tokenizer"]["longest_transcript_tokens"] <= results["tokenizer"]["transcript_window"]
     assert "| A->L |" in (tmp_path / "results.md").read_text() and (tmp_path / "truth_vs_generated.png").is_file()
+    other = main["v_loss_other_clips"]  # the held-out loss with another clip's reference, transcript, video
+    assert set(other) == {"reference", "transcript", "video"} and all(v > 0 for v in other.values())
+    assert "another clip's reference voice" in (tmp_path / "results.md").read_text()
+
+
+def test_another_clips_condition_replaces_only_that_condition_and_only_where_a_row_has_one():
+    rows = [
+        {"wav_mean": 0, "transcript_embeds": "t0", "clip_embeds": "c0", "sync_embeds": "s0"},
+        {"wav_mean": 1, "clip_embeds": "c1", "sync_embeds": "s1"},  # effects only: no transcript
+        {"wav_mean": 2, "transcript_embeds": "t2", "clip_embeds": "c2", "sync_embeds": "s2"},
+    ]
+    swapped = learning_synth.with_next_clips_condition(rows, "transcript")
+    assert [r.get("transcript_embeds") for r in swapped] == ["t2", None, "t0"]
+    assert [r["wav_mean"] for r in swapped] == [0, 1, 2] and [r["clip_embeds"] for r in swapped] == ["c0", "c1", "c2"]
+    video = learning_synth.with_next_clips_condition(rows, "video")
+    assert [(r["clip_embeds"], r["sync_embeds"]) for r in video] == [("c1", "s1"), ("c2", "s2"), ("c0", "s0")]
+    assert rows[0]["transcript_embeds"] == "t0"  # the caller's rows are not changed
 
 
 def test_learning_benchmark_refuses_to_replace_a_users_folder_before_any_work(tmp_path, capsys):

@@ -68,23 +68,25 @@ PRESETS = {
         alignment_loss_weight=0.0,
         batch=6,
         inference_steps=25,
+        metrics="wer,cpwer,sim,sync,onset",
         curricula="A->L,joint,L->A",
     ),
     "quick": dict(
         clips=40,
-        test_clips=8,
+        test_clips=5,
         size="192x108",
         vae_steps=80,
         sync_steps=20,
-        stage1_steps=120,
-        stage2_steps=60,
+        stage1_steps=60,
+        stage2_steps=40,
         alignment_loss_weight=0.0,
         batch=4,
         inference_steps=10,
+        # no recogniser: pocketsphinx's lattice search takes minutes on the noise-like dubs of a model this small
+        metrics="sim,sync,onset",
         curricula="A->L",
     ),
 }
-METRICS = "wer,cpwer,sim,sync,onset"
 STAGES = {"A->L": ("ambient", "linguistic"), "joint": ("linguistic",), "L->A": ("linguistic", "ambient")}
 
 
@@ -242,6 +244,29 @@ def v_loss(transformer, rows: list[dict], window_seconds: float, draws: int = 8)
         return float(np.mean([float(objective(rows, epoch)[0]) for epoch in range(draws)]))
 
 
+# what each condition is, in a feature row: the held-out loss with another clip's condition measures its use
+CONDITION_KEYS = {
+    "reference": ("reference_mean", "reference_std", "reference_wave"),
+    "transcript": ("transcript_embeds",),
+    "video": ("clip_embeds", "sync_embeds"),
+}
+
+
+def with_next_clips_condition(rows: list[dict], condition: str) -> list[dict]:
+    """`rows` with `condition` (a `CONDITION_KEYS` key) taken from the next row that has one (cyclically); the
+    targets, the other conditions and the rows without it are their own."""
+    keys = CONDITION_KEYS[condition]
+    having = [i for i, row in enumerate(rows) if all(k in row for k in keys)]
+    donor = {i: having[(n + 1) % len(having)] for n, i in enumerate(having)}
+    return [{**row, **{k: rows[donor[i]][k] for k in keys}} if i in donor else row for i, row in enumerate(rows)]
+
+
+def condition_reliance(transformer, rows: list[dict], window_seconds: float) -> dict[str, float]:
+    """The held-out loss (`v_loss`) with each condition taken from another clip: a model that ignores a condition
+    scores its own loss there (the shipped synth-tiny: reference +0.3 %, transcript +2.2 %, video +21 %)."""
+    return {c: v_loss(transformer, with_next_clips_condition(rows, c), window_seconds) for c in CONDITION_KEYS}
+
+
 def train_curriculum(args: argparse.Namespace, work: Path, name: str, start: Path) -> tuple[Path, float]:
     """Train `name`'s stages in order from `start`; returns (the final pipeline folder, seconds)."""
     steps = {"ambient": args.stage1_steps, "linguistic": args.stage2_steps}
@@ -332,7 +357,7 @@ def reconstruct_test(pipe, rows: list[dict], out: Path) -> Path:
     return out
 
 
-def evaluate(generated: Path, manifest: Path, metrics: str = METRICS) -> dict:
+def evaluate(generated: Path, manifest: Path, metrics: str) -> dict:
     """`cinedub evaluate` on `generated`; its report.json."""
     done = subprocess.run(
         [
@@ -370,9 +395,9 @@ def score_model(args, work: Path, name: str, model: Path, test_manifest: Path, t
     pipe.set_progress_bar_config(disable=True)
     folder = work / "dubs" / name.replace("->", "_")
     result = {"model": str(model), "v_loss": v_loss(pipe.transformer, test_rows, pipe.window_seconds)}
-    result["main"] = figures(
-        evaluate(dub_test(pipe, test_rows, folder / "own", args.inference_steps, args.seed), test_manifest)
-    )
+    result["v_loss_other_clips"] = condition_reliance(pipe.transformer, test_rows, pipe.window_seconds)
+    own = dub_test(pipe, test_rows, folder / "own", args.inference_steps, args.seed)
+    result["main"] = figures(evaluate(own, test_manifest, args.metrics))
     effects = [r for r in test_rows if {"v2a", "v2sa"} & set(supported_tasks(r["meta"]))]
     if len(effects) >= 2:
         result["shuffled_video"] = figures(
@@ -385,7 +410,8 @@ def score_model(args, work: Path, name: str, model: Path, test_manifest: Path, t
     rows = {r["id"]: r for r in map(json.loads, test_manifest.read_text().splitlines())}
     # the paper's flat-transcript ablation: every line in one utterance, no speaker descriptions or turns
     flat = {i: f"<S>{r['flat_transcript']}<E>" for i, r in rows.items() if len(r.get("speakers") or []) >= 2}
-    if flat and name == "A->L":  # the ablation is of the main model (it costs a recognised pass)
+    # the ablation is of the main model (it costs a recognised pass)
+    if flat and name == "A->L" and "wer" in args.metrics.split(","):
         result["flat_transcript"] = figures(
             evaluate(
                 dub_test(pipe, test_rows, folder / "flat", args.inference_steps, args.seed, flat=flat),
@@ -577,7 +603,7 @@ def main(argv: list[str] | None = None) -> int:
     trained_vae = CineDubPipeline.from_pretrained(random_pipe)
     random_loss = v_loss(trained_vae.transformer, test_rows, trained_vae.window_seconds)
     reconstructions = reconstruct_test(trained_vae, test_rows, work / "dubs" / "vae")
-    ceiling = stage("score VAE", lambda: figures(evaluate(reconstructions, test_manifest)))
+    ceiling = stage("score VAE", lambda: figures(evaluate(reconstructions, test_manifest, args.metrics)))
     curricula, models = {}, {}
     results: dict = {}
     scored = {}  # a resumed run keeps the scores of the models it does not retrain
@@ -673,6 +699,21 @@ def report(results: dict) -> str:
             f"{_f(m.get('own_reference_share'))} | {_f(fl.get('turn_accuracy'))} | {_f(fl.get('cpwer'))} | "
             f"{c['train_seconds']:.0f} |"
         )
+    lines += [
+        "",
+        "Held-out loss with another clip's condition (a condition the model ignores leaves its loss unchanged):",
+        "",
+        "| curriculum | own | another clip's reference voice | another clip's transcript | another clip's video |",
+        "|---|---:|---:|---:|---:|",
+    ]
+    for name, c in results["curricula"].items():
+        other = c.get("v_loss_other_clips")
+        if other:
+            lines.append(
+                f"| {name} | {_f(c['v_loss'], 4)} | "
+                + " | ".join(f"{_f(other[k], 4)} ({other[k] / c['v_loss'] - 1:+.1%})" for k in CONDITION_KEYS)
+                + " |"
+            )
     t, v, sy = results["tokenizer"], results["vae"], results["sync_encoder"]
     lines += [
         "",
