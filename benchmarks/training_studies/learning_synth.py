@@ -30,12 +30,14 @@ it with `cinedub evaluate` on held-out clips (issue 12's learning benchmark).
    against the true word spans, WER, cpWER, similarity and turn accuracy (the share of true segments whose dub is
    closer to the right speaker's reference). Controls: the videos shuffled between clips (onset F1), and 2-speaker
    clips dubbed from the flat transcript (no descriptions; turn accuracy, cpWER).
-9. The held-out v-objective loss (fixed draws) of the random and the trained transformer.
+9. The held-out v-objective loss (fixed draws) of the random and the trained transformer, and of the trained one with
+   each clip's reference voice, transcript or video taken from another clip (how much it uses each condition).
 
 Writes `WORK/results.json` (after every curriculum) and `WORK/results.md` (the tables). `--ship DIR` writes the A->L
 model there, once it is scored, as a pipeline folder (float32, shards under 5 MB) with its model card. `--quick`
 exits non-zero unless the held-out loss falls by `LOSS_MARGIN` (the onset F1 against the shuffled control is
-reported: the model does not learn effect timing at this budget).
+reported: the model does not learn effect timing at this budget); it scores without the recogniser (`--metrics`: no
+WER, no flat-transcript control).
 """
 
 from __future__ import annotations
