@@ -31,6 +31,7 @@ from safetensors import safe_open
 
 from .models.transformers.conditioning_cinedub import CineDubConditions
 from .models.transformers.transformer_cinedub import CineDubAttnProcessor, CineDubTransformer1DModel
+from .transcript import END, START
 
 TASKS = ("v2a", "v2s", "v2sa")
 CONDITION_GROUPS = ("audio", "transcript", "sync", "reference")  # what `--condition_dropout_prob` drops, per row
@@ -381,7 +382,8 @@ def word_token_spans(text: str, words: Sequence[dict], tokenizer, max_length: in
     description), in the current span or the next. Words not found, or truncated away, are left out.
     """
     offsets = _token_offsets(tokenizer, text, max_length)
-    spoken = [(m.start(1), m.end(1)) for m in re.finditer(r"<S>(.*?)<E>", text, flags=re.S)] or [(0, len(text))]
+    utterance = re.compile(f"{re.escape(START)}(.*?){re.escape(END)}", flags=re.S)
+    spoken = [(m.start(1), m.end(1)) for m in utterance.finditer(text)] or [(0, len(text))]
     spans, current, position = [], 0, spoken[0][0]
     for word in words:
         for k in range(current, min(current + 2, len(spoken))):
