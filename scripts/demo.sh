@@ -11,7 +11,7 @@ FIXTURES=tests/fixtures/official_tiny
 OUT=demo-output
 
 cinedub synth --out "$OUT/synth" --clips 1 --seed 2027 --duration 7-9 --speakers 2 --tasks v2sa --test-fraction 1 \
-    --overwrite
+    --version 2 --overwrite  # the corpus version synth-tiny was trained on
 ROW="$OUT/synth/manifest.jsonl"
 field() { python -c "import json, sys; r = json.loads(open('$ROW').readline()); print($1)"; }
 cinedub dub "$OUT/synth/synth_00000/clip.mp4" --model synth-tiny --steps 50 \

@@ -76,7 +76,7 @@ def test_cinedub_synth_writes_a_corpus_and_refuses_to_overwrite(tmp_path):
     rows = [json.loads(line) for line in (tmp_path / "corpus" / "manifest.jsonl").read_text().splitlines()]
     assert len(rows) == 2 and all(r["task"] == "v2s" and len(r["speakers"]) == 2 for r in rows)
     assert all(r["duration"] == 3.0 and r["text_prompt"] == "clean speech" for r in rows)
-    assert "(corpus version 2)" in ok.stdout and all(r["corpus_version"] == 2 for r in rows)
+    assert "(corpus version 3)" in ok.stdout and all(r["corpus_version"] == 3 for r in rows)
     again = subprocess.run(args, capture_output=True, text=True)
     assert again.returncode == 1 and "pass --overwrite" in again.stderr
     bad = subprocess.run(args[:10] + ["--speakers", "4"], capture_output=True, text=True)

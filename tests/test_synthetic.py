@@ -2,6 +2,7 @@
 
 import filecmp
 import json
+import re
 from pathlib import Path
 
 import av
@@ -10,8 +11,9 @@ import pytest
 import soundfile as sf
 
 from cinedub_diffusers.synthetic import CORPUS_VERSION, SynthOptions, generate_clip, generate_corpus
+from cinedub_diffusers.synthetic.corpus import CASTS, TURN_JITTER_PITCH, TURN_JITTER_WPM
 from cinedub_diffusers.synthetic.render import MOUTH_RGB, PROPS_TOP, VOWEL_STARTS
-from cinedub_diffusers.synthetic.speech import SAMPLE_RATE, Espeak
+from cinedub_diffusers.synthetic.speech import ALL_VOICES, SAMPLE_RATE, VOICES, Espeak
 from cinedub_diffusers.transcript import BundledTranscript
 from cinedub_diffusers.validation import validate_request
 from cinedub_diffusers.video_processor import resize_for_clip, synchformer_pixel_values
@@ -46,7 +48,7 @@ def test_manifest_rows_are_valid_released_requests(corpus):
     out, rows = corpus
     assert {r["task"] for r in rows} <= {"v2s", "v2a", "v2sa"}
     for row in rows:
-        assert row["corpus_version"] == CORPUS_VERSION == 2
+        assert row["corpus_version"] == CORPUS_VERSION == 3
         assert validate_request(row, row["task"]) == row["task"] == validate_request(row)
         assert (out / row["video_path"]).is_file()
         if row["task"] == "v2a":
@@ -57,9 +59,11 @@ def test_manifest_rows_are_valid_released_requests(corpus):
         assert transcript.flat() == row["flat_transcript"]
         starts = [s["start"] for s in row["segments"]]
         assert starts == sorted(starts)  # chronological
-        for speaker in row["speakers"]:  # descriptions identify each character by appearance and voice
+        for speaker in row["speakers"]:  # descriptions identify each character by appearance, a voice by gender
             described = [s["description"] for s in row["segments"] if s["speaker"] == speaker["id"]]
             assert described and all(speaker["color"] in d and speaker["voice_description"] in d for d in described)
+            assert speaker["voice_description"] == f"a {ALL_VOICES[speaker['voice']].gender}"
+            assert not any(v.description in row["trans_cap"] for v in ALL_VOICES.values())
             assert speaker["text"] == " ".join(s["text"] for s in row["segments"] if s["speaker"] == speaker["id"])
         refs = row["ref_wav"] if isinstance(row["ref_wav"], list) else [row["ref_wav"]]
         assert refs == [s["ref_wav"] for s in row["speakers"]]
@@ -232,7 +236,7 @@ def test_effect_onsets_in_sfx_wav_match_within_one_frame(corpus):
     for row in _rows(corpus, "a"):
         sfx, _ = sf.read(out / row["sfx_wav"], dtype="float32")
         envelope = np.abs(sfx[: len(sfx) // hop * hop]).reshape(-1, hop).max(axis=1)
-        threshold = 0.25 * envelope.max()
+        threshold = 0.1 * envelope.max()  # a lamp's beep may peak at a quarter of a drum's hit
         rising = np.flatnonzero((envelope[1:] > threshold) & (envelope[:-1] <= threshold)) + 1
         detected = rising * hop / SAMPLE_RATE
         for effect in row["effects"]:
@@ -280,12 +284,53 @@ def test_clear_errors():
 
 
 def test_voices_option_casts_only_the_named_voices(tmp_path):
-    """`SynthOptions(voices=...)` (`cinedub synth --voices`): a corpus of a voice the default cast lacks, with its
-    description in the transcript; the default cast draws exactly as before (the v2 bytes, checked by hand)."""
-    options = SynthOptions(voices=("en+grandma",), speakers=(1, 1), tasks=("v2s",), duration=(2.0, 3.0))
-    rows = [json.loads(line) for line in generate_corpus(tmp_path, 2, options=options, workers=1).open()]
-    assert {s["voice"] for r in rows for s in r["speakers"]} == {"en+grandma"}
-    assert all("an elderly woman with a shaky voice" in r["trans_cap"] for r in rows)
+    """`SynthOptions(voices=...)` (`cinedub synth --voices`): a corpus of a voice the default cast lacks; version 2
+    names it in the transcript by its description, version 3 by its gender."""
+    for version, said in ((2, "an elderly woman with a shaky voice"), (3, ", a woman, ")):
+        options = SynthOptions(
+            voices=("en+grandma",), speakers=(1, 1), tasks=("v2s",), duration=(2.0, 3.0), version=version
+        )
+        out = tmp_path / str(version)
+        rows = [json.loads(line) for line in generate_corpus(out, 2, options=options, workers=1).open()]
+        assert {s["voice"] for r in rows for s in r["speakers"]} == {"en+grandma"}
+        assert all(said in r["trans_cap"] and r["corpus_version"] == version for r in rows)
+
+
+def test_each_character_speaks_at_its_own_pitch_and_rate_and_so_does_its_reference(corpus):
+    """Version 3: a line's rate and pitch lie within the jitter of its speaker's, and the reference voice is that
+    voice saying its first sentence at the speaker's rate and pitch (re-synthesised here and compared)."""
+    out, rows = corpus
+    speakers = [(row, s) for row in _rows(corpus, "v2s") for s in row["speakers"]]
+    assert len({(s["voice_rate_wpm"], s["voice_pitch"]) for _, s in speakers}) == len(speakers) >= 4
+    assert {s["voice"] for _, s in speakers} <= set(CASTS[3])
+    for row, speaker in speakers:
+        lines = [s for s in row["segments"] if s["speaker"] == speaker["id"]]
+        assert all(abs(s["rate_wpm"] - speaker["voice_rate_wpm"]) <= TURN_JITTER_WPM for s in lines)
+        assert all(abs(s["pitch"] - speaker["voice_pitch"]) <= TURN_JITTER_PITCH for s in lines)
+        reference, rate = sf.read(out / speaker["ref_wav"], dtype="float32")
+        first = re.split(r"(?<=[.?!])\s+", speaker["ref_text"])[0]
+        spoken = Espeak().synthesize(first, speaker["voice"], speaker["voice_rate_wpm"], speaker["voice_pitch"]).audio
+        head = reference[: min(len(spoken), len(reference))]
+        gain = float(np.dot(head, spoken[: len(head)]) / np.dot(spoken[: len(head)], spoken[: len(head)]))
+        assert rate == SAMPLE_RATE and gain > 0
+        assert np.abs(head - gain * spoken[: len(head)]).max() < 1e-3  # the same samples, up to the peak gain
+        default = Espeak().synthesize(first, speaker["voice"]).audio[: len(head)]
+        assert np.abs(head[: len(default)] - gain * default).max() > 0.05  # and not espeak-ng's default voice
+
+
+def test_version_2_names_each_of_its_five_voices_and_speaks_references_at_the_default(tmp_path):
+    """The corpus the bundled synth-tiny was trained on stays drawable: five voices, each named by its description,
+    each reference at espeak-ng's default rate and pitch."""
+    options = SynthOptions(speakers=(2, 3), tasks=("v2s",), duration=(6.0, 8.0), version=2)
+    rows = [json.loads(line) for line in generate_corpus(tmp_path / "v2", 3, seed=1, options=options).open()]
+    for row in rows:
+        assert row["corpus_version"] == 2
+        for speaker in row["speakers"]:
+            assert speaker["voice"] in VOICES and speaker["voice_description"] == VOICES[speaker["voice"]].description
+            assert speaker["voice_description"] in row["trans_cap"]
+            assert (speaker["voice_rate_wpm"], speaker["voice_pitch"]) == (165, 50)
+    with pytest.raises(ValueError, match="--version must be one of 2, 3, got 1"):
+        SynthOptions(version=1)
 
 
 def test_missing_espeak_says_how_to_install(monkeypatch):

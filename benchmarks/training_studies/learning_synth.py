@@ -7,7 +7,8 @@ it with `cinedub evaluate` on held-out clips (issue 12's learning benchmark).
     python -m benchmarks.training_studies.learning_synth --work runs/synth \\
         --ship src/cinedub_diffusers/pretrained/synth-tiny
 
-1. `cinedub synth`: one corpus, split by clip into train and test; the splits share no sentence (checked).
+1. `cinedub synth`: one corpus (`--corpus_version`: 3, or 2 as the bundled synth-tiny was trained), split by clip
+   into train and test; the splits share no sentence (checked).
 2. A BPE tokenizer (`tokenizers`) trained on the grammar, the descriptions and the training captions, for both text
    encoders: a whole 3-speaker transcript fits the 196-token window (the longest count is reported).
 3. The synth-tiny pipeline (`synth_tiny_pipeline`): every component random; three encoders (T5Gemma, flan-T5, CLIP)
@@ -72,6 +73,7 @@ PRESETS = {
         inference_steps=25,
         metrics="wer,cpwer,sim,sync,onset",
         curricula="A->L,joint,L->A",
+        corpus_version=3,
     ),
     "quick": dict(
         clips=40,
@@ -87,6 +89,7 @@ PRESETS = {
         # no recogniser: pocketsphinx's lattice search takes minutes on the noise-like dubs of a model this small
         metrics="sim,sync,onset",
         curricula="A->L",
+        corpus_version=3,
     ),
 }
 STAGES = {"A->L": ("ambient", "linguistic"), "joint": ("linguistic",), "L->A": ("linguistic", "ambient")}
@@ -160,13 +163,19 @@ def make_corpus(args: argparse.Namespace, work: Path) -> tuple[Path, Path, dict]
     from cinedub_diffusers.synthetic import SynthOptions, generate_corpus
 
     width, height = (int(x) for x in args.size.split("x"))
-    options = SynthOptions(size=(width, height), test_fraction=0.25)
+    options = SynthOptions(size=(width, height), test_fraction=0.25, version=args.corpus_version)
     manifest = work / "synth" / "manifest.jsonl"
     if not (args.resume and manifest.is_file()):
         manifest = generate_corpus(
             work / "synth", clips=args.clips, seed=args.seed, options=options, workers=2, overwrite=True
         )
     rows = [json.loads(line) for line in manifest.read_text().splitlines() if line.strip()]
+    found = rows[0].get("corpus_version", 1)
+    if found != args.corpus_version:
+        raise ValueError(
+            f"--resume: {manifest} holds corpus version {found}, not --corpus_version {args.corpus_version}: pass "
+            f"--corpus_version {found} to go on with it, or use a new --work"
+        )
     train = [r for r in rows if r["split"] == "train"]
     test = [r for r in rows if r["split"] == "test"][: args.test_clips]
     shared = set().union(*map(sentences, train)) & set().union(*map(sentences, test))
@@ -177,7 +186,7 @@ def make_corpus(args: argparse.Namespace, work: Path) -> tuple[Path, Path, dict]
         paths.append(manifest.parent / f"{name}.jsonl")
         paths[-1].write_text("".join(json.dumps(r) + "\n" for r in part))
     facts = {
-        "corpus_version": train[0].get("corpus_version", 1),  # the drawing (synthetic.CORPUS_VERSION) it was made with
+        "corpus_version": found,  # the version (synthetic.CORPUS_VERSION) it was drawn with
         "train_clips": len(train),
         "test_clips": len(test),
         "shared_sentences": 0,
@@ -191,7 +200,8 @@ def make_pipeline(args: argparse.Namespace, work: Path, train_manifest: Path) ->
     from cinedub_diffusers.synthetic.tokenizer import train_synth_tokenizer
 
     train = [json.loads(line) for line in train_manifest.read_text().splitlines() if line.strip()]
-    tokenizer = train_synth_tokenizer([r["trans_cap"] for r in train] + [r["text_prompt"] for r in train])
+    texts = [r["trans_cap"] for r in train] + [r["text_prompt"] for r in train]
+    tokenizer = train_synth_tokenizer(texts, version=args.corpus_version)
     rows = train + [json.loads(line) for line in (train_manifest.parent / "test.jsonl").read_text().splitlines()]
     counts = {r["id"]: len(tokenizer(r["trans_cap"]).input_ids) for r in rows}
     longest = max(counts, key=counts.get)

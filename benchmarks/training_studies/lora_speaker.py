@@ -74,6 +74,7 @@ PRESETS = {
     ),
 }
 METRICS = "sim,sync,onset"
+BASE_CORPUS_VERSION = 2  # the corpus version the bundled synth-tiny was trained on: its prompts' descriptions
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -104,7 +105,9 @@ def make_corpora(args: argparse.Namespace, work: Path) -> tuple[Path, dict[str, 
         raise ValueError(f"--voice must be a voice the default corpus never casts, one of {', '.join(UNHEARD_VOICES)}")
     width, height = (int(x) for x in args.size.split("x"))
     lo, hi = (float(x) for x in args.duration.split("-"))
-    common = dict(duration=(lo, hi), size=(width, height), speakers=(1, 1), tasks=("v2s", "v2sa"))
+    common = dict(
+        duration=(lo, hi), size=(width, height), speakers=(1, 1), tasks=("v2s", "v2sa"), version=BASE_CORPUS_VERSION
+    )
     voice = generate_corpus(
         work / "voice",
         args.clips,

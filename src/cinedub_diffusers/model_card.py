@@ -545,7 +545,11 @@ def synth_tiny_model_card(results: dict) -> str:
         tags=["cinedub-synth", "synthetic-data", "from-scratch"],
         datasets=["cinedub-synth"],
         training=[
-            ("command", "`python -m benchmarks.training_studies.learning_synth --ship DIR`"),
+            (
+                "command",
+                "`python -m benchmarks.training_studies.learning_synth --corpus_version "
+                f"{results['corpus'].get('corpus_version', 1)} --ship DIR`",
+            ),
             (
                 "time on 2 CPU cores",
                 f"VAE {minutes['vae']:.0f} min, "

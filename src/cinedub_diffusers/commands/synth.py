@@ -38,8 +38,16 @@ def register(commands) -> None:
     parser.add_argument(
         "--voices",
         default=None,
-        help="comma-separated espeak-ng voices to cast from (default: the five synth-tiny was trained on: en-us, "
-        "en+f3, en-us+m3, en-gb-x-rp, en-us+f4); en+grandma and en+klatt are voices it never heard",
+        help="comma-separated espeak-ng voices to cast from (default: the --version's cast: version 3's ten, "
+        "version 2's five that synth-tiny was trained on: en-us, en+f3, en-us+m3, en-gb-x-rp, en-us+f4); "
+        "en+grandma and en+klatt are voices no default cast has",
+    )
+    parser.add_argument(
+        "--version",
+        type=int,
+        default=None,
+        help="the corpus version to draw (default: the newest, 3: ten voices, each character with its own pitch and "
+        "rate, described by gender; 2: five voices, each named by its description, as synth-tiny was trained on)",
     )
     parser.add_argument("--fps", type=int, default=25, help="video frame rate")
     parser.add_argument("--size", default="384x216", help="frame size WxH (even numbers)")
@@ -91,7 +99,8 @@ def run(args: argparse.Namespace) -> int:
             test_fraction=args.test_fraction,
             speech_to_effects_db=_range(args.speech_to_effects_db, "speech-to-effects-db"),
             tasks=tuple(t.strip() for t in args.tasks.split(",") if t.strip()),
-            **({"voices": tuple(v.strip() for v in args.voices.split(",") if v.strip())} if args.voices else {}),
+            voices=tuple(v.strip() for v in args.voices.split(",") if v.strip()) if args.voices else None,
+            version=CORPUS_VERSION if args.version is None else args.version,
         )
         from pathlib import Path
 
@@ -115,5 +124,5 @@ def run(args: argparse.Namespace) -> int:
         print(f"error: {error}", file=sys.stderr)
         return 1
     elapsed = time.perf_counter() - start
-    print(f"wrote {args.clips} clips (corpus version {CORPUS_VERSION}) and {manifest} in {elapsed:.1f} s")
+    print(f"wrote {args.clips} clips (corpus version {options.version}) and {manifest} in {elapsed:.1f} s")
     return 0

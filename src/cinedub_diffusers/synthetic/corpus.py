@@ -34,7 +34,7 @@ from .render import (
     mouth_box,
     mouth_openness,
 )
-from .speech import ALL_VOICES, SAMPLE_RATE, VOICES, Espeak, draw_sentence
+from .speech import ALL_VOICES, MORE_VOICES, SAMPLE_RATE, VOICES, Espeak, draw_sentence
 
 TASKS = ("v2s", "v2a", "v2sa")
 POSITIONS = {
@@ -43,10 +43,17 @@ POSITIONS = {
     3: ("on the left", "in the middle", "on the right"),
 }
 REFERENCE_SECONDS = 3.0
-# The drawing's version, in every manifest row: 1 drew the props in a thin floor band (PROPS_TOP 0.78) too small for
-# the towers to see; 2 draws larger props and mouths, with each event visible at the Synchformer's 96 px. The same
-# seed draws different frames (and mouth boxes) under different versions; its sounds, words and onsets are the same.
-CORPUS_VERSION = 2
+# The corpus's version, in every manifest row: 1 drew the props in a thin floor band (PROPS_TOP 0.78) too small for
+# the towers to see; 2 draws larger props and mouths, with each event visible at the Synchformer's 96 px (the same
+# seed's sounds, words and onsets as 1); 3 casts ten voices (`CASTS`), gives each character its own pitch and rate
+# (its reference voice speaks at them, its lines near them) and describes a voice by gender and speaking rate only,
+# so that only the reference voice tells which voice speaks (in 2 a description named one of five voices, each at
+# one pitch: the reference added nothing). Version 2 stays available (`SynthOptions(version=2)`): the bundled
+# synth-tiny was trained on it. Version 1 is not.
+CORPUS_VERSION = 3
+CASTS = {2: tuple(VOICES), 3: (*VOICES, *MORE_VOICES)}
+PERSONA_RATE_WPM, PERSONA_PITCH = (140, 196), (30, 72)  # version 3: a character's own rate and pitch (half-open)
+TURN_JITTER_WPM, TURN_JITTER_PITCH = 8, 3  # version 3: a line's rate and pitch within this of its speaker's
 _ESPEAK: Espeak | None = None
 
 
@@ -71,9 +78,17 @@ class SynthOptions:
     test_fraction: float = 0.2
     speech_to_effects_db: tuple[float, float] = (0.0, 12.0)
     tasks: tuple[str, ...] = field(default=TASKS)
-    voices: tuple[str, ...] = field(default=tuple(VOICES))  # the cast to draw from (speech.ALL_VOICES)
+    voices: tuple[str, ...] | None = None  # the cast to draw from (speech.ALL_VOICES); None: the version's `CASTS`
+    version: int = CORPUS_VERSION  # the corpus version to draw (`CORPUS_VERSION`'s comment): 2 or 3
 
     def __post_init__(self):
+        if self.version not in CASTS:
+            raise ValueError(
+                f"--version must be one of {', '.join(map(str, CASTS))}, got {self.version} (version 1 is not drawn "
+                "any more)"
+            )
+        if self.voices is None:
+            object.__setattr__(self, "voices", CASTS[self.version])
         lo, hi = self.speakers
         if not 1 <= lo <= hi <= 3:
             raise ValueError(f"--speakers must be within 1-3, got {lo}-{hi}")
@@ -105,6 +120,8 @@ class Character:
     shape: str
     voice: str
     position: str
+    rate: int = 165  # words per minute of its reference voice (version 3: its own; version 2: espeak-ng's default)
+    pitch: int = 50  # the same for pitch (0-100)
 
     @property
     def speaker_id(self) -> str:
@@ -115,16 +132,22 @@ class Character:
         return f"the {self.color} {self.shape} character {self.position}"
 
 
-def _describe(character: Character, rate: int, pitch: int) -> str:
-    """The segment description: who (appearance and voice) and how (rate and pitch)."""
+def voice_description(voice: str, version: int = CORPUS_VERSION) -> str:
+    """What a transcript says of a voice: version 2 names it ("a woman with a bright voice"), version 3 its gender."""
+    return ALL_VOICES[voice].description if version == 2 else f"a {ALL_VOICES[voice].gender}"
+
+
+def _describe(character: Character, rate: int, pitch: int, version: int = CORPUS_VERSION) -> str:
+    """The segment description: who (appearance and voice) and how (rate; version 2 also pitch)."""
     manner = "speaks quickly" if rate > 182 else "speaks slowly" if rate < 152 else "says"
-    manner += " in a high voice" if pitch > 60 else " in a low voice" if pitch < 38 else ""
+    if version == 2:
+        manner += " in a high voice" if pitch > 60 else " in a low voice" if pitch < 38 else ""
     who = character.appearance[0].upper() + character.appearance[1:]
-    return f"{who}, {ALL_VOICES[character.voice].description}, {manner}:"
+    return f"{who}, {voice_description(character.voice, version)}, {manner}:"
 
 
 def _schedule_speech(
-    rng, characters: list[Character], duration: float, split: str, short: bool = False
+    rng, characters: list[Character], duration: float, split: str, short: bool = False, version: int = CORPUS_VERSION
 ) -> list[dict] | None:
     """Turns in chronological order, every character speaking at least once; None when they do not fit."""
     espeak, turns, used = _espeak(), [], set()
@@ -136,7 +159,11 @@ def _schedule_speech(
         else:
             choices = [c for c in range(len(characters)) if len(characters) == 1 or c != turns[-1]["character"]]
             who = int(rng.choice(choices))
-        rate, pitch = int(rng.integers(140, 196)), int(rng.integers(30, 72))
+        if version == 2:
+            rate, pitch = int(rng.integers(140, 196)), int(rng.integers(30, 72))
+        else:
+            rate = characters[who].rate + int(rng.integers(-TURN_JITTER_WPM, TURN_JITTER_WPM + 1))
+            pitch = characters[who].pitch + int(rng.integers(-TURN_JITTER_PITCH, TURN_JITTER_PITCH + 1))
         text = draw_sentence(rng, split, exclude=used, short=short and len(turns) < len(characters))
         utterance = espeak.synthesize(text, characters[who].voice, rate=rate, pitch=pitch)
         if t + utterance.duration > duration - 0.1:
@@ -201,12 +228,14 @@ def _mix(rng, speech: np.ndarray, sfx: np.ndarray, db_range: tuple[float, float]
 
 
 def _reference(rng, character: Character, split: str, exclude: set[str]) -> tuple[np.ndarray, list[str]]:
-    """3 s of the same voice saying other sentences (joined by 0.2 s pauses), peak-normalised."""
+    """3 s of the same voice at the character's rate and pitch saying other sentences (joined by 0.2 s pauses),
+    peak-normalised."""
     pieces, texts = [], []
     while sum(len(p) for p in pieces) < REFERENCE_SECONDS * SAMPLE_RATE:
         text = draw_sentence(rng, split, exclude=exclude | set(texts))
         texts.append(text)
-        pieces += [_espeak().synthesize(text, character.voice).audio, np.zeros(int(0.2 * SAMPLE_RATE), np.float32)]
+        spoken = _espeak().synthesize(text, character.voice, rate=character.rate, pitch=character.pitch)
+        pieces += [spoken.audio, np.zeros(int(0.2 * SAMPLE_RATE), np.float32)]
     audio = np.concatenate(pieces)[: int(REFERENCE_SECONDS * SAMPLE_RATE)]
     return (0.9 * audio / max(float(np.abs(audio).max()), 1e-9)).astype(np.float32), texts
 
@@ -292,7 +321,10 @@ def generate_clip(index: int, seed: int, options: SynthOptions, out_dir: Path) -
                 characters = [
                     Character(i, str(colors[i]), str(shapes[i]), str(voices[i]), POSITIONS[k][i]) for i in range(k)
                 ]
-                turns = _schedule_speech(rng, characters, duration, split, short=attempt >= 2)
+                if options.version >= 3:
+                    for c in characters:
+                        c.rate, c.pitch = int(rng.integers(*PERSONA_RATE_WPM)), int(rng.integers(*PERSONA_PITCH))
+                turns = _schedule_speech(rng, characters, duration, split, short=attempt >= 2, version=options.version)
                 if turns is not None:
                     break
             if turns is not None:
@@ -348,7 +380,9 @@ def generate_clip(index: int, seed: int, options: SynthOptions, out_dir: Path) -
                 "shape": c.shape,
                 "position": c.position,
                 "voice": c.voice,
-                "voice_description": ALL_VOICES[c.voice].description,
+                "voice_description": voice_description(c.voice, options.version),
+                "voice_rate_wpm": c.rate,
+                "voice_pitch": c.pitch,
                 "ref_wav": rel + f"ref_{c.speaker_id}.wav",
                 "ref_text": " ".join(ref_texts),
                 "text": " ".join(t["utterance"].text for t in turns if t["character"] == c.index),
@@ -364,7 +398,7 @@ def generate_clip(index: int, seed: int, options: SynthOptions, out_dir: Path) -
         segments.append(
             {
                 "speaker": c.speaker_id,
-                "description": _describe(c, turn["rate"], turn["pitch"]),
+                "description": _describe(c, turn["rate"], turn["pitch"], options.version),
                 "text": u.text,
                 "start": ms(t0),
                 "end": ms(t0 + u.duration),
@@ -423,7 +457,7 @@ def generate_clip(index: int, seed: int, options: SynthOptions, out_dir: Path) -
         speech_to_effects_db=None if ratio_db is None else round(ratio_db, 2),
         shots=shot_rows,
         props_top=PROPS_TOP,
-        corpus_version=CORPUS_VERSION,
+        corpus_version=options.version,
     )
     return row
 

@@ -42,7 +42,17 @@ VOICES = {
         Voice("en-gb-x-rp", "man", "a British man with a crisp accent"),
         Voice("en-us+f4", "woman", "an American woman with a soft voice"),
     )
-}  # the corpus's default cast (what the bundled synth-tiny was trained on)
+}  # corpus version 2's cast (what the bundled synth-tiny was trained on)
+MORE_VOICES = {
+    v.name: v
+    for v in (
+        Voice("en+m2", "man", "a man with a deep, calm voice"),
+        Voice("en+m6", "man", "a man with a nasal voice"),
+        Voice("en+f2", "woman", "a woman with a clear voice"),
+        Voice("en+f5", "woman", "a woman with a breathy voice"),
+        Voice("en+anika", "woman", "a woman with a warm voice"),
+    )
+}  # corpus version 3 adds these (intelligible to pocketsphinx, distinct to Resemblyzer): 5 men, 5 women in all
 UNHEARD_VOICES = {
     v.name: v
     for v in (
@@ -50,7 +60,7 @@ UNHEARD_VOICES = {
         Voice("en+klatt", "man", "a man with a buzzing, synthetic voice"),
     )
 }  # voices no default corpus uses: a speaker the bundled synth-tiny never heard (the LoRA benchmark's)
-ALL_VOICES = {**VOICES, **UNHEARD_VOICES}
+ALL_VOICES = {**VOICES, **MORE_VOICES, **UNHEARD_VOICES}
 
 
 @dataclass(frozen=True)

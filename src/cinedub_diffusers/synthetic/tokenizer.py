@@ -13,26 +13,28 @@ from collections.abc import Iterable
 SPECIAL_TOKENS = ["<pad>", "</s>", "<unk>", "<S>", "<E>"]
 
 
-def grammar_texts() -> list[str]:
+def grammar_texts(version: int | None = None) -> list[str]:
     """Every sentence piece the CineDub-Synth grammar can say (both splits: the grammar is the vocabulary), and every
-    speaker description it writes (each appearance, voice and manner)."""
-    from .corpus import POSITIONS, Character, _describe
+    speaker description corpus `version` (default: the current) writes (each appearance, voice and manner)."""
+    from .corpus import CASTS, CORPUS_VERSION, POSITIONS, Character, _describe
     from .render import COLORS, SHAPES
-    from .speech import CONVERSATION, GRID, VOICES
+    from .speech import CONVERSATION, GRID
+
+    version = version or CORPUS_VERSION
 
     positions = sorted({p for group in POSITIONS.values() for p in group})
     manners = [(rate, pitch) for rate in (140, 170, 190) for pitch in (30, 50, 70)]
     descriptions = [
-        _describe(Character(0, color, shape, voice, position), *manners[(i + j) % len(manners)])
+        _describe(Character(0, color, shape, voice, position), *manners[(i + j) % len(manners)], version)
         for i, (color, shape) in enumerate((c, s) for c in COLORS for s in SHAPES)
-        for j, (voice, position) in enumerate((v, p) for v in VOICES for p in positions)
+        for j, (voice, position) in enumerate((v, p) for v in CASTS[version] for p in positions)
     ]
     return [*CONVERSATION, " ".join(w for words in GRID.values() for w in words), *descriptions]
 
 
-def train_synth_tokenizer(texts: Iterable[str], vocab_size: int = 1024):
+def train_synth_tokenizer(texts: Iterable[str], vocab_size: int = 1024, version: int | None = None):
     """A `PreTrainedTokenizerFast` (BPE, whitespace and punctuation pre-splitting, `</s>` appended as T5 does) trained
-    on `texts` plus the grammar; pad `<pad>`, unknown `<unk>`."""
+    on `texts` plus the grammar of corpus `version` (default: the current); pad `<pad>`, unknown `<unk>`."""
     from tokenizers import Tokenizer, decoders, models, pre_tokenizers, processors, trainers
     from transformers import PreTrainedTokenizerFast
 
@@ -40,7 +42,7 @@ def train_synth_tokenizer(texts: Iterable[str], vocab_size: int = 1024):
     tokenizer.pre_tokenizer = pre_tokenizers.Metaspace()
     tokenizer.decoder = decoders.Metaspace()
     trainer = trainers.BpeTrainer(vocab_size=vocab_size, special_tokens=SPECIAL_TOKENS, show_progress=False)
-    tokenizer.train_from_iterator([*grammar_texts(), *texts], trainer=trainer)
+    tokenizer.train_from_iterator([*grammar_texts(version), *texts], trainer=trainer)
     eos = tokenizer.token_to_id("</s>")
     tokenizer.post_processor = processors.TemplateProcessing(single="$A </s>", special_tokens=[("</s>", eos)])
     return PreTrainedTokenizerFast(
