@@ -21,9 +21,10 @@ from cinedub_diffusers.evaluation.speaker import load_speaker_encoder
 from cinedub_diffusers.synthetic import SynthOptions, generate_corpus
 from cinedub_diffusers.synthetic.speech import SAMPLE_RATE, VOICES, Espeak
 
-# seed 12: three dialogues of a woman and a man, one of them with effects (v2sa): a fixed, reproducible corpus
+# seed 12, corpus version 2: three dialogues of a woman and a man, one of them with effects (v2sa): a fixed,
+# reproducible corpus of the five voices (`VOICES`) the margins below were measured on
 SEED, CLIPS = 12, 3
-OPTIONS = SynthOptions(speakers=(2, 2), duration=(4.5, 6.0), tasks=("v2s", "v2sa"))
+OPTIONS = SynthOptions(speakers=(2, 2), duration=(4.5, 6.0), tasks=("v2s", "v2sa"), version=2)
 FIGURES: dict[str, dict] = {}
 
 

@@ -12,6 +12,7 @@ from huggingface_hub import ModelCard
 
 from cinedub_diffusers.evaluation.audio import load_audio
 from cinedub_diffusers.synthetic import SynthOptions, generate_corpus
+from cinedub_diffusers.synthetic.corpus import SYNTH_TINY_CORPUS_VERSION
 from cinedub_diffusers.validation import DEFAULT_MODEL, resolve_model
 
 FOLDER = Path(resolve_model("synth-tiny"))
@@ -30,8 +31,16 @@ COMPONENTS = {
 
 @pytest.fixture(scope="module")
 def held_out_clip(tmp_path_factory) -> tuple[Path, dict]:
-    """A 5 s two-speaker clip with effects whose sentences come from the test split."""
-    options = SynthOptions(speakers=(2, 2), duration=(5.0, 5.0), tasks=("v2sa",), size=(128, 72), test_fraction=1.0)
+    """A 5 s two-speaker clip with effects whose sentences come from the test split, of the corpus version synth-tiny
+    was trained on."""
+    options = SynthOptions(
+        speakers=(2, 2),
+        duration=(5.0, 5.0),
+        tasks=("v2sa",),
+        size=(128, 72),
+        test_fraction=1.0,
+        version=SYNTH_TINY_CORPUS_VERSION,
+    )
     manifest = generate_corpus(tmp_path_factory.mktemp("held") / "synth", 1, seed=2027, options=options, workers=1)
     return manifest.parent, json.loads(manifest.read_text().splitlines()[0])
 

@@ -8,7 +8,8 @@ heard, without losing sync? (issue 24's LoRA proof)
 
 1. Two CineDub-Synth corpora (`cinedub synth`): `--clips` one-speaker clips (speech, and speech with effects) of
    `--voice`, one of `UNHEARD_VOICES` (espeak-ng voices no default corpus casts: the bundled synth-tiny never heard
-   them), split by sentence; and `--prior_clips` clips of the default cast (what the base was trained on).
+   them), split by sentence; and `--prior_clips` clips of the default cast (what the base was trained on); both at
+   the corpus version synth-tiny was trained on (`synthetic.corpus.SYNTH_TINY_CORPUS_VERSION`).
 2. Features of both (`precompute_features.py`, the base's encoders).
 3. The LoRA: `train_lora.py` on `--lora_clips` training clips of the voice (rank `--rank`), the default cast's clips
    as the prior against forgetting.
@@ -74,7 +75,6 @@ PRESETS = {
     ),
 }
 METRICS = "sim,sync,onset"
-BASE_CORPUS_VERSION = 2  # the corpus version the bundled synth-tiny was trained on: its prompts' descriptions
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -99,6 +99,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 def make_corpora(args: argparse.Namespace, work: Path) -> tuple[Path, dict[str, list[dict]]]:
     """The voice's corpus and the default cast's; returns the voice corpus's folder and the rows by role."""
     from cinedub_diffusers.synthetic import SynthOptions, generate_corpus
+    from cinedub_diffusers.synthetic.corpus import SYNTH_TINY_CORPUS_VERSION
     from cinedub_diffusers.synthetic.speech import UNHEARD_VOICES
 
     if args.voice not in UNHEARD_VOICES:
@@ -106,7 +107,11 @@ def make_corpora(args: argparse.Namespace, work: Path) -> tuple[Path, dict[str, 
     width, height = (int(x) for x in args.size.split("x"))
     lo, hi = (float(x) for x in args.duration.split("-"))
     common = dict(
-        duration=(lo, hi), size=(width, height), speakers=(1, 1), tasks=("v2s", "v2sa"), version=BASE_CORPUS_VERSION
+        duration=(lo, hi),
+        size=(width, height),
+        speakers=(1, 1),
+        tasks=("v2s", "v2sa"),
+        version=SYNTH_TINY_CORPUS_VERSION,
     )
     voice = generate_corpus(
         work / "voice",

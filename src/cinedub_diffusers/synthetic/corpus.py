@@ -52,6 +52,7 @@ REFERENCE_SECONDS = 3.0
 # synth-tiny was trained on it. Version 1 is not.
 CORPUS_VERSION = 3
 CASTS = {2: tuple(VOICES), 3: (*VOICES, *MORE_VOICES)}
+SYNTH_TINY_CORPUS_VERSION = 2  # the version the bundled synth-tiny was trained on (its card): its prompts' wording
 PERSONA_RATE_WPM, PERSONA_PITCH = (140, 196), (30, 72)  # version 3: a character's own rate and pitch (half-open)
 TURN_JITTER_WPM, TURN_JITTER_PITCH = 8, 3  # version 3: a line's rate and pitch within this of its speaker's
 _ESPEAK: Espeak | None = None
