@@ -22,22 +22,6 @@ from cinedub_diffusers.conversion import convert_state_dict, load_checkpoint  # 
 from cinedub_diffusers.testing import TINY_T5_WIDTH, TINY_T5GEMMA_WIDTH  # noqa: E402
 
 
-def pytest_configure(config):
-    if hasattr(config, "workerinput"):  # a pytest-xdist worker (`-n 2`): two workers share the two cores
-        torch.set_num_threads(1)
-
-
-def pytest_sessionfinish(session):
-    if hasattr(session.config, "workeroutput"):  # a worker hands its parity figures to the controller
-        session.config.workeroutput["parity_report"] = dict(PARITY_REPORT)
-
-
-@pytest.hookimpl(optionalhook=True)
-def pytest_testnodedown(node, error):
-    for name, value in getattr(node, "workeroutput", {}).get("parity_report", {}).items():
-        PARITY_REPORT[name] = max(value, PARITY_REPORT.get(name, 0.0))
-
-
 def pytest_terminal_summary(terminalreporter):
     if PARITY_REPORT:
         terminalreporter.write_sep("-", "golden parity: max |diff| / max |golden|")
