@@ -33,33 +33,28 @@ class Voice:
     description: str  # e.g. "a woman with a bright voice"
 
 
-VOICES = {
-    v.name: v
-    for v in (
-        Voice("en-us", "man", "an American man with a steady voice"),
-        Voice("en+f3", "woman", "a woman with a bright voice"),
-        Voice("en-us+m3", "man", "an American man with a low, husky voice"),
-        Voice("en-gb-x-rp", "man", "a British man with a crisp accent"),
-        Voice("en-us+f4", "woman", "an American woman with a soft voice"),
-    )
-}  # corpus version 2's cast (what the bundled synth-tiny was trained on)
-MORE_VOICES = {
-    v.name: v
-    for v in (
-        Voice("en+m2", "man", "a man with a deep, calm voice"),
-        Voice("en+m6", "man", "a man with a nasal voice"),
-        Voice("en+f2", "woman", "a woman with a clear voice"),
-        Voice("en+f5", "woman", "a woman with a breathy voice"),
-        Voice("en+anika", "woman", "a woman with a warm voice"),
-    )
-}  # corpus version 3 adds these (intelligible to pocketsphinx, distinct to Resemblyzer): 5 men, 5 women in all
-UNHEARD_VOICES = {
-    v.name: v
-    for v in (
-        Voice("en+grandma", "woman", "an elderly woman with a shaky voice"),
-        Voice("en+klatt", "man", "a man with a buzzing, synthetic voice"),
-    )
-}  # voices no default corpus uses: a speaker the bundled synth-tiny never heard (the LoRA benchmark's)
+def _by_name(*voices: Voice) -> dict[str, Voice]:
+    return {v.name: v for v in voices}
+
+
+VOICES = _by_name(
+    Voice("en-us", "man", "an American man with a steady voice"),
+    Voice("en+f3", "woman", "a woman with a bright voice"),
+    Voice("en-us+m3", "man", "an American man with a low, husky voice"),
+    Voice("en-gb-x-rp", "man", "a British man with a crisp accent"),
+    Voice("en-us+f4", "woman", "an American woman with a soft voice"),
+)  # corpus version 2's cast (what the bundled synth-tiny was trained on)
+MORE_VOICES = _by_name(
+    Voice("en+m2", "man", "a man with a deep, calm voice"),
+    Voice("en+m6", "man", "a man with a nasal voice"),
+    Voice("en+f2", "woman", "a woman with a clear voice"),
+    Voice("en+f5", "woman", "a woman with a breathy voice"),
+    Voice("en+anika", "woman", "a woman with a warm voice"),
+)  # corpus version 3 adds these, picked for what pocketsphinx understands (docs/cinedub_synth.md): 5 men, 5 women
+UNHEARD_VOICES = _by_name(
+    Voice("en+grandma", "woman", "an elderly woman with a shaky voice"),
+    Voice("en+klatt", "man", "a man with a buzzing, synthetic voice"),
+)  # voices no default corpus uses: a speaker the bundled synth-tiny never heard (the LoRA benchmark's)
 ALL_VOICES = {**VOICES, **MORE_VOICES, **UNHEARD_VOICES}
 
 
