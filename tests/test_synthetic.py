@@ -13,7 +13,7 @@ import soundfile as sf
 from cinedub_diffusers.synthetic import CORPUS_VERSION, SynthOptions, generate_clip, generate_corpus
 from cinedub_diffusers.synthetic.corpus import CASTS, TURN_JITTER_PITCH, TURN_JITTER_WPM
 from cinedub_diffusers.synthetic.render import MOUTH_RGB, PROPS_TOP, VOWEL_STARTS
-from cinedub_diffusers.synthetic.speech import ALL_VOICES, SAMPLE_RATE, VOICES, Espeak
+from cinedub_diffusers.synthetic.speech import ALL_VOICES, DEFAULT_PITCH, DEFAULT_RATE_WPM, SAMPLE_RATE, VOICES, Espeak
 from cinedub_diffusers.transcript import BundledTranscript
 from cinedub_diffusers.validation import validate_request
 from cinedub_diffusers.video_processor import resize_for_clip, synchformer_pixel_values
@@ -236,13 +236,17 @@ def test_effect_onsets_in_sfx_wav_match_within_one_frame(corpus):
     for row in _rows(corpus, "a"):
         sfx, _ = sf.read(out / row["sfx_wav"], dtype="float32")
         envelope = np.abs(sfx[: len(sfx) // hop * hop]).reshape(-1, hop).max(axis=1)
-        threshold = 0.1 * envelope.max()  # a lamp's beep may peak at a quarter of a drum's hit
-        rising = np.flatnonzero((envelope[1:] > threshold) & (envelope[:-1] <= threshold)) + 1
-        detected = rising * hop / SAMPLE_RATE
+        window = int(0.1 * SAMPLE_RATE / hop)  # 100 ms either side of an onset
         for effect in row["effects"]:
             others = [e["onset"] for e in row["effects"] if e is not effect]
             if any(0 < effect["onset"] - o < 0.25 for o in others):
                 continue  # starts while an earlier sound still rings: no clean rising edge to find
+            # a quarter of the loudest envelope around the onset (a lamp's beep may peak at a quarter of a drum's hit)
+            lo = max(int(effect["onset"] * SAMPLE_RATE / hop) - window, 0)
+            near = envelope[lo : lo + 2 * window]
+            threshold = 0.25 * near.max()
+            rising = np.flatnonzero((near[1:] > threshold) & (near[:-1] <= threshold)) + 1
+            detected = (lo + rising) * hop / SAMPLE_RATE
             error = np.min(np.abs(detected - effect["onset"])) if len(detected) else np.inf
             errors.append(error)
             assert error <= 1 / row["fps"], (row["id"], effect)
@@ -328,7 +332,7 @@ def test_version_2_names_each_of_its_five_voices_and_speaks_references_at_the_de
         for speaker in row["speakers"]:
             assert speaker["voice"] in VOICES and speaker["voice_description"] == VOICES[speaker["voice"]].description
             assert speaker["voice_description"] in row["trans_cap"]
-            assert (speaker["voice_rate_wpm"], speaker["voice_pitch"]) == (165, 50)
+            assert (speaker["voice_rate_wpm"], speaker["voice_pitch"]) == (DEFAULT_RATE_WPM, DEFAULT_PITCH) == (165, 50)
     with pytest.raises(ValueError, match="--version must be one of 2, 3, got 1"):
         SynthOptions(version=1)
 

@@ -34,7 +34,16 @@ from .render import (
     mouth_box,
     mouth_openness,
 )
-from .speech import ALL_VOICES, MORE_VOICES, SAMPLE_RATE, VOICES, Espeak, draw_sentence
+from .speech import (
+    ALL_VOICES,
+    DEFAULT_PITCH,
+    DEFAULT_RATE_WPM,
+    MORE_VOICES,
+    SAMPLE_RATE,
+    VOICES,
+    Espeak,
+    draw_sentence,
+)
 
 TASKS = ("v2s", "v2a", "v2sa")
 POSITIONS = {
@@ -53,7 +62,7 @@ REFERENCE_SECONDS = 3.0
 CORPUS_VERSION = 3
 CASTS = {2: tuple(VOICES), 3: (*VOICES, *MORE_VOICES)}
 SYNTH_TINY_CORPUS_VERSION = 2  # the version the bundled synth-tiny was trained on (its card): its prompts' wording
-PERSONA_RATE_WPM, PERSONA_PITCH = (140, 196), (30, 72)  # version 3: a character's own rate and pitch (half-open)
+RATE_WPM, PITCH = (140, 196), (30, 72)  # drawn (half-open) per line in version 2, per character in version 3
 TURN_JITTER_WPM, TURN_JITTER_PITCH = 8, 3  # version 3: a line's rate and pitch within this of its speaker's
 _ESPEAK: Espeak | None = None
 
@@ -121,8 +130,8 @@ class Character:
     shape: str
     voice: str
     position: str
-    rate: int = 165  # words per minute of its reference voice (version 3: its own; version 2: espeak-ng's default)
-    pitch: int = 50  # the same for pitch (0-100)
+    rate: int = DEFAULT_RATE_WPM  # words a minute of its reference voice (version 3: its own; 2: espeak-ng's)
+    pitch: int = DEFAULT_PITCH  # the same for pitch (0-100)
 
     @property
     def speaker_id(self) -> str:
@@ -161,7 +170,7 @@ def _schedule_speech(
             choices = [c for c in range(len(characters)) if len(characters) == 1 or c != turns[-1]["character"]]
             who = int(rng.choice(choices))
         if version == 2:
-            rate, pitch = int(rng.integers(140, 196)), int(rng.integers(30, 72))
+            rate, pitch = int(rng.integers(*RATE_WPM)), int(rng.integers(*PITCH))
         else:
             rate = characters[who].rate + int(rng.integers(-TURN_JITTER_WPM, TURN_JITTER_WPM + 1))
             pitch = characters[who].pitch + int(rng.integers(-TURN_JITTER_PITCH, TURN_JITTER_PITCH + 1))
@@ -322,9 +331,9 @@ def generate_clip(index: int, seed: int, options: SynthOptions, out_dir: Path) -
                 characters = [
                     Character(i, str(colors[i]), str(shapes[i]), str(voices[i]), POSITIONS[k][i]) for i in range(k)
                 ]
-                if options.version >= 3:
+                if options.version != 2:
                     for c in characters:
-                        c.rate, c.pitch = int(rng.integers(*PERSONA_RATE_WPM)), int(rng.integers(*PERSONA_PITCH))
+                        c.rate, c.pitch = int(rng.integers(*RATE_WPM)), int(rng.integers(*PITCH))
                 turns = _schedule_speech(rng, characters, duration, split, short=attempt >= 2, version=options.version)
                 if turns is not None:
                     break

@@ -21,6 +21,7 @@ from . import _espeak_server
 from ._espeak_server import receive, send
 
 _EVENT_WORD, _EVENT_PHONEME = 1, 7
+DEFAULT_RATE_WPM, DEFAULT_PITCH = 165, 50  # espeak-ng's own defaults (pitch 0-100)
 INSTALL_HINT = "install it with `apt-get install espeak-ng` (Debian/Ubuntu) or `brew install espeak-ng` (macOS)"
 
 
@@ -110,7 +111,7 @@ class Espeak:
         except Exception:  # noqa: BLE001 - interpreter shutdown
             pass
 
-    def synthesize(self, text: str, voice: str, rate: int = 165, pitch: int = 50) -> Utterance:
+    def synthesize(self, text: str, voice: str, rate: int = DEFAULT_RATE_WPM, pitch: int = DEFAULT_PITCH) -> Utterance:
         """Speak `text` with `voice` at `rate` words per minute and `pitch` (0-100)."""
         send(self._server.stdin, (text, voice, int(rate), int(pitch)))
         reply = receive(self._server.stdout)
