@@ -62,3 +62,18 @@ def test_learning_benchmark_refuses_to_replace_a_users_folder_before_any_work(tm
     assert "--ship" in err and "pass --overwrite" in err
     assert (tmp_path / "work" / "notes.txt").read_text() == "mine"
     assert (tmp_path / "ship" / "model_index.json").read_text() == "{}" and not (tmp_path / "new").exists()
+
+
+def test_the_dit_size_options_change_the_dit_and_no_other_component():
+    """`--dit_width` and the like: a resumed run at another DiT size keeps the trained VAE, tower and features, so the
+    random encoders and VAE must not depend on the DiT's size."""
+    import torch
+
+    default = learning_synth.synth_tiny_pipeline(None, 0)
+    wider = learning_synth.synth_tiny_pipeline(None, 0, dit_width=192, dit_heads=3)
+    assert learning_synth._dit_sizes(wider.transformer.config) == {"dit_width": 192, "dit_layers": 4, "dit_heads": 3}
+    assert learning_synth._dit_sizes(default.transformer.config)["dit_width"] == 128
+    for name in ("vae", "text_encoder", "audio_text_encoder", "image_encoder", "video_encoder"):
+        ours, theirs = getattr(default, name).state_dict(), getattr(wider, name).state_dict()
+        assert ours.keys() == theirs.keys()
+        assert all(torch.equal(ours[k], theirs[k]) for k in ours), name

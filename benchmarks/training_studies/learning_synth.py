@@ -103,6 +103,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--resume", action="store_true", help="keep the steps already done in --work (same settings)")
     parser.add_argument("--overwrite", action="store_true", help="replace a non-empty --work or --ship folder")
+    for key in DIT_SIZES:  # the DiT's size (a capacity study); nothing else depends on it
+        parser.add_argument(
+            f"--{key}", type=int, default=SYNTH_TINY_SIZES[key], help=f"default {SYNTH_TINY_SIZES[key]}"
+        )
     for key, value in PRESETS["full"].items():
         parser.add_argument(
             f"--{key}", type=type(value), default=None, help=f"default {value} (--quick: {PRESETS['quick'][key]})"
@@ -132,19 +136,22 @@ SYNTH_TINY_SIZES = dict(
     cond_dim=64,
     latent_channels=32,
 )
+DIT_SIZES = ("dit_width", "dit_layers", "dit_heads")
 # issue 23's pick (benchmarks.training_studies.mel_vae_goals): 32 channels keep words and voices
 SYNTH_TINY_VAE = dict(latent_channels=32, hidden_channels=128, num_blocks=3)
 
 
-def synth_tiny_pipeline(tokenizer, seed: int = 0):
+def synth_tiny_pipeline(tokenizer, seed: int = 0, **dit_sizes: int):
     """The synth-tiny pipeline with random weights (`testing.tiny_pipeline` at `SYNTH_TINY_SIZES`): a 1.9 M-parameter
-    DiT (128 wide, 4 blocks), a mel VAE (`SYNTH_TINY_VAE`: 32 latent channels at the released 640-sample hop), the
-    frozen universal HiFi-GAN as its vocoder and one-layer random encoders reading `tokenizer`'s pieces; the
-    Synchformer sees letterboxed frames."""
+    DiT (128 wide, 4 blocks; `dit_sizes` override those of `DIT_SIZES`), a mel VAE (`SYNTH_TINY_VAE`: 32 latent
+    channels at the released 640-sample hop), the frozen universal HiFi-GAN as its vocoder and one-layer random
+    encoders reading `tokenizer`'s pieces; the Synchformer sees letterboxed frames. The encoders and the VAE do not
+    depend on `dit_sizes` (they are drawn before the DiT, the VAE from its own seed)."""
     from cinedub_diffusers import CineDubMelAutoencoder, UniversalHifiGan
     from cinedub_diffusers.testing import tiny_pipeline
 
-    pipe = tiny_pipeline(seed, tokenizer=tokenizer, crop="pad", transcript_position_embedding=True, **SYNTH_TINY_SIZES)
+    sizes = {**SYNTH_TINY_SIZES, **dit_sizes}
+    pipe = tiny_pipeline(seed, tokenizer=tokenizer, crop="pad", transcript_position_embedding=True, **sizes)
     torch.manual_seed(seed)
     pipe.register_modules(vae=CineDubMelAutoencoder(**SYNTH_TINY_VAE).eval(), vocoder=UniversalHifiGan.from_wheel())
     return pipe
@@ -206,10 +213,15 @@ def make_pipeline(args: argparse.Namespace, work: Path, train_manifest: Path) ->
     counts = {r["id"]: len(tokenizer(r["trans_cap"]).input_ids) for r in rows}
     longest = max(counts, key=counts.get)
     three = [counts[r["id"]] for r in rows if len(r.get("speakers") or []) == 3]
-    pipe = synth_tiny_pipeline(tokenizer, args.seed)
+    pipe = synth_tiny_pipeline(tokenizer, args.seed, **{k: getattr(args, k) for k in DIT_SIZES})
     folder = work / "random"
     if not (args.resume and (folder / "model_index.json").is_file()):  # (a resumed run keeps its trained VAE)
         pipe.save_pretrained(folder)
+    elif _dit_sizes(json.loads((folder / "transformer" / "config.json").read_text())) != (
+        sizes := _dit_sizes(pipe.transformer.config)
+    ):  # a resumed run at another DiT size keeps the trained VAE, tower and features (none depends on the DiT)
+        print(f"--resume: a random DiT of {sizes} replaces {folder / 'transformer'}", flush=True)
+        pipe.transformer.save_pretrained(folder / "transformer")
     return folder, {
         "vocab_size": len(tokenizer),
         "longest_transcript_tokens": counts[longest],
@@ -222,6 +234,11 @@ def make_pipeline(args: argparse.Namespace, work: Path, train_manifest: Path) ->
             for name in ("transformer", "vae", "text_encoder", "audio_text_encoder", "image_encoder", "video_encoder")
         },
     }
+
+
+def _dit_sizes(config) -> dict[str, int]:
+    """`DIT_SIZES` of a transformer's config."""
+    return dict(zip(DIT_SIZES, (config["embed_dim"], config["num_layers"], config["num_attention_heads"])))
 
 
 def sync_event_contrast(rows: list[dict], manifest: Path) -> dict:
