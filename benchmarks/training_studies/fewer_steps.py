@@ -45,10 +45,10 @@ def decode(pipe, rows: list[dict], latents: list[torch.Tensor], out: Path) -> Pa
 
     out.mkdir(parents=True, exist_ok=True)
     for row, latent in zip(rows, latents):
-        with torch.no_grad():
-            audio = pipe.decode_latents(latent[None])[0, 0]
         samples = int(min(float(row["meta"]["dur"]), pipe.window_seconds) * pipe.sample_rate)
-        write_wav(out / f"{row['meta']['id']}.wav", audio[:samples].numpy(), pipe.sample_rate)
+        with torch.no_grad():
+            audio = pipe.decode_latents(latent[None], samples)[0, 0]
+        write_wav(out / f"{row['meta']['id']}.wav", audio.numpy(), pipe.sample_rate)
     return out
 
 

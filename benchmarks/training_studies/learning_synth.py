@@ -379,10 +379,10 @@ def reconstruct_test(pipe, rows: list[dict], out: Path) -> Path:
 
     out.mkdir(parents=True, exist_ok=True)
     for row in rows:
+        samples = int(min(float(row["meta"]["dur"]), pipe.window_seconds) * pipe.sample_rate)
         with torch.no_grad():
-            audio = pipe.decode_latents(row["wav_mean"][None])[0, 0]
-        seconds = min(float(row["meta"]["dur"]), pipe.window_seconds)
-        write_wav(out / f"{row['meta']['id']}.wav", audio[: int(seconds * pipe.sample_rate)].numpy(), pipe.sample_rate)
+            audio = pipe.decode_latents(row["wav_mean"][None], samples)[0, 0]
+        write_wav(out / f"{row['meta']['id']}.wav", audio.numpy(), pipe.sample_rate)
     return out
 
 

@@ -13,6 +13,7 @@ from dataclasses import replace
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from diffusers import AutoencoderOobleck, DiffusionPipeline
 from diffusers.callbacks import MultiPipelineCallbacks, PipelineCallback
 from diffusers.models.autoencoders.autoencoder_oobleck import OobleckDiagonalGaussianDistribution
@@ -24,6 +25,7 @@ from ..feature_cache import FeatureCache, encoder_fingerprint
 from ..loaders import CineDubLoraLoaderMixin
 from ..media import probed_duration, read_frames, video_frame_rate
 from ..models.autoencoders.autoencoder_mel import CineDubMelAutoencoder
+from ..models.hifigan import hifigan_reach
 from ..models.synchformer import SynchformerVisionModel
 from ..models.transformers.conditioning_cinedub import CineDubConditions
 from ..models.transformers.transformer_cinedub import CineDubTransformer1DModel
@@ -811,22 +813,28 @@ class CineDubPipeline(DiffusionPipeline, CineDubLoraLoaderMixin):
             audios = latents
         else:
             # one sample at a time, as the released VAE decodes: a row is the same in a batch as alone
-            audios = torch.cat([self.decode_latents(row[None]) for row in latents])
-            keep = torch.arange(audios.shape[-1], device=audios.device)[None, :] < torch.tensor(lengths)[:, None]
-            audios = (audios * keep[:, None].to(audios.device))[..., : max(lengths)]
+            audios = torch.cat(
+                [F.pad(self.decode_latents(row[None], n), (0, max(lengths) - n)) for row, n in zip(latents, lengths)]
+            )
             audios = audios.cpu().numpy() if output_type == "np" else audios
         self.maybe_free_model_hooks()
         if not return_dict:
             return (audios,)
         return CineDubPipelineOutput(audios=audios, sample_rate=self.sample_rate, audio_lengths=lengths)
 
-    def decode_latents(self, latents: torch.Tensor) -> torch.Tensor:
+    def decode_latents(self, latents: torch.Tensor, num_samples: int | None = None) -> torch.Tensor:
         """Latents `[B, C, T]` -> float32 audio `[B, 1, T * hop]`: the VAE's decode, then the vocoder's where the VAE
-        decodes to a log mel."""
+        decodes to a log mel; with `num_samples`, its first `num_samples` only. The released VAE decodes the whole
+        window, then cuts, as released; the mel path decodes just the frames those samples need and the frames that
+        reach them through the decoder and the vocoder (`vae.decode_context`): the same samples within float rounding,
+        and a clip shorter than the window vocoded only as far as it lasts."""
+        if self.decodes_mel and num_samples is not None:
+            context = self.vae.decode_context(hifigan_reach(self.vocoder.config))
+            latents = latents[..., : -(-num_samples // self.vae.hop_length) + context]
         decoded = self.vae.decode(latents.to(self.vae.dtype)).sample
         if self.decodes_mel:
             decoded = self.vae.mel_to_waveform(decoded, self.vocoder)
-        return decoded.float()
+        return decoded.float()[..., :num_samples]
 
     @property
     def _window_samples(self) -> int:

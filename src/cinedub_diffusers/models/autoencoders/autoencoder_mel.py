@@ -10,6 +10,8 @@ frames' exact centres, so a frame's features do not depend on the clip's length.
 
 from __future__ import annotations
 
+import math
+
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
@@ -170,6 +172,16 @@ class CineDubMelAutoencoder(ModelMixin, AutoencoderMixin, ConfigMixin):
         x = _interpolate_frames(x, (f * HOP_LENGTH + _MEL_CENTRE - _LATENT_CENTRE) / LATENT_HOP_22K)
         x = self.decoder["conv_out"](F.gelu(self.decoder["mel_blocks"](x)))
         return x * self.config.mel_std + self.config.mel_mean
+
+    def decode_context(self, vocoder_reach: float = 0.0) -> int:
+        """Latent frames to decode past the last one a cut needs, so that its samples are those of the whole decode:
+        this decoder's reach (conv_in, the latent-rate blocks, the interpolation, the mel-rate blocks and conv_out)
+        plus `vocoder_reach` mel frames (`hifigan_reach`) and one for the 16 kHz resampling (9 samples at 22.05
+        kHz), rounded up to whole latent frames."""
+        num_blocks = self.config.num_blocks
+        latent = 2 + sum(3**i for i in range(max(1, num_blocks // 2)))
+        mel = 2 + sum(3**i for i in range(num_blocks)) + vocoder_reach + 1
+        return latent + math.ceil(mel * HOP_LENGTH / LATENT_HOP_22K)
 
     @apply_forward_hook
     def encode(
