@@ -7,6 +7,7 @@ tests check the rules that make it work, in the full environment.
 from __future__ import annotations
 
 import ast
+import functools
 import importlib.metadata
 import os
 import re
@@ -44,9 +45,15 @@ EXTRA_REQUIREMENTS = {
 }
 
 
+@functools.cache
+def _providers() -> dict[str, list[str]]:
+    """Top-level module -> the installed distributions that provide it (a scan of every installed one: once)."""
+    return importlib.metadata.packages_distributions()
+
+
 def _distribution(module: str) -> str:
     """The installed distribution (normalised name) that provides top-level `module`."""
-    names = importlib.metadata.packages_distributions().get(module)
+    names = _providers().get(module)
     assert names, f"no installed distribution provides `{module}`"
     return names[0].lower().replace("_", "-")
 
