@@ -6,6 +6,9 @@ import json
 import subprocess
 import sys
 
+import pytest
+import torch
+
 from _helpers import REPO_ROOT
 from benchmarks.training_studies import learning_synth
 
@@ -67,8 +70,6 @@ def test_learning_benchmark_refuses_to_replace_a_users_folder_before_any_work(tm
 def test_the_dit_size_options_change_the_dit_and_no_other_component():
     """`--dit_width` and the like: a resumed run at another DiT size keeps the trained VAE, tower and features, so the
     random encoders and VAE must not depend on the DiT's size."""
-    import torch
-
     default = learning_synth.synth_tiny_pipeline(None, 0)
     wider = learning_synth.synth_tiny_pipeline(None, 0, dit_width=192, dit_heads=3)
     assert learning_synth._dit_sizes(wider.transformer.config) == {"dit_width": 192, "dit_layers": 4, "dit_heads": 3}
@@ -77,3 +78,57 @@ def test_the_dit_size_options_change_the_dit_and_no_other_component():
         ours, theirs = getattr(default, name).state_dict(), getattr(wider, name).state_dict()
         assert ours.keys() == theirs.keys()
         assert all(torch.equal(ours[k], theirs[k]) for k in ours), name
+
+
+def test_continuing_refuses_a_model_trained_on_another_corpus_and_takes_its_vae_and_video_encoder(tmp_path):
+    """`--continue_from`: the rebuilt tokenizer must be the shipped one's (the same corpus); then the run's pipeline
+    folder gets the shipped VAE and video encoder, and the shipped training record is returned."""
+    shipped, ours = tmp_path / "shipped", tmp_path / "random"
+    for folder, pieces in ((shipped, {"a": 0}), (ours, {"b": 0})):
+        for part in ("tokenizer", "vae", "video_encoder"):
+            (folder / part).mkdir(parents=True)
+            (folder / part / "weights").write_text(f"{folder.name} {part}")
+        (folder / "tokenizer" / "tokenizer.json").write_text(json.dumps({"model": {"vocab": pieces}}))
+    with pytest.raises(ValueError, match="another corpus"):
+        learning_synth.adopt_trained_parts(shipped, ours)
+    assert (ours / "vae" / "weights").read_text() == "random vae"  # nothing taken
+    (ours / "tokenizer" / "tokenizer.json").write_text(json.dumps({"model": {"vocab": {"a": 0}}}, indent=1))
+    record = {"settings": {"stage2_steps": 7200}, "continued_from": {"linguistic_steps_before": 900}}
+    (shipped / learning_synth.RESULTS_FILE).write_text(json.dumps(record))
+    assert learning_synth.adopt_trained_parts(shipped, ours) == record
+    assert (ours / "vae" / "weights").read_text() == "shipped vae"
+    assert (ours / "video_encoder" / "weights").read_text() == "shipped video_encoder"
+    assert (ours / "tokenizer" / "tokenizer.json").is_file()
+    assert learning_synth.linguistic_steps(record) == 8100 and learning_synth.linguistic_steps({}) is None
+
+
+@pytest.mark.slow
+def test_a_shipped_model_goes_on_training_from_where_it_stopped(tmp_path):
+    """`--quick --ship A`, then `--quick --continue_from A --ship B`: B has A's VAE and video encoder, a DiT trained
+    further from A's, and a card and record that count both runs' Stage 2 steps."""
+    from safetensors.torch import load_file
+
+    def run(*args: str) -> None:
+        done = subprocess.run(
+            [sys.executable, "-m", "benchmarks.training_studies.learning_synth", "--quick", *args],
+            cwd=REPO_ROOT,
+            capture_output=True,
+            text=True,
+        )
+        assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+
+    first, second = tmp_path / "A", tmp_path / "B"
+    run("--work", str(tmp_path / "w1"), "--ship", str(first))
+    run("--work", str(tmp_path / "w2"), "--continue_from", str(first), "--stage2_steps", "10", "--ship", str(second))
+    for part in ("vae", "video_encoder"):
+        a, b = (load_file(next((f / part).glob("*.safetensors"))) for f in (first, second))
+        assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a), part
+    dits = [
+        {k: v for shard in sorted((f / "transformer").glob("*.safetensors")) for k, v in load_file(shard).items()}
+        for f in (first, second)
+    ]
+    assert dits[0].keys() == dits[1].keys() and not all(torch.equal(dits[0][k], dits[1][k]) for k in dits[0])
+    record = json.loads((second / learning_synth.RESULTS_FILE).read_text())
+    assert record["continued_from"]["linguistic_steps_before"] == 30 and learning_synth.linguistic_steps(record) == 40
+    assert record["curricula"]["A->L"]["train_loss"]["steps"] == 10 and record["curricula"]["A->L"]["model"] is None
+    assert "Stage 2 linguistic 40 steps (30, then 10 more by `--continue_from`)" in (second / "README.md").read_text()

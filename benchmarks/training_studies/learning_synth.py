@@ -35,7 +35,9 @@ it with `cinedub evaluate` on held-out clips (issue 12's learning benchmark).
    each clip's reference voice, transcript or video taken from another clip (how much it uses each condition).
 
 Writes `WORK/results.json` (after every curriculum) and `WORK/results.md` (the tables). `--ship DIR` writes the A->L
-model there, once it is scored, as a pipeline folder (float32, shards under 5 MB) with its model card. `--quick`
+model there, once it is scored, as a pipeline folder (float32, shards under 5 MB) with its model card and its
+results (`learning_synth.json`); `--continue_from DIR` trains such a folder's DiT further (Stage 2 only, its VAE and
+video encoder as they are; docs/synth_tiny.md). `--quick`
 exits non-zero unless the held-out loss falls by `LOSS_MARGIN` (the onset F1 against the shuffled control is
 reported: the model does not learn effect timing at this budget); it scores without the recogniser (`--metrics`: no
 WER, no flat-transcript control).
@@ -103,6 +105,15 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--resume", action="store_true", help="keep the steps already done in --work (same settings)")
     parser.add_argument("--overwrite", action="store_true", help="replace a non-empty --work or --ship folder")
+    parser.add_argument(
+        "--continue_from",
+        default=None,
+        metavar="DIR",
+        help="go on training a model this benchmark shipped (synth-tiny, or a committed candidate): the corpus and "
+        "tokenizer are rebuilt from the same settings (DIR's tokenizer must be the same), DIR's VAE and video "
+        "encoder are used as they are, and DIR's DiT trains --stage2_steps more linguistic steps (no Stage 1); "
+        "A->L only, the DiT size is DIR's",
+    )
     for key in DIT_SIZES:  # the DiT's size (a capacity study); nothing else depends on it
         parser.add_argument(
             f"--{key}", type=int, default=SYNTH_TINY_SIZES[key], help=f"default {SYNTH_TINY_SIZES[key]}"
@@ -120,6 +131,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     unknown = [c for c in args.curricula if c not in STAGES]
     if unknown or "A->L" not in args.curricula:
         parser.error(f"--curricula: A->L and any of {', '.join(STAGES)}; got {', '.join(args.curricula)}")
+    if args.continue_from:
+        if args.curricula != ["A->L"]:
+            parser.error('--continue_from goes on with one model: pass --curricula "A->L"')
+        config = Path(args.continue_from) / "transformer" / "config.json"
+        if not config.is_file():
+            parser.error(f"--continue_from {args.continue_from}: no transformer/config.json (a shipped folder is)")
+        vars(args).update(_dit_sizes(json.loads(config.read_text())))  # the DiT goes on at its own size
     return args
 
 
@@ -296,14 +314,24 @@ def condition_reliance(transformer, rows: list[dict], window_seconds: float) -> 
     return {c: v_loss(transformer, with_next_clips_condition(rows, c), window_seconds) for c in CONDITION_KEYS}
 
 
+def linguistic_steps(results: dict) -> int | None:
+    """The Stage 2 (linguistic) steps behind a run's A->L model, a `--continue_from` history included."""
+    if not results:
+        return None
+    before = (results.get("continued_from") or {}).get("linguistic_steps_before") or 0
+    return before + results["settings"]["stage2_steps"]
+
+
 def train_curriculum(args: argparse.Namespace, work: Path, name: str, start: Path) -> tuple[Path, float]:
-    """Train `name`'s stages in order from `start`; returns (the final pipeline folder, seconds)."""
+    """Train `name`'s stages in order from `start`; returns (the final pipeline folder, seconds). With
+    `--continue_from`, `start` is the shipped model and only its Stage 2 goes on."""
     steps = {"ambient": args.stage1_steps, "linguistic": args.stage2_steps}
     if name == "joint":
         steps = {"linguistic": args.stage1_steps + args.stage2_steps}
+    stages = ("linguistic",) if args.continue_from else STAGES[name]
     seconds, model = 0.0, start
-    for k, stage in enumerate(STAGES[name]):
-        out = work / f"{name.replace('->', '_')}_{k + 1}_{stage}"
+    for k, stage in enumerate(stages):
+        out = work / f"{name.replace('->', '_')}_{'continued' if args.continue_from else k + 1}_{stage}"
         if not (args.resume and (out / "benchmark_seconds.json").is_file()):
             took = script(
                 "train_cinedub",
@@ -515,6 +543,29 @@ def ship(model: Path, dest: Path, results: dict) -> None:
             if values.pop("_name_or_path", None) is not None:
                 config.write_text(json.dumps(values, indent=2, sort_keys=True) + "\n")
         (tmp / "README.md").write_text(synth_tiny_model_card(results))
+        # what it was trained with and scored at, for `--continue_from` (no paths of this machine)
+        kept = {**results, "curricula": {k: {**c, "model": None} for k, c in results["curricula"].items()}}
+        (tmp / RESULTS_FILE).write_text(json.dumps(kept, indent=2) + "\n")
+
+
+RESULTS_FILE = "learning_synth.json"  # a shipped folder's training record (results.json of the run that made it)
+
+
+def adopt_trained_parts(shipped: Path, random_pipe: Path) -> dict:
+    """`--continue_from`: put `shipped`'s trained VAE and video encoder into the run's pipeline folder `random_pipe`
+    (whose rebuilt tokenizer must be `shipped`'s: the same corpus); returns `shipped`'s training record (`{}` if it
+    has none)."""
+    ours, theirs = random_pipe / "tokenizer" / "tokenizer.json", shipped / "tokenizer" / "tokenizer.json"
+    if not theirs.is_file() or json.loads(theirs.read_text()) != json.loads(ours.read_text()):
+        raise ValueError(
+            f"--continue_from {shipped}: its tokenizer is not the one this corpus makes: it was trained on another "
+            "corpus; pass the --seed, --clips and --corpus_version it was trained with"
+        )
+    for name in ("vae", "video_encoder"):
+        shutil.rmtree(random_pipe / name)
+        shutil.copytree(shipped / name, random_pipe / name)
+    record = shipped / RESULTS_FILE
+    return json.loads(record.read_text()) if record.is_file() else {}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -550,6 +601,13 @@ def main(argv: list[str] | None = None) -> int:
 
     train_manifest, test_manifest, corpus = stage("corpus", make_corpus, args, work)
     random_pipe, tokenizer = stage("tokenizer", make_pipeline, args, work, train_manifest)
+    previous = {}  # --continue_from: the training record of the model this run goes on with
+    if args.continue_from:
+        try:
+            previous = adopt_trained_parts(Path(args.continue_from), random_pipe)
+        except ValueError as error:
+            print(f"error: {error}", file=sys.stderr)
+            return 1
     vae_args = [
         "--train_data",
         str(train_manifest),
@@ -579,9 +637,12 @@ def main(argv: list[str] | None = None) -> int:
         "--seed",
         str(args.seed),
     ]
-    if not (args.resume and (work / "vae" / "metrics.json").is_file()):
-        stage("vae", script, "train_vae", *vae_args)
-    vae = json.loads((work / "vae" / "metrics.json").read_text())
+    if args.continue_from:
+        vae = previous.get("vae")
+    else:
+        if not (args.resume and (work / "vae" / "metrics.json").is_file()):
+            stage("vae", script, "train_vae", *vae_args)
+        vae = json.loads((work / "vae" / "metrics.json").read_text())
     sync_args = [
         "--train_data",
         str(train_manifest),
@@ -605,9 +666,12 @@ def main(argv: list[str] | None = None) -> int:
         "--seed",
         str(args.seed),
     ]
-    if not (args.resume and (work / "sync_encoder" / "metrics.json").is_file()):
-        stage("sync_encoder", script, "train_sync_encoder", *sync_args)
-    sync_encoder = json.loads((work / "sync_encoder" / "metrics.json").read_text())
+    if args.continue_from:
+        sync_encoder = previous.get("sync_encoder")
+    else:
+        if not (args.resume and (work / "sync_encoder" / "metrics.json").is_file()):
+            stage("sync_encoder", script, "train_sync_encoder", *sync_args)
+        sync_encoder = json.loads((work / "sync_encoder" / "metrics.json").read_text())
 
     for split, manifest in (("train", train_manifest), ("test", test_manifest)):
         if args.resume and (work / f"features_{split}" / "index.jsonl").is_file():
@@ -639,7 +703,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.resume and (work / "results.json").is_file():
         scored = json.loads((work / "results.json").read_text())["curricula"]
     for name in args.curricula:
-        models[name], train_seconds = stage(f"train {name}", train_curriculum, args, work, name, random_pipe)
+        start = Path(args.continue_from) if args.continue_from else random_pipe
+        models[name], train_seconds = stage(f"train {name}", train_curriculum, args, work, name, start)
         if (
             name in scored
             and scored[name]["model"] == str(models[name])
@@ -657,7 +722,15 @@ def main(argv: list[str] | None = None) -> int:
             "corpus": corpus,
             "tokenizer": tokenizer,
             "vae": vae,
-            "sync_encoder": {k: sync_encoder[k] for k in ("clips", "chance", "holdout_at_start", "holdout")},
+            "sync_encoder": sync_encoder
+            and {k: sync_encoder[k] for k in ("clips", "chance", "holdout_at_start", "holdout")},
+            # --continue_from: the model it went on with, and the linguistic steps of its whole history
+            "continued_from": args.continue_from
+            and {
+                "folder": args.continue_from,
+                "settings": previous.get("settings"),
+                "linguistic_steps_before": linguistic_steps(previous),
+            },
             "vae_reconstruction": ceiling,
             "sync_event_contrast": sync_event_contrast(test_rows, test_manifest),
             "held_out_v_loss_random": random_loss,
@@ -755,15 +828,25 @@ def report(results: dict) -> str:
         f"(3-speaker: {t['longest_3_speaker_tokens']}; window {t['transcript_window']}; the byte-level tokenizer: "
         f"{t['byte_level_tokens_of_longest']}).",
         f"Mel VAE on {v['holdout']['clips']} held-out training-split clips: log-mel L1 "
-        f"{v['holdout_at_start']['mel_l1']:.3f} at random init, {v['holdout']['mel_l1']:.3f} trained.",
+        f"{v['holdout_at_start']['mel_l1']:.3f} at random init, {v['holdout']['mel_l1']:.3f} trained."
+        if v
+        else "Mel VAE: the --continue_from model's (its training record has no figures).",
         f"Sync encoder: held-out offset accuracy (top-1, {round(1 / sy['chance']['top1'])} offsets) "
         f"{sy['holdout_at_start']['top1']:.3f} at random init, {sy['holdout']['top1']:.3f} trained (chance "
         f"{sy['chance']['top1']:.3f}; within one class {sy['holdout']['within_one']:.3f}), "
-        f"{sy['clips']['holdout']} held-out training-split clips.",
+        f"{sy['clips']['holdout']} held-out training-split clips."
+        if sy
+        else "Sync encoder: the --continue_from model's (its training record has no figures).",
         f"Parameters: {t['parameters']}. Encoders: {results['encoders']}.",
         f"Stage seconds: {results['seconds']}; total {results['total_seconds']:.0f} s on "
         f"{results['torch_threads']} torch threads.",
     ]
+    if results.get("continued_from"):
+        c = results["continued_from"]
+        lines.append(
+            f"Continued from {c['folder']} ({c['linguistic_steps_before']} Stage 2 steps before, "
+            f"{results['settings']['stage2_steps']} here)."
+        )
     return "\n".join(lines)
 
 

@@ -473,11 +473,25 @@ SYNTH_TINY_LICENSE = (
 )
 
 
+def _learning_synth_command(settings: dict, corpus_version: int) -> str:
+    """The learning benchmark's command line for a run's settings (the options that shape the shipped model)."""
+    options = f"--corpus_version {corpus_version} --stage2_steps {settings['stage2_steps']}"
+    if settings.get("alignment_loss_weight"):
+        options += f" --alignment_loss_weight {settings['alignment_loss_weight']}"
+    for key, default in (("dit_width", 128), ("dit_layers", 4), ("dit_heads", 2)):
+        if settings.get(key, default) != default:
+            options += f" --{key} {settings[key]}"
+    return f"`python -m benchmarks.training_studies.learning_synth {options} --ship DIR`"
+
+
 def synth_tiny_model_card(results: dict) -> str:
     """The README.md of `synth-tiny`: the learning benchmark's A->L model
     (`benchmarks.training_studies.learning_synth`), with its data, stages, steps, time and measured figures
     (`results` is the benchmark's results.json)."""
     settings, main = results["settings"], results["curricula"]["A->L"]
+    continued = results.get("continued_from") or {}  # `--continue_from`: its Stage 2 went on from an earlier model
+    first = continued.get("settings") or settings  # the run that trained the VAE, the video encoder and Stage 1
+    stage2_steps = (continued.get("linguistic_steps_before") or 0) + settings["stage2_steps"]
     ceiling, seconds = results.get("vae_reconstruction") or {}, results["seconds"]
     figures = {
         **{k: v for k, v in main["main"].items() if v is not None},
@@ -520,11 +534,17 @@ def synth_tiny_model_card(results: dict) -> str:
             ),
             (
                 "stages",
-                f"mel VAE {settings['vae_steps']} steps (batch 8 x 1 s); "
-                + (f"video encoder {settings['sync_steps']} steps (batch 16); " if sync else "")
+                f"mel VAE {first['vae_steps']} steps (batch 8 x 1 s); "
+                + (f"video encoder {first['sync_steps']} steps (batch 16); " if sync else "")
                 + f"Stage 1 ambient "
-                f"{settings['stage1_steps']} steps, then Stage 2 linguistic {settings['stage2_steps']} steps "
-                f"(batch {settings['batch']}), the DiT from random weights",
+                f"{first['stage1_steps']} steps, then Stage 2 linguistic {stage2_steps} steps "
+                + (
+                    f"({continued['linguistic_steps_before']}, then {settings['stage2_steps']} more by "
+                    "`--continue_from`) "
+                    if continued
+                    else ""
+                )
+                + f"(batch {settings['batch']}), the DiT from random weights",
             ),
             ("encoders", results["encoders"]),
             (
@@ -547,8 +567,12 @@ def synth_tiny_model_card(results: dict) -> str:
         training=[
             (
                 "command",
-                "`python -m benchmarks.training_studies.learning_synth --corpus_version "
-                f"{results['corpus'].get('corpus_version', 1)} --ship DIR`",
+                _learning_synth_command(first, results["corpus"].get("corpus_version", 1))
+                + (
+                    f", then `... --continue_from THAT --stage2_steps {settings['stage2_steps']} --ship DIR`"
+                    if continued
+                    else ""
+                ),
             ),
             (
                 "time on 2 CPU cores",
@@ -561,10 +585,10 @@ def synth_tiny_model_card(results: dict) -> str:
         results={k: v for k, v in figures.items() if v is not None},
         limitations=[
             "synth-tiny knows only CineDub-Synth; on other video it makes noise-like audio.",
-            f"Measured on held-out clips: effect-onset F1 {main['main']['onset_f1']:.2f} (with the videos shuffled "
-            f"between clips: {_number(main.get('shuffled_video', {}).get('onset_f1'))}); speech IoU against the true "
-            f"words {main['main']['speech_iou_words']:.2f}; WER {main['main']['wer']:.2f}"
-            f"{babble if main['main']['wer'] > 1 else ''}; turn accuracy "
+            f"Measured on held-out clips: effect-onset F1 {_number(main['main']['onset_f1'])} (with the videos "
+            f"shuffled between clips: {_number(main.get('shuffled_video', {}).get('onset_f1'))}); speech IoU against "
+            f"the true words {_number(main['main']['speech_iou_words'])}; WER {_number(main['main'].get('wer'))}"
+            f"{babble if (main['main'].get('wer') or 0) > 1 else ''}; turn accuracy "
             f"{_number(main['main']['turn_accuracy'])}. The ceiling, the test audio through the VAE and vocoder "
             f"alone: WER {_number(ceiling.get('wer'))}, turn accuracy {_number(ceiling.get('turn_accuracy'))}, onset "
             f"F1 {_number(ceiling.get('onset_f1'))}. {tower}",
