@@ -145,6 +145,24 @@ def test_truth_against_itself(truth_report):
         assert clip["hypothesis"] == normalise_text(clip["hypothesis"]) and clip["reference"]
         assert 0 <= clip["wer"] <= 1.5 and clip["seconds"] > 0
     assert sum("onset_f1" in c for c in clips) == 1  # the clip with effects
+    # the truth says its own words, far more of them than when each clip is scored against another clip's words
+    assert corpus["words_right"] > corpus["words_right_shifted_max"] >= corpus["words_right_shifted_mean"] >= 0
+
+
+def test_words_right_counts_hits_and_the_chance_level_of_shifted_pairings():
+    from cinedub_diffusers.evaluation.wer import words_right
+
+    references = ["set blue at d two soon", "place red by a one now", "bin green in c three please"]
+    hypotheses = ["set blue at d two now", "place red by a one now", "bin white soon"]
+    got = words_right(references, hypotheses)
+    assert got["words_right"] == 5 + 6 + 1
+    # shifted by one, no word lines up; by two, "soon" and "now" do
+    assert got["words_right_shifted_max"] == 2 and got["words_right_shifted_mean"] == 1.0
+    assert words_right(["a b"], ["a b"]) == {
+        "words_right": 2,
+        "words_right_shifted_mean": None,
+        "words_right_shifted_max": None,
+    }
 
 
 def test_report_layout(truth_report, tmp_path):

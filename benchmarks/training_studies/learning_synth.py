@@ -440,7 +440,7 @@ def evaluate(generated: Path, manifest: Path, metrics: str) -> dict:
 def figures(report: dict) -> dict:
     corpus = report["corpus"]
     keys = ("onset_f1", "speech_iou_words", "wer", "cpwer", "sim", "sim_ref", "turn_accuracy", "own_reference_share")
-    keys += ("lip_lag_abs_ms",)
+    keys += ("lip_lag_abs_ms", "words_right", "words_right_shifted_mean", "words_right_shifted_max")
     return {k: corpus.get(k) for k in keys}
 
 

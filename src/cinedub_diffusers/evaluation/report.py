@@ -22,7 +22,7 @@ from .audio import SAMPLE_RATE, load_audio, spans_activity, speech_activity
 from .distribution import frechet_distance, inception_score, kl_divergence
 from .normalise import normaliser_for, speech_text
 from .speaker import similarity
-from .wer import by_speaker, clip_wer, corpus_wer, cpwer, sa_wer, transcribe_segments
+from .wer import by_speaker, clip_wer, corpus_wer, cpwer, sa_wer, transcribe_segments, words_right
 
 NOT_SHIPPED = {
     "desync": "needs Synchformer's audio branch (av-benchmark), not shipped; speech_iou / lip_lag_ms are proxies",
@@ -169,6 +169,8 @@ def evaluate(
         "normalisation": "released: punctuation out, lowercase, number-word runs (<= 7) to digits; GRID rows: "
         "letters split from digits, digits spelt out; cpWER and sa_WER normalised too (the released cpWER is not)",
         "wer": "jiwer, corpus = total edits / total reference words; an empty hypothesis counts as deletions",
+        "words_right": "jiwer's hits summed over clips; _shifted_mean/_max: each hypothesis against another clip's "
+        "reference (every cyclic shift), the level of words found by chance",
         "segmentation": "energy VAD (10 ms frames, -35 dB from the peak, +-40 ms bridging), segments >= 0.2 s",
         "mcd": "pymcd settings: 22050 Hz, WORLD 5 ms / fft 512, mcep order 13 alpha 0.65, fastdtw on c1-c13, "
         "distance on c0-c13, (10/ln10)*sqrt(2)*mean; DTW-SL x frame-count ratio",
@@ -311,9 +313,9 @@ def _corpus(clips: list[dict], dist, metrics, audio_model, not_computed: dict) -
     corpus: dict = {"clips": len(clips)}
     with_wer = [c for c in clips if "wer" in c]
     if with_wer:
-        corpus["wer"], corpus["cer"] = corpus_wer(
-            [c["reference"] for c in with_wer], [c["hypothesis"] for c in with_wer]
-        )
+        references, hypotheses = [c["reference"] for c in with_wer], [c["hypothesis"] for c in with_wer]
+        corpus["wer"], corpus["cer"] = corpus_wer(references, hypotheses)
+        corpus.update(words_right(references, hypotheses))
     for name, (errors, words) in POOLED.items():
         scored = [c for c in clips if name in c]
         if scored:

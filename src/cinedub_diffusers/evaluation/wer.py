@@ -36,6 +36,24 @@ def corpus_wer(references: list[str], hypotheses: list[str]) -> tuple[float, flo
     return float(jiwer.wer(references, hypotheses)), float(jiwer.cer(references, hypotheses))
 
 
+def words_right(references: list[str], hypotheses: list[str]) -> dict[str, float]:
+    """The reference words a recogniser found (jiwer's hits, summed over clips) and, as chance, the same with each
+    hypothesis paired with another clip's reference (every cyclic shift): the mean and the largest. A recogniser held
+    to a grammar finds some words in any speech-like sound; only hits above the shifted pairings are words said."""
+    jiwer = import_optional("jiwer", why="WER")
+
+    def hits(shift: int) -> int:
+        pairs = zip(references, hypotheses[shift:] + hypotheses[:shift])
+        return sum(jiwer.process_words(r, h).hits for r, h in pairs if r.strip())
+
+    shifted = [hits(k) for k in range(1, len(references))]
+    return {
+        "words_right": hits(0),
+        "words_right_shifted_mean": float(np.mean(shifted)) if shifted else None,
+        "words_right_shifted_max": max(shifted) if shifted else None,
+    }
+
+
 def transcribe_segments(
     audio: np.ndarray, recogniser, encoder=None, voices: dict | None = None, normalise=None
 ) -> list[dict]:
