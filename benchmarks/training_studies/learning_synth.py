@@ -599,6 +599,16 @@ def main(argv: list[str] | None = None) -> int:
         print(f"[{time.perf_counter() - started:6.0f} s] {name} done ({seconds[name]:.0f} s)", flush=True)
         return out
 
+    def trained_part(name: str, training_script: str, script_args: list[str]) -> dict | None:
+        """A component's training figures: `--continue_from`'s record of them, or the training run's (which
+        `--resume` keeps)."""
+        if args.continue_from:
+            return previous.get(name)
+        metrics = work / name / "metrics.json"
+        if not (args.resume and metrics.is_file()):
+            stage(name, script, training_script, *script_args)
+        return json.loads(metrics.read_text())
+
     train_manifest, test_manifest, corpus = stage("corpus", make_corpus, args, work)
     random_pipe, tokenizer = stage("tokenizer", make_pipeline, args, work, train_manifest)
     previous = {}  # --continue_from: the training record of the model this run goes on with
@@ -637,12 +647,7 @@ def main(argv: list[str] | None = None) -> int:
         "--seed",
         str(args.seed),
     ]
-    if args.continue_from:
-        vae = previous.get("vae")
-    else:
-        if not (args.resume and (work / "vae" / "metrics.json").is_file()):
-            stage("vae", script, "train_vae", *vae_args)
-        vae = json.loads((work / "vae" / "metrics.json").read_text())
+    vae = trained_part("vae", "train_vae", vae_args)
     sync_args = [
         "--train_data",
         str(train_manifest),
@@ -666,12 +671,7 @@ def main(argv: list[str] | None = None) -> int:
         "--seed",
         str(args.seed),
     ]
-    if args.continue_from:
-        sync_encoder = previous.get("sync_encoder")
-    else:
-        if not (args.resume and (work / "sync_encoder" / "metrics.json").is_file()):
-            stage("sync_encoder", script, "train_sync_encoder", *sync_args)
-        sync_encoder = json.loads((work / "sync_encoder" / "metrics.json").read_text())
+    sync_encoder = trained_part("sync_encoder", "train_sync_encoder", sync_args)
 
     for split, manifest in (("train", train_manifest), ("test", test_manifest)):
         if args.resume and (work / f"features_{split}" / "index.jsonl").is_file():
