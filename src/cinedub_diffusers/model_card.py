@@ -476,6 +476,8 @@ SYNTH_TINY_LICENSE = (
 def _learning_synth_command(settings: dict, corpus_version: int) -> str:
     """The learning benchmark's command line for a run's settings (the options that shape the shipped model)."""
     options = f"--corpus_version {corpus_version} --stage2_steps {settings['stage2_steps']}"
+    if settings.get("quick"):
+        options = f"--quick {options}"
     if settings.get("alignment_loss_weight"):
         options += f" --alignment_loss_weight {settings['alignment_loss_weight']}"
     for key, default in (("dit_width", 128), ("dit_layers", 4), ("dit_heads", 2)):
