@@ -62,3 +62,18 @@ def test_the_pipeline_saves_its_synchformer_framing(pipe, tmp_path):
     assert CineDubPipeline.from_pretrained(tmp_path / "old").default_crop(None) == "center_crop"
     with pytest.raises(ValueError, match="crop must be 'center_crop'"):
         CineDubPipeline(**pipe.components, crop="letterbox")
+
+
+def test_letters_tokenizer_spells_out_the_spoken_words_and_keeps_descriptions_whole(three_speaker_row):
+    transcript = three_speaker_row["trans_cap"]
+    words, letters = (train_synth_tokenizer([], spoken=s) for s in ("words", "letters"))
+    spoken = three_speaker_row["segments"][0]["text"]
+    description = transcript.split("<S>")[0]
+    assert len(letters.tokenize(spoken)) > 2 * len(words.tokenize(spoken))  # spelt out, not merged
+    assert letters.tokenize(description) == words.tokenize(description)  # the descriptions as before
+    ids = letters(transcript).input_ids
+    assert letters.unk_token_id not in ids and len(ids) <= 196
+    tokens = letters.convert_ids_to_tokens(ids)
+    assert tokens.count("<S>") == tokens.count("<E>") == len(three_speaker_row["segments"])
+    with pytest.raises(ValueError, match="spoken must be one of"):
+        train_synth_tokenizer([], spoken="phonemes")

@@ -364,6 +364,22 @@ def test_word_token_spans_look_for_spoken_words_inside_the_speech_spans_only():
     assert spans[:, :2].tolist() == [[i * 100, (i + 1) * 100] for i in range(6)]
 
 
+def test_progressive_alignment_targets_walk_a_word_through_its_tokens_in_order():
+    """`word_alignment_targets`: "word" marks all of a word's tokens for each of its frames; "progressive" one token
+    per frame, the word's time shared evenly and in order; frames outside the words and tokens past the window get
+    nothing."""
+    from cinedub_diffusers.training_utils import word_alignment_targets
+
+    spans = torch.tensor([[0, 400, 2, 6], [400, 480, 9, 12]])  # 10 frames, then 2 frames, at 25 Hz
+    whole = word_alignment_targets(spans, 14, 25.0, 11)
+    walk = word_alignment_targets(spans, 14, 25.0, 11, progressive=True)
+    assert whole[:10, 2:6].all() and whole.sum() == 10 * 4 + 2 * 2
+    walked = [row.nonzero().flatten().tolist() for row in walk[:12]]
+    assert walked == [[2]] * 2 + [[3]] * 3 + [[4]] * 2 + [[5]] * 3 + [[9], []]  # token 11 is past the window
+    assert not walk[12:].any() and (walk <= whole).all()
+    assert word_alignment_targets(torch.tensor([[0, 160, 9, 13]]), 4, 25.0, 11, progressive=True)[3].sum() == 0
+
+
 def test_alignment_loss_keeps_the_v_loss_and_teaches_the_attention_the_words(data):
     """`alignment_loss_weight`: the recording processor changes no prediction (the same per-row v-losses), the
     attention loss is finite and, minimised alone for a few steps, falls: the words' tokens draw the attention."""

@@ -84,6 +84,14 @@ def add_training_arguments(parser: argparse.ArgumentParser, learning_rate: float
         "every transcript cross-attention look at that word's tokens (rows with `transcript_word_spans`, which "
         "precompute_features.py stores for CineDub-Synth's timed words); 0 (default) trains as released",
     )
+    data.add_argument(
+        "--alignment_targets",
+        choices=("word", "progressive"),
+        default="word",
+        help="what a frame of a timed word looks at under --alignment_loss_weight: all the word's tokens (word), or "
+        "the one token at the frame's place in the word, the word's time shared evenly by its tokens (progressive: "
+        "for a tokenizer that spells words out)",
+    )
     data.add_argument("--num_workers", type=int, default=0, help="DataLoader worker processes")
 
     optim = parser.add_argument_group("optimisation")
@@ -195,6 +203,7 @@ def training_objective(
         timestep_sampling=args.timestep_sampling,
         seed=args.seed,
         alignment_loss_weight=args.alignment_loss_weight,
+        alignment_targets=args.alignment_targets,
     )
     return CineDubTrainingObjective(transformer, config, window_seconds)
 

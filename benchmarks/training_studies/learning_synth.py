@@ -11,6 +11,8 @@ it with `cinedub evaluate` on held-out clips (issue 12's learning benchmark).
    into train and test; the splits share no sentence (checked).
 2. A BPE tokenizer (`tokenizers`) trained on the grammar, the descriptions and the training captions, for both text
    encoders: a whole 3-speaker transcript fits the 196-token window (the longest count is reported).
+   `--transcript_tokens letters` learns the pieces without the spoken text, so spoken words are spelt out, and the
+   alignment loss (if on) walks each word's frames through its letters (`--alignment_targets progressive`).
 3. The synth-tiny pipeline (`synth_tiny_pipeline`): every component random; three encoders (T5Gemma, flan-T5, CLIP)
    stay random and frozen: their features are fixed random projections that the DiT learns to read (the transformer
    adds a position embedding to the transcript tokens, `transcript_position_embedding`: the random T5Gemma's states
@@ -58,6 +60,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from cinedub_diffusers.synthetic.tokenizer import SPOKEN_PIECES
+
 from ..utils import script, timed
 
 LOSS_MARGIN = 0.2  # --quick: the held-out loss must fall by at least this fraction of the random model's
@@ -76,6 +80,7 @@ PRESETS = {
         metrics="wer,cpwer,sim,sync,onset",
         curricula="A->L,joint,L->A",
         corpus_version=3,
+        transcript_tokens="words",
     ),
     "quick": dict(
         clips=40,
@@ -92,6 +97,7 @@ PRESETS = {
         metrics="sim,sync,onset",
         curricula="A->L",
         corpus_version=3,
+        transcript_tokens="words",
     ),
 }
 STAGES = {"A->L": ("ambient", "linguistic"), "joint": ("linguistic",), "L->A": ("linguistic", "ambient")}
@@ -127,6 +133,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     for key, value in preset.items():
         if getattr(args, key) is None:
             setattr(args, key, value)
+    if args.transcript_tokens not in SPOKEN_PIECES:
+        parser.error(f"--transcript_tokens: one of {', '.join(SPOKEN_PIECES)}; got {args.transcript_tokens}")
     args.curricula = [c.strip() for c in args.curricula.split(",") if c.strip()]
     unknown = [c for c in args.curricula if c not in STAGES]
     if unknown or "A->L" not in args.curricula:
@@ -226,7 +234,7 @@ def make_pipeline(args: argparse.Namespace, work: Path, train_manifest: Path) ->
 
     train = [json.loads(line) for line in train_manifest.read_text().splitlines() if line.strip()]
     texts = [r["trans_cap"] for r in train] + [r["text_prompt"] for r in train]
-    tokenizer = train_synth_tokenizer(texts, version=args.corpus_version)
+    tokenizer = train_synth_tokenizer(texts, version=args.corpus_version, spoken=args.transcript_tokens)
     rows = train + [json.loads(line) for line in (train_manifest.parent / "test.jsonl").read_text().splitlines()]
     counts = {r["id"]: len(tokenizer(r["trans_cap"]).input_ids) for r in rows}
     longest = max(counts, key=counts.get)
@@ -357,6 +365,7 @@ def train_curriculum(args: argparse.Namespace, work: Path, name: str, start: Pat
                 "0.1",
                 *(
                     ["--alignment_loss_weight", str(args.alignment_loss_weight)]
+                    + (["--alignment_targets", "progressive"] if args.transcript_tokens == "letters" else [])
                     if stage == "linguistic" and args.alignment_loss_weight > 0
                     else []
                 ),

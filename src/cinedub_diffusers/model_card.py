@@ -480,6 +480,8 @@ def _learning_synth_command(settings: dict, corpus_version: int) -> str:
         options = f"--quick {options}"
     if settings.get("alignment_loss_weight"):
         options += f" --alignment_loss_weight {settings['alignment_loss_weight']}"
+    if settings.get("transcript_tokens", "words") != "words":
+        options += f" --transcript_tokens {settings['transcript_tokens']}"
     for key, default in (("dit_width", 128), ("dit_layers", 4), ("dit_heads", 2)):
         if settings.get(key, default) != default:
             options += f" --{key} {settings[key]}"

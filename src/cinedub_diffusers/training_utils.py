@@ -409,13 +409,23 @@ def _token_offsets(tokenizer, text: str, max_length: int) -> list[tuple[int, int
     return list(zip([0, *ends[:-1]], ends))
 
 
-def word_alignment_targets(spans: torch.Tensor, num_frames: int, frame_rate: float, num_tokens: int) -> torch.Tensor:
-    """`[num_frames, num_tokens]` bool: for each latent frame whose centre lies in a word, that word's tokens."""
+def word_alignment_targets(
+    spans: torch.Tensor, num_frames: int, frame_rate: float, num_tokens: int, progressive: bool = False
+) -> torch.Tensor:
+    """`[num_frames, num_tokens]` bool: for each latent frame whose centre lies in a word, that word's tokens, or
+    with `progressive` the one token at the frame's place in the word (a word's time shared evenly by its tokens, in
+    order: letters spoken one after another)."""
     centres_ms = (torch.arange(num_frames) + 0.5) * 1000.0 / frame_rate
     targets = torch.zeros(num_frames, num_tokens, dtype=torch.bool)
     for start_ms, end_ms, first, end in spans.tolist():
-        frames = (centres_ms >= start_ms) & (centres_ms < end_ms)
-        targets[frames, first : min(end, num_tokens)] = True
+        frames = torch.nonzero((centres_ms >= start_ms) & (centres_ms < end_ms)).flatten()
+        if not progressive:
+            targets[frames, first : min(end, num_tokens)] = True
+            continue
+        share = (centres_ms[frames] - start_ms) / max(end_ms - start_ms, 1e-6)
+        tokens = first + (share * (end - first)).long().clamp(max=end - first - 1)
+        inside = tokens < num_tokens
+        targets[frames[inside], tokens[inside]] = True
     return targets
 
 
@@ -462,6 +472,7 @@ class ObjectiveConfig:
     timestep_sampling: str = "uniform"
     seed: int = 0
     alignment_loss_weight: float = 0.0  # > 0: supervise transcript cross-attention with word timings (see below)
+    alignment_targets: str = "word"  # "word": a word's frames look at all its tokens; "progressive": one at a time
 
 
 def _pad_tokens(rows: list[torch.Tensor | None], max_length: int) -> tuple[torch.Tensor | None, torch.Tensor | None]:
@@ -619,7 +630,11 @@ class CineDubTrainingObjective(torch.nn.Module):
         targets = torch.stack(
             [
                 word_alignment_targets(
-                    row["transcript_word_spans"], cfg.sample_frames, cfg.latent_frame_rate, num_tokens
+                    row["transcript_word_spans"],
+                    cfg.sample_frames,
+                    cfg.latent_frame_rate,
+                    num_tokens,
+                    progressive=self.config.alignment_targets == "progressive",
                 )
                 if "transcript_word_spans" in row and draw["task"] != "v2a" and not draw["dropped"]["transcript"]
                 else empty
