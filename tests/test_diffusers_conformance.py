@@ -303,10 +303,14 @@ def test_save_load_with_a_variant_and_without_optional_components(pipe, tmp_path
         loaded = CineDubPipeline.from_pretrained(folder, **kwargs)
         loaded.set_progress_bar_config(disable=True)
         assert loaded.text_encoder is None and loaded.video_encoder is None
+        for name in ("transformer", "vae"):  # the weights come back bit for bit
+            ours, theirs = getattr(pipe, name).state_dict(), getattr(loaded, name).state_dict()
+            assert ours.keys() == theirs.keys() and all(torch.equal(ours[k], theirs[k]) for k in ours), name
         out = loaded(**_inputs(loaded), generator=torch.Generator().manual_seed(0)).audios
         # equal weights, but safetensors maps them at addresses that are not 64-byte aligned, so the CPU kernels take
-        # other SIMD paths: float32 rounding, not bitwise (4e-5 after the 4 SDE steps, safetensors 0.8)
-        assert relative_error(torch.as_tensor(out), torch.as_tensor(expected)) < 1e-4
+        # other SIMD paths: float32 rounding, not bitwise; the 4 SDE steps amplify it to 4e-5 to 1.1e-4 (seen), as
+        # the addresses fall
+        assert relative_error(torch.as_tensor(out), torch.as_tensor(expected)) < 1e-3
 
 
 def test_dtype_dict_alias_and_to(pipe, tmp_path):
