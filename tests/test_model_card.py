@@ -140,3 +140,14 @@ def test_vae_card_has_one_runnable_snippet(tmp_path):
     scope: dict = {}
     exec(_snippet(text).replace(model_card.MODEL_PATH, str(tmp_path / "vae")), scope)  # noqa: S102
     assert type(scope["vae"]).__name__ == "AutoencoderOobleck"
+
+
+def test_synth_tiny_card_command_names_the_options_that_shaped_the_model():
+    from cinedub_diffusers.model_card import _learning_synth_command
+
+    settings = {"stage2_steps": 7200, "alignment_loss_weight": 1.0, "transcript_tokens": "letters", "dit_width": 128}
+    command = _learning_synth_command(settings, 3)
+    assert "--corpus_version 3 --stage2_steps 7200 --alignment_loss_weight 1.0 --transcript_tokens letters" in command
+    assert "--dit_width" not in command and "--quick" not in command
+    older = _learning_synth_command({"stage2_steps": 7200, "quick": True}, 2)  # a record from before the options
+    assert older.endswith("learning_synth --quick --corpus_version 2 --stage2_steps 7200 --ship DIR`")

@@ -558,8 +558,9 @@ def synth_tiny_model_card(results: dict) -> str:
             ),
             (
                 "tokenizer",
-                f"BPE, {results['tokenizer']['vocab_size']} pieces (longest transcript "
-                f"{results['tokenizer']['longest_transcript_tokens']} of 196 tokens)",
+                f"BPE, {results['tokenizer']['vocab_size']} pieces"
+                + (", spoken words spelt out" if settings.get("transcript_tokens") == "letters" else "")
+                + f" (longest transcript {results['tokenizer']['longest_transcript_tokens']} of 196 tokens)",
             ),
             ("Synchformer framing", '`crop="pad"` (letterbox, the pipeline\'s saved default)'),
             ("parameters", ", ".join(f"{k} {v:,}" for k, v in results["tokenizer"]["parameters"].items())),
