@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 import torch
@@ -132,3 +133,25 @@ def test_a_shipped_model_goes_on_training_from_where_it_stopped(tmp_path):
     assert record["continued_from"]["linguistic_steps_before"] == 30 and learning_synth.linguistic_steps(record) == 40
     assert record["curricula"]["A->L"]["train_loss"]["steps"] == 10 and record["curricula"]["A->L"]["model"] is None
     assert "Stage 2 linguistic 40 steps (30, then 10 more by `--continue_from`)" in (second / "README.md").read_text()
+
+
+def test_each_dit_stage_checkpoints_so_a_resumed_run_goes_on_inside_it(tmp_path, monkeypatch):
+    """`train_curriculum` asks `train_cinedub.py` for a checkpoint every `CHECKPOINT_EVERY` steps (the newest kept),
+    and under `--resume` to go on from the latest one, so an interrupted Stage 2 loses at most that many steps."""
+    launched = []
+
+    def record(name, *argv):  # the script's command line; the training itself is tested in test_training.py
+        launched.append(argv)
+        Path(argv[argv.index("--output_dir") + 1]).mkdir(parents=True)
+        return 1.0
+
+    monkeypatch.setattr(learning_synth, "script", record)
+    for resume in (False, True):
+        args = learning_synth.parse_args(["--quick", "--stage2_steps", "2500", *(["--resume"] if resume else [])])
+        launched.clear()
+        learning_synth.train_curriculum(args, tmp_path / str(resume), "A->L", tmp_path / "random")
+        flags = [dict(zip(argv[::2], argv[1::2])) for argv in launched]
+        assert [f["--stage"] for f in flags] == ["ambient", "linguistic"]
+        assert [f["--checkpointing_steps"] for f in flags] == ["40", str(learning_synth.CHECKPOINT_EVERY)]
+        assert all(f["--checkpoints_total_limit"] == "1" for f in flags)
+        assert [f.get("--resume_from_checkpoint") for f in flags] == ["latest" if resume else None] * 2

@@ -38,7 +38,8 @@ it with `cinedub evaluate` on held-out clips (issue 12's learning benchmark).
 
 Writes `WORK/results.json` (after every curriculum) and `WORK/results.md` (the tables). `--ship DIR` writes the A->L
 model there, once it is scored, as a pipeline folder (float32, shards under 5 MB) with its model card and its
-results (`learning_synth.json`); `--continue_from DIR` trains such a folder's DiT further (Stage 2 only, its VAE and
+results (`learning_synth.json`); `--resume` goes on inside an interrupted DiT stage from its newest checkpoint
+(every `CHECKPOINT_EVERY` steps); `--continue_from DIR` trains such a folder's DiT further (Stage 2 only, its VAE and
 video encoder as they are; docs/synth_tiny.md). `--quick`
 exits non-zero unless the held-out loss falls by `LOSS_MARGIN` (the onset F1 against the shuffled control is
 reported: the model does not learn effect timing at this budget); it scores without the recogniser (`--metrics`: no
@@ -100,6 +101,7 @@ PRESETS = {
         transcript_tokens="words",
     ),
 }
+CHECKPOINT_EVERY = 1000  # DiT steps between a stage's checkpoints (the newest one is kept)
 STAGES = {"A->L": ("ambient", "linguistic"), "joint": ("linguistic",), "L->A": ("linguistic", "ambient")}
 
 
@@ -369,8 +371,11 @@ def train_curriculum(args: argparse.Namespace, work: Path, name: str, start: Pat
                     if stage == "linguistic" and args.alignment_loss_weight > 0
                     else []
                 ),
-                "--checkpointing_steps",
-                str(steps[stage]),
+                "--checkpointing_steps",  # an interrupted stage goes on from its last checkpoint under --resume
+                str(min(steps[stage], CHECKPOINT_EVERY)),
+                "--checkpoints_total_limit",
+                "1",
+                *(["--resume_from_checkpoint", "latest"] if args.resume else []),
                 "--num_validation_rows",
                 "0",
                 "--seed",
