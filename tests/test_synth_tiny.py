@@ -92,7 +92,8 @@ def test_a_dub_shorter_than_the_window_is_vocoded_only_as_far_as_it_lasts_with_t
         for n in (1, 37 * 640 + 311, 101 * 640, whole.shape[-1]):
             cut = pipe.decode_latents(latents, n)
             assert cut.shape == (1, 1, n)
-            torch.testing.assert_close(cut, whole[..., :n], rtol=0, atol=2e-5)
+            # float32 rounding: 2.8e-5 seen in one CI run; a decode without the context is off by more than 1e-3
+            torch.testing.assert_close(cut, whole[..., :n], rtol=0, atol=1e-4)
         bare = pipe.vae.mel_to_waveform(pipe.vae.decode(latents[..., :102]).sample, pipe.vocoder)
     assert (bare[..., : 101 * 640] - whole[..., : 101 * 640]).abs().max() > 1e-3
 
