@@ -52,9 +52,10 @@ def train_synth_tokenizer(
 
     if spoken not in SPOKEN_PIECES:
         raise ValueError(f"spoken must be one of {SPOKEN_PIECES}, got {spoken!r}")
-    corpus, alphabet = [*grammar_texts(version), *texts], []
+    grammar = grammar_texts(version)
+    corpus, alphabet = [*grammar, *texts], []
     if spoken == "letters":
-        lines = [t for t in grammar_texts(version) if not t.endswith(":")]  # the grammar less its descriptions
+        lines = [t for t in grammar if not t.endswith(":")]  # the grammar less its descriptions
         alphabet = sorted(set("".join(lines)) - {" "})
         corpus = [SPEECH_SPAN.sub(" <S> <E> ", t) for t in corpus if t not in lines]
     tokenizer = Tokenizer(models.BPE(unk_token="<unk>"))
