@@ -81,6 +81,46 @@ def test_the_dit_size_options_change_the_dit_and_no_other_component():
         assert all(torch.equal(ours[k], theirs[k]) for k in ours), name
 
 
+def test_the_transcript_window_fits_the_longest_transcript_and_changes_only_the_dit():
+    """Spelt-out transcripts run past the released 196 tokens: the window grows to hold the longest (to a multiple
+    of 32), stays 196 for word pieces, and a resumed run that widens it keeps the trained VAE and encoders."""
+    assert [learning_synth.transcript_window(n) for n in (111, 196, 197, 239)] == [196, 196, 224, 256]
+    default = learning_synth.synth_tiny_pipeline(None, 0)
+    wide = learning_synth.synth_tiny_pipeline(None, 0, transcript_max_length=256)
+    assert default.transformer.config.transcript_max_length == 196
+    assert wide.transformer.config.transcript_max_length == 256
+    assert wide.transformer.condition_embedder.transcript_pos_embed.num_embeddings == 256
+    for name in ("vae", "text_encoder", "audio_text_encoder", "image_encoder", "video_encoder"):
+        ours, theirs = getattr(default, name).state_dict(), getattr(wide, name).state_dict()
+        assert all(torch.equal(ours[k], theirs[k]) for k in ours), name
+
+
+def test_a_resumed_run_with_a_wider_transcript_window_redoes_the_features_and_dits_only(tmp_path):
+    """`--resume` after the window changed: the random DiT is replaced, the features and DiT stages (cut at the old
+    window) are dropped to be redone, and the trained parts in the pipeline folder (the VAE here) are kept."""
+    rows = [
+        {"id": f"c{i}", "trans_cap": f"A man says: <S>{text}<E>", "text_prompt": "rain", "speakers": []}
+        for i, text in enumerate(["The red ball.", "A blue door opens.", "Rain falls now."])
+    ]
+    (tmp_path / "synth").mkdir()
+    train, test = tmp_path / "synth" / "train.jsonl", tmp_path / "synth" / "test.jsonl"
+    train.write_text("".join(json.dumps(r) + "\n" for r in rows[:2]))
+    test.write_text(json.dumps(rows[2]) + "\n")
+    args = learning_synth.parse_args(["--quick", "--transcript_tokens", "letters"])
+    folder, facts = learning_synth.make_pipeline(args, tmp_path, train)
+    assert facts["transcript_window"] == 196
+    config = folder / "transformer" / "config.json"
+    config.write_text(json.dumps({**json.loads(config.read_text()), "transcript_max_length": 256}))  # an older run
+    (folder / "vae" / "trained.txt").write_text("kept")
+    for stale in ("features_train", "A_L_1_ambient"):
+        (tmp_path / stale).mkdir()
+    args.resume = True
+    learning_synth.make_pipeline(args, tmp_path, train)
+    assert json.loads(config.read_text())["transcript_max_length"] == 196
+    assert not (tmp_path / "features_train").exists() and not (tmp_path / "A_L_1_ambient").exists()
+    assert (folder / "vae" / "trained.txt").read_text() == "kept"
+
+
 def test_continuing_refuses_a_model_trained_on_another_corpus_and_takes_its_vae_and_video_encoder(tmp_path):
     """`--continue_from`: the rebuilt tokenizer must be the shipped one's (the same corpus); then the run's pipeline
     folder gets the shipped VAE and video encoder, and the shipped training record is returned."""

@@ -101,6 +101,7 @@ PRESETS = {
         transcript_tokens="words",
     ),
 }
+RELEASED_TRANSCRIPT_WINDOW = 196  # the released DiT's transcript_max_length
 CHECKPOINT_EVERY = 1000  # DiT steps between a stage's checkpoints (the newest one is kept)
 STAGES = {"A->L": ("ambient", "linguistic"), "joint": ("linguistic",), "L->A": ("linguistic", "ambient")}
 
@@ -169,20 +170,34 @@ DIT_SIZES = ("dit_width", "dit_layers", "dit_heads")
 SYNTH_TINY_VAE = dict(latent_channels=32, hidden_channels=128, num_blocks=3)
 
 
-def synth_tiny_pipeline(tokenizer, seed: int = 0, **dit_sizes: int):
+def synth_tiny_pipeline(tokenizer, seed: int = 0, transcript_max_length: int = 196, **dit_sizes: int):
     """The synth-tiny pipeline with random weights (`testing.tiny_pipeline` at `SYNTH_TINY_SIZES`): a 1.9 M-parameter
-    DiT (128 wide, 4 blocks; `dit_sizes` override those of `DIT_SIZES`), a mel VAE (`SYNTH_TINY_VAE`: 32 latent
-    channels at the released 640-sample hop), the frozen universal HiFi-GAN as its vocoder and one-layer random
-    encoders reading `tokenizer`'s pieces; the Synchformer sees letterboxed frames. The encoders and the VAE do not
-    depend on `dit_sizes` (they are drawn before the DiT, the VAE from its own seed)."""
+    DiT (128 wide, 4 blocks; `dit_sizes` override those of `DIT_SIZES`) reading `transcript_max_length` transcript
+    tokens, a mel VAE (`SYNTH_TINY_VAE`: 32 latent channels at the released 640-sample hop), the frozen universal
+    HiFi-GAN as its vocoder and one-layer random encoders reading `tokenizer`'s pieces; the Synchformer sees
+    letterboxed frames. The encoders and the VAE do not depend on the DiT's options (they are drawn before the DiT,
+    the VAE from its own seed)."""
     from cinedub_diffusers import CineDubMelAutoencoder, UniversalHifiGan
     from cinedub_diffusers.testing import tiny_pipeline
 
     sizes = {**SYNTH_TINY_SIZES, **dit_sizes}
-    pipe = tiny_pipeline(seed, tokenizer=tokenizer, crop="pad", transcript_position_embedding=True, **sizes)
+    pipe = tiny_pipeline(
+        seed,
+        tokenizer=tokenizer,
+        crop="pad",
+        transcript_position_embedding=True,
+        transcript_max_length=transcript_max_length,
+        **sizes,
+    )
     torch.manual_seed(seed)
     pipe.register_modules(vae=CineDubMelAutoencoder(**SYNTH_TINY_VAE).eval(), vocoder=UniversalHifiGan.from_wheel())
     return pipe
+
+
+def transcript_window(longest: int) -> int:
+    """The DiT's transcript window for a corpus whose longest transcript is `longest` tokens: the released 196, or
+    `longest` rounded up to a multiple of 32 when more (spelt-out transcripts), so that no transcript is cut."""
+    return RELEASED_TRANSCRIPT_WINDOW if longest <= RELEASED_TRANSCRIPT_WINDOW else -(-longest // 32) * 32
 
 
 def sentences(row: dict) -> set[str]:
@@ -241,21 +256,37 @@ def make_pipeline(args: argparse.Namespace, work: Path, train_manifest: Path) ->
     counts = {r["id"]: len(tokenizer(r["trans_cap"]).input_ids) for r in rows}
     longest = max(counts, key=counts.get)
     three = [counts[r["id"]] for r in rows if len(r.get("speakers") or []) == 3]
-    pipe = synth_tiny_pipeline(tokenizer, args.seed, **{k: getattr(args, k) for k in DIT_SIZES})
+    window = transcript_window(counts[longest])
+    pipe = synth_tiny_pipeline(tokenizer, args.seed, window, **{k: getattr(args, k) for k in DIT_SIZES})
     folder = work / "random"
     if not (args.resume and (folder / "model_index.json").is_file()):  # (a resumed run keeps its trained VAE)
         pipe.save_pretrained(folder)
-    elif _dit_sizes(json.loads((folder / "transformer" / "config.json").read_text())) != (
-        sizes := _dit_sizes(pipe.transformer.config)
-    ):  # a resumed run at another DiT size keeps the trained VAE, tower and features (none depends on the DiT)
-        print(f"--resume: a random DiT of {sizes} replaces {folder / 'transformer'}", flush=True)
-        pipe.transformer.save_pretrained(folder / "transformer")
+    else:  # a resumed run with another DiT keeps the trained VAE and tower (neither depends on the DiT)
+        kept = json.loads((folder / "transformer" / "config.json").read_text())
+        if _dit_sizes(kept) != (sizes := _dit_sizes(pipe.transformer.config)):
+            print(f"--resume: a random DiT of {sizes} replaces {folder / 'transformer'}", flush=True)
+            pipe.transformer.save_pretrained(folder / "transformer")
+        if kept["transcript_max_length"] != window:  # the features and DiTs read transcripts cut at the old one
+            stale = [work / f"features_{split}" for split in ("train", "test")] + [
+                work / f"{name.replace('->', '_')}_{k + 1}_{stage}"
+                for name, stages in STAGES.items()
+                for k, stage in enumerate(stages)
+            ]
+            print(
+                f"--resume: a {window}-token transcript window replaces {kept['transcript_max_length']}; "
+                f"redoing {', '.join(p.name for p in stale if p.exists())}",
+                flush=True,
+            )
+            pipe.transformer.save_pretrained(folder / "transformer")
+            for path in stale:
+                shutil.rmtree(path, ignore_errors=True)
+            (work / "results.json").unlink(missing_ok=True)
     return folder, {
         "vocab_size": len(tokenizer),
         "longest_transcript_tokens": counts[longest],
         "longest_transcript_id": longest,
         "longest_3_speaker_tokens": max(three) if three else None,
-        "transcript_window": pipe.transformer.config.transcript_max_length,
+        "transcript_window": window,
         "byte_level_tokens_of_longest": len(next(r for r in rows if r["id"] == longest)["trans_cap"].encode()) + 1,
         "parameters": {
             name: sum(p.numel() for p in getattr(pipe, name).parameters())

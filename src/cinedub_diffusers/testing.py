@@ -105,6 +105,7 @@ def tiny_pipeline(
     crop: str = "center_crop",
     mel: bool = False,
     transcript_position_embedding: bool = False,
+    transcript_max_length: int = 196,
     **sizes,
 ):
     """A `CineDubPipeline` with all seven components small and randomly initialised, built offline in seconds.
@@ -115,7 +116,8 @@ def tiny_pipeline(
     encoder layer each; the CLIP projection is `cond_dim` wide, as the released conditioner needs); `tokenizer`
     (default: byte-level ByT5) serves both text encoders. With `mel`, the VAE is a tiny `CineDubMelAutoencoder` (the
     same 640-sample hop) and the pipeline has a tiny random `SpeechT5HifiGan` vocoder (`TINY_HIFIGAN_CONFIG`).
-    `transcript_position_embedding` is the transformer's option of that name (off in the released model).
+    `transcript_position_embedding` and `transcript_max_length` are the transformer's options of those names (the
+    released model: off, 196 tokens).
     """
     import torch
     from diffusers import AutoencoderOobleck, CosineDPMSolverMultistepScheduler
@@ -190,6 +192,7 @@ def tiny_pipeline(
         clip_embed_dim=z["cond_dim"],
         sync_embed_dim=z["sync_width"],
         transcript_position_embedding=transcript_position_embedding,
+        transcript_max_length=transcript_max_length,
     )
     if mel:
         from transformers import SpeechT5HifiGan, SpeechT5HifiGanConfig
