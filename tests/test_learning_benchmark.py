@@ -30,6 +30,7 @@ def test_quick_learning_benchmark_learns(tmp_path):
     main = results["curricula"]["A->L"]
     assert main["v_loss"] <= 0.8 * results["held_out_v_loss_random"]
     assert 0 <= main["main"]["onset_f1"] <= 1 and 0 <= main["shuffled_video"]["onset_f1"] <= 1
+    assert 0 <= main["train_clips"]["onset_f1"] <= 1 and main["train_clips"]["sim"] is not None  # taught clips
     assert results["corpus"]["shared_sentences"] == 0
     sync = results["sync_encoder"]  # the tower trained on audio-visual synchrony before the features
     assert sync["holdout"]["windows"] > 0 and sync["chance"]["top1"] == 1 / 9

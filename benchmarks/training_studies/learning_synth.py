@@ -10,7 +10,8 @@ it with `cinedub evaluate` on held-out clips (issue 12's learning benchmark).
 1. `cinedub synth`: one corpus (`--corpus_version`: 3, or 2 as the bundled synth-tiny was trained), split by clip
    into train and test; the splits share no sentence (checked).
 2. A BPE tokenizer (`tokenizers`) trained on the grammar, the descriptions and the training captions, for both text
-   encoders: a whole 3-speaker transcript fits the 196-token window (the longest count is reported).
+   encoders: a whole 3-speaker transcript fits the DiT's transcript window (`transcript_window`: the released 196,
+   wider when the longest transcript needs it; the longest count is reported).
    `--transcript_tokens letters` learns the pieces without the spoken text, so spoken words are spelt out, and the
    alignment loss (if on) walks each word's frames through its letters (`--alignment_targets progressive`).
 3. The synth-tiny pipeline (`synth_tiny_pipeline`): every component random; three encoders (T5Gemma, flan-T5, CLIP)
@@ -32,7 +33,9 @@ it with `cinedub evaluate` on held-out clips (issue 12's learning benchmark).
    `cinedub evaluate` (pocketsphinx with the corpus grammar, Resemblyzer): effect-onset F1 (+-40 ms), speech IoU
    against the true word spans, WER, cpWER, similarity and turn accuracy (the share of true segments whose dub is
    closer to the right speaker's reference). Controls: the videos shuffled between clips (onset F1), and 2-speaker
-   clips dubbed from the flat transcript (no descriptions; turn accuracy, cpWER).
+   clips dubbed from the flat transcript (no descriptions; turn accuracy, cpWER). The A->L model also dubs as many
+   of its own training clips (`score_train_clips`): whether it learnt the sentences it was taught, or only fails to
+   carry them over to new ones.
 9. The held-out v-objective loss (fixed draws) of the random and the trained transformer, and of the trained one with
    each clip's reference voice, transcript or video taken from another clip (how much it uses each condition).
 
@@ -524,6 +527,21 @@ def score_model(args, work: Path, name: str, model: Path, test_manifest: Path, t
     return result
 
 
+def score_train_clips(args, work: Path, model: Path, train_manifest: Path, clips: int) -> dict:
+    """The figures of `clips` training clips dubbed by `model` (the first of `features_train`): against the held-out
+    figures, whether a goal not met is one of learning the sentences it was taught or of carrying them over to new
+    ones (words right above the shifted pairings here, at them on the test clips: it learnt, and did not carry)."""
+    from cinedub_diffusers import CineDubPipeline
+    from cinedub_diffusers.training_utils import FeatureDataset
+
+    pipe = CineDubPipeline.from_pretrained(model)
+    pipe.set_progress_bar_config(disable=True)
+    features = FeatureDataset(work / "features_train")
+    rows = [features[i] for i in range(min(clips, len(features)))]
+    out = dub_test(pipe, rows, work / "dubs" / "A_L" / "train", args.inference_steps, args.seed)
+    return figures(evaluate(out, train_manifest, ",".join(m for m in ("wer", "sim", "onset") if m in args.metrics)))
+
+
 def plot_truth_vs_generated(corpus: Path, row: dict, generated: Path, path: Path) -> None:
     """Spectrograms of a test clip's true audio and of its dub, with the true speech segments (speaker ids) and
     effect onsets marked on both."""
@@ -760,6 +778,16 @@ def main(argv: list[str] | None = None) -> int:
             curricula[name] = stage(
                 f"score {name}", score_model, args, work, name, models[name], test_manifest, test_rows
             )
+        if name == "A->L" and "train_clips" not in curricula[name]:
+            curricula[name]["train_clips"] = stage(
+                "score A->L on training clips",
+                score_train_clips,
+                args,
+                work,
+                models[name],
+                train_manifest,
+                len(test_rows),
+            )
         curricula[name]["train_seconds"] = round(train_seconds, 1)
         curricula[name]["train_loss"] = loss_curve(models[name])
         results = {
@@ -860,6 +888,17 @@ def report(results: dict) -> str:
                 f"| {name} | {_f(c['v_loss'], 4)} | "
                 + " | ".join(f"{_f(other[k], 4)} ({other[k] / c['v_loss'] - 1:+.1%})" for k in CONDITION_KEYS)
                 + " |"
+            )
+    for name, c in results["curricula"].items():
+        seen, held_out = c.get("train_clips"), c["main"]
+        if seen and seen["words_right"] is not None:
+            lines.append(
+                f"\n{name}, words right (shifted pairings: mean, max) on {results['corpus']['test_clips']} training "
+                f"clips: {seen['words_right']} ({_f(seen['words_right_shifted_mean'], 1)}, "
+                f"{seen['words_right_shifted_max']}), WER {_f(seen['wer'])}, onset F1 {_f(seen['onset_f1'])}; on "
+                f"the test clips: {held_out['words_right']} ({_f(held_out['words_right_shifted_mean'], 1)}, "
+                f"{held_out['words_right_shifted_max']}), WER {_f(held_out['wer'])}, onset F1 "
+                f"{_f(held_out['onset_f1'])}."
             )
     t, v, sy = results["tokenizer"], results["vae"], results["sync_encoder"]
     lines += [
