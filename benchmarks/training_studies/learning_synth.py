@@ -173,7 +173,9 @@ DIT_SIZES = ("dit_width", "dit_layers", "dit_heads")
 SYNTH_TINY_VAE = dict(latent_channels=32, hidden_channels=128, num_blocks=3)
 
 
-def synth_tiny_pipeline(tokenizer, seed: int = 0, transcript_max_length: int = 196, **dit_sizes: int):
+def synth_tiny_pipeline(
+    tokenizer, seed: int = 0, transcript_max_length: int = RELEASED_TRANSCRIPT_WINDOW, **dit_sizes: int
+):
     """The synth-tiny pipeline with random weights (`testing.tiny_pipeline` at `SYNTH_TINY_SIZES`): a 1.9 M-parameter
     DiT (128 wide, 4 blocks; `dit_sizes` override those of `DIT_SIZES`) reading `transcript_max_length` transcript
     tokens, a mel VAE (`SYNTH_TINY_VAE`: 32 latent channels at the released 640-sample hop), the frozen universal
@@ -266,21 +268,17 @@ def make_pipeline(args: argparse.Namespace, work: Path, train_manifest: Path) ->
         pipe.save_pretrained(folder)
     else:  # a resumed run with another DiT keeps the trained VAE and tower (neither depends on the DiT)
         kept = json.loads((folder / "transformer" / "config.json").read_text())
-        if _dit_sizes(kept) != (sizes := _dit_sizes(pipe.transformer.config)):
-            print(f"--resume: a random DiT of {sizes} replaces {folder / 'transformer'}", flush=True)
-            pipe.transformer.save_pretrained(folder / "transformer")
-        if kept["transcript_max_length"] != window:  # the features and DiTs read transcripts cut at the old one
-            stale = [work / f"features_{split}" for split in ("train", "test")] + [
-                work / f"{name.replace('->', '_')}_{k + 1}_{stage}"
-                for name, stages in STAGES.items()
-                for k, stage in enumerate(stages)
-            ]
+        sizes, new_window = _dit_sizes(pipe.transformer.config), kept["transcript_max_length"] != window
+        if _dit_sizes(kept) != sizes or new_window:
             print(
-                f"--resume: a {window}-token transcript window replaces {kept['transcript_max_length']}; "
-                f"redoing {', '.join(p.name for p in stale if p.exists())}",
+                f"--resume: a random DiT of {sizes}, {window} transcript tokens, replaces {folder / 'transformer'}",
                 flush=True,
             )
             pipe.transformer.save_pretrained(folder / "transformer")
+        if new_window:  # the features and the trained DiTs read transcripts cut at the old window
+            stale = [work / f"features_{split}" for split in ("train", "test")]
+            stale += [stage_folder(work, name, k, stage) for name in STAGES for k, stage in enumerate(STAGES[name])]
+            print(f"--resume: redoing {', '.join(p.name for p in stale if p.exists())}", flush=True)
             for path in stale:
                 shutil.rmtree(path, ignore_errors=True)
             (work / "results.json").unlink(missing_ok=True)
@@ -366,6 +364,11 @@ def linguistic_steps(results: dict) -> int | None:
     return before + results["settings"]["stage2_steps"]
 
 
+def stage_folder(work: Path, curriculum: str, index: int | None, stage: str) -> Path:
+    """Where `curriculum`'s `index`-th DiT stage trains (`index` None: a `--continue_from` stage)."""
+    return work / f"{curriculum.replace('->', '_')}_{'continued' if index is None else index + 1}_{stage}"
+
+
 def train_curriculum(args: argparse.Namespace, work: Path, name: str, start: Path) -> tuple[Path, float]:
     """Train `name`'s stages in order from `start`; returns (the final pipeline folder, seconds). With
     `--continue_from`, `start` is the shipped model and only its Stage 2 goes on."""
@@ -375,7 +378,7 @@ def train_curriculum(args: argparse.Namespace, work: Path, name: str, start: Pat
     stages = ("linguistic",) if args.continue_from else STAGES[name]
     seconds, model = 0.0, start
     for k, stage in enumerate(stages):
-        out = work / f"{name.replace('->', '_')}_{'continued' if args.continue_from else k + 1}_{stage}"
+        out = stage_folder(work, name, None if args.continue_from else k, stage)
         if not (args.resume and (out / "benchmark_seconds.json").is_file()):
             took = script(
                 "train_cinedub",
