@@ -767,6 +767,16 @@ def test_alignment_loss_weight_trains_and_logs_the_attention_loss(data, tmp_path
     assert any("loss_alignment" in r for r in log)
 
 
+def test_max_train_samples_trains_on_the_first_rows_only(data, tmp_path):
+    """Two rows at a batch of two: every step is a new epoch (the whole folder's rows take several steps an epoch)."""
+    limited = _log(_train(data, tmp_path / "two", "--max_train_steps", "3", "--max_train_samples", "2"))
+    assert [r["epoch"] for r in limited] == [0, 1, 2]
+    whole = _log(_train(data, tmp_path / "all", "--max_train_steps", "2"))
+    assert [r["epoch"] for r in whole] == [0, 0]
+    with pytest.raises(SystemExit):
+        _train(data, tmp_path / "none", "--max_train_steps", "1", "--max_train_samples", "0")
+
+
 def test_the_other_flags_run_together(data, tmp_path):
     """The shared-branch ablation (random weights), gradient checkpointing, bf16 autocast, a worker process, the
     learned tokens' own learning rate and a checkpoint limit in one short run."""

@@ -92,6 +92,12 @@ def add_training_arguments(parser: argparse.ArgumentParser, learning_rate: float
         "the one token at the frame's place in the word, the word's time shared evenly by its tokens (progressive: "
         "for a tokenizer that spells words out)",
     )
+    data.add_argument(
+        "--max_train_samples",
+        type=int,
+        default=None,
+        help="train on the first N usable rows only (diffusers' flag: quicker runs, or a memorisation check)",
+    )
     data.add_argument("--num_workers", type=int, default=0, help="DataLoader worker processes")
 
     optim = parser.add_argument_group("optimisation")
@@ -151,6 +157,8 @@ def check_training_arguments(parser: argparse.ArgumentParser, args: argparse.Nam
     """Refuse bad values of `add_training_arguments`' flags (`parser.error`) and parse them: `task_probs_dict`,
     `dropout_dict`, `snr_range`. Needs `args.stage`."""
     check_loop_arguments(parser, args)
+    if args.max_train_samples is not None and args.max_train_samples < 1:
+        parser.error(f"--max_train_samples must be at least 1, got {args.max_train_samples}")
     try:
         args.task_probs_dict = parse_probs(args.task_probs, TASKS, "--task_probs")
         args.dropout_dict = parse_probs(args.condition_dropout_prob, CONDITION_GROUPS, "--condition_dropout_prob")
@@ -182,13 +190,16 @@ def make_accelerator(args: argparse.Namespace, find_unused_parameters: bool = Fa
     )
 
 
-def usable_rows(feature_dir: str | Path, args: argparse.Namespace, flag: str = "--train_data_dir") -> list[str]:
-    """The ids of a feature folder's rows that support a task of `args.stage` (a ValueError if none does)."""
+def usable_rows(
+    feature_dir: str | Path, args: argparse.Namespace, flag: str = "--train_data_dir", limit: int | None = None
+) -> list[str]:
+    """The ids of a feature folder's rows that support a task of `args.stage`, the first `limit` of them when given
+    (a ValueError if none does)."""
     index = [row for row in read_index(feature_dir) if row.get("status") == "ok"]
     usable = [r["id"] for r in index if stage_tasks(r, args.stage, args.task_probs_dict, args.snr_range)]
     if not usable:
         raise ValueError(f"{flag}: no row supports the {args.stage} stage's tasks")
-    return usable
+    return usable[:limit]
 
 
 def training_objective(

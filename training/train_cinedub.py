@@ -102,7 +102,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.gradient_checkpointing:
         transformer.enable_gradient_checkpointing()
 
-    dataset = FeatureDataset(args.train_data_dir, rows=usable_rows(args.train_data_dir, args))
+    dataset = FeatureDataset(
+        args.train_data_dir, rows=usable_rows(args.train_data_dir, args, limit=args.max_train_samples)
+    )
     sampler = EpochSampler(len(dataset), args.seed, global_batch_size=args.train_batch_size * accelerator.num_processes)
     dataloader = feature_loader(dataset, sampler, args.train_batch_size, args.num_workers)
     objective = training_objective(transformer, args, window_seconds)

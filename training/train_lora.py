@@ -177,7 +177,9 @@ def train(args: argparse.Namespace) -> CineDubTransformer1DModel:
     window_seconds = transformer.config.sample_frames / transformer.config.latent_frame_rate
     del base
 
-    instance = FeatureDataset(args.train_data_dir, rows=usable_rows(args.train_data_dir, args))
+    instance = FeatureDataset(
+        args.train_data_dir, rows=usable_rows(args.train_data_dir, args, limit=args.max_train_samples)
+    )
     if args.prior_data_dir:
         prior = FeatureDataset(args.prior_data_dir, rows=usable_rows(args.prior_data_dir, args, "--prior_data_dir"))
         dataset = PriorPreservationDataset(instance, prior, args.prior_loss_weight)

@@ -126,6 +126,14 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         "encoder are used as they are, and DIR's DiT trains --stage2_steps more linguistic steps (no Stage 1); "
         "A->L only, the DiT size is DIR's",
     )
+    parser.add_argument(
+        "--memorise_steps",
+        type=int,
+        default=0,
+        metavar="N",
+        help="the memorisation control: train the A->L model N more steps on as many training clips as there are "
+        "test clips, and score those clips (0: off)",
+    )
     for key in DIT_SIZES:  # the DiT's size (a capacity study); nothing else depends on it
         parser.add_argument(
             f"--{key}", type=int, default=SYNTH_TINY_SIZES[key], help=f"default {SYNTH_TINY_SIZES[key]}"
@@ -369,6 +377,55 @@ def stage_folder(work: Path, curriculum: str, index: int | None, stage: str) -> 
     return work / f"{curriculum.replace('->', '_')}_{'continued' if index is None else index + 1}_{stage}"
 
 
+def train_stage(
+    args: argparse.Namespace, work: Path, model: Path, out: Path, stage: str, steps: int, *extra: str
+) -> float:
+    """One `train_cinedub.py` stage of `steps` steps from `model` into `out` on `features_train` (`extra`: more
+    flags); returns its seconds (kept in `out`, so that `--resume` skips a finished stage)."""
+    if not (args.resume and (out / "benchmark_seconds.json").is_file()):
+        took = script(
+            "train_cinedub",
+            "--pretrained_model_name_or_path",
+            str(model),
+            "--train_data_dir",
+            str(work / "features_train"),
+            "--output_dir",
+            str(out),
+            "--stage",
+            stage,
+            "--max_train_steps",
+            str(steps),
+            "--train_batch_size",
+            str(args.batch),
+            "--learning_rate",
+            "1e-3",
+            "--lr_scheduler",
+            "cosine",
+            "--lr_warmup_steps",
+            "50",
+            "--condition_dropout_prob",
+            "0.1",
+            *(
+                ["--alignment_loss_weight", str(args.alignment_loss_weight)]
+                + (["--alignment_targets", "progressive"] if args.transcript_tokens == "letters" else [])
+                if stage == "linguistic" and args.alignment_loss_weight > 0
+                else []
+            ),
+            "--checkpointing_steps",  # an interrupted stage goes on from its last checkpoint under --resume
+            str(min(steps, CHECKPOINT_EVERY)),
+            "--checkpoints_total_limit",
+            "1",
+            *(["--resume_from_checkpoint", "latest"] if args.resume else []),
+            "--num_validation_rows",
+            "0",
+            "--seed",
+            str(args.seed),
+            *extra,
+        )
+        (out / "benchmark_seconds.json").write_text(json.dumps(took))
+    return json.loads((out / "benchmark_seconds.json").read_text())
+
+
 def train_curriculum(args: argparse.Namespace, work: Path, name: str, start: Path) -> tuple[Path, float]:
     """Train `name`'s stages in order from `start`; returns (the final pipeline folder, seconds). With
     `--continue_from`, `start` is the shipped model and only its Stage 2 goes on."""
@@ -379,47 +436,7 @@ def train_curriculum(args: argparse.Namespace, work: Path, name: str, start: Pat
     seconds, model = 0.0, start
     for k, stage in enumerate(stages):
         out = stage_folder(work, name, None if args.continue_from else k, stage)
-        if not (args.resume and (out / "benchmark_seconds.json").is_file()):
-            took = script(
-                "train_cinedub",
-                "--pretrained_model_name_or_path",
-                str(model),
-                "--train_data_dir",
-                str(work / "features_train"),
-                "--output_dir",
-                str(out),
-                "--stage",
-                stage,
-                "--max_train_steps",
-                str(steps[stage]),
-                "--train_batch_size",
-                str(args.batch),
-                "--learning_rate",
-                "1e-3",
-                "--lr_scheduler",
-                "cosine",
-                "--lr_warmup_steps",
-                "50",
-                "--condition_dropout_prob",
-                "0.1",
-                *(
-                    ["--alignment_loss_weight", str(args.alignment_loss_weight)]
-                    + (["--alignment_targets", "progressive"] if args.transcript_tokens == "letters" else [])
-                    if stage == "linguistic" and args.alignment_loss_weight > 0
-                    else []
-                ),
-                "--checkpointing_steps",  # an interrupted stage goes on from its last checkpoint under --resume
-                str(min(steps[stage], CHECKPOINT_EVERY)),
-                "--checkpoints_total_limit",
-                "1",
-                *(["--resume_from_checkpoint", "latest"] if args.resume else []),
-                "--num_validation_rows",
-                "0",
-                "--seed",
-                str(args.seed),
-            )
-            (out / "benchmark_seconds.json").write_text(json.dumps(took))
-        seconds += json.loads((out / "benchmark_seconds.json").read_text())
+        seconds += train_stage(args, work, model, out, stage, steps[stage])
         model = out
     return model, seconds
 
@@ -530,7 +547,7 @@ def score_model(args, work: Path, name: str, model: Path, test_manifest: Path, t
     return result
 
 
-def score_train_clips(args, work: Path, model: Path, train_manifest: Path, clips: int) -> dict:
+def score_train_clips(args, work: Path, model: Path, train_manifest: Path, clips: int, folder: str = "train") -> dict:
     """The figures of `clips` training clips dubbed by `model` (the first of `features_train`): against the held-out
     figures, whether a goal not met is one of learning the sentences it was taught or of carrying them over to new
     ones (words right above the shifted pairings here, at them on the test clips: it learnt, and did not carry)."""
@@ -541,8 +558,19 @@ def score_train_clips(args, work: Path, model: Path, train_manifest: Path, clips
     pipe.set_progress_bar_config(disable=True)
     features = FeatureDataset(work / "features_train")
     rows = [features[i] for i in range(min(clips, len(features)))]
-    out = dub_test(pipe, rows, work / "dubs" / "A_L" / "train", args.inference_steps, args.seed)
+    out = dub_test(pipe, rows, work / "dubs" / "A_L" / folder, args.inference_steps, args.seed)
     return figures(evaluate(out, train_manifest, ",".join(m for m in ("wer", "sim", "onset") if m in args.metrics)))
+
+
+def memorise_train_clips(args, work: Path, model: Path, train_manifest: Path, clips: int) -> dict:
+    """The memorisation control: `model` trained `--memorise_steps` more linguistic steps on the first `clips`
+    training rows alone (`--max_train_samples`; every clip of the corpus supports a linguistic task, so they are the
+    rows `score_train_clips` dubs), then those clips dubbed and scored. Words right far above the shifted pairings
+    here: the DiT can learn sentences, and the full run lacks steps or data; at them: it cannot, at this size."""
+    out = work / "A_L_memorised"
+    took = train_stage(args, work, model, out, "linguistic", args.memorise_steps, "--max_train_samples", str(clips))
+    figures_ = score_train_clips(args, work, out, train_manifest, clips, folder="memorised")
+    return {"steps": args.memorise_steps, "train_seconds": round(took, 1), **figures_}
 
 
 def plot_truth_vs_generated(corpus: Path, row: dict, generated: Path, path: Path) -> None:
@@ -791,6 +819,19 @@ def main(argv: list[str] | None = None) -> int:
                 train_manifest,
                 len(test_rows),
             )
+        memorised = curricula[name].get("memorised") or {}
+        if name == "A->L" and args.memorise_steps and memorised.get("steps") != args.memorise_steps:
+            if memorised:  # scored at another step count: trained anew
+                shutil.rmtree(work / "A_L_memorised", ignore_errors=True)
+            curricula[name]["memorised"] = stage(
+                "memorise A->L's training clips",
+                memorise_train_clips,
+                args,
+                work,
+                models[name],
+                train_manifest,
+                len(test_rows),
+            )
         curricula[name]["train_seconds"] = round(train_seconds, 1)
         curricula[name]["train_loss"] = loss_curve(models[name])
         results = {
@@ -902,6 +943,13 @@ def report(results: dict) -> str:
                 f"the test clips: {held_out['words_right']} ({_f(held_out['words_right_shifted_mean'], 1)}, "
                 f"{held_out['words_right_shifted_max']}), WER {_f(held_out['wer'])}, onset F1 "
                 f"{_f(held_out['onset_f1'])}."
+            )
+        mem = c.get("memorised")
+        if mem and mem.get("words_right") is not None:
+            lines.append(
+                f"\n{name}, trained {mem['steps']} more steps on those training clips alone (memorisation): words "
+                f"right {mem['words_right']} ({_f(mem['words_right_shifted_mean'], 1)}, "
+                f"{mem['words_right_shifted_max']}), WER {_f(mem['wer'])}, onset F1 {_f(mem['onset_f1'])}."
             )
     t, v, sy = results["tokenizer"], results["vae"], results["sync_encoder"]
     lines += [

@@ -1,0 +1,169 @@
+#!/usr/bin/env python
+"""Why synth-tiny says no words: how much of the speech latents the spoken phonemes explain, and how much of that
+the DiT takes from the transcript, by noise level.
+
+    python -m benchmarks.training_studies.word_diagnostics --work WORK [--model DIR] [--rows 32] [--draws 4]
+
+WORK is a `benchmarks.training_studies.learning_synth` work folder (its corpus manifest and stored features);
+`--model` a pipeline folder (default: WORK's A->L model, as its `results.json` names it).
+- The phoneme oracle: each latent frame (25/s) of the training split's speech stems is labelled with what the
+  manifest says is spoken at the frame's centre, and each test frame is predicted by the mean training frame of its
+  label. The residual (MSE over the MSE of the mean frame), for labels of growing detail: speech or not; the voice too;
+  the phoneme; the phoneme and which third of it; the voice, phoneme and third. The gap between "voice, speech or
+  not" and the phoneme rows is what knowing the words (and their timing) is worth in the loss.
+- Transcript reliance by noise level: the v-objective loss (v2s, no condition dropout, `--draws` fixed draws) of the
+  first `--rows` test rows and as many training rows at fixed times t, with each row's own transcript and with the
+  next row's. A DiT that reads the words loses most where the phonemes are not yet in its input (t near 1).
+Prints both tables; writes WORK/word_diagnostics.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..utils import markdown_table
+from .learning_synth import with_next_clips_condition
+
+TIMES = (0.2, 0.5, 0.8, 0.95)
+FRAME_RATE = 25.0  # the speech latents' frames a second
+LABELS = {  # name -> the part of a frame's (voice, phoneme, third) label it keeps; silence is phoneme None
+    "speech or not": lambda voice, phoneme, third: phoneme is None,
+    "voice, speech or not": lambda voice, phoneme, third: (voice, phoneme is None),
+    "phoneme": lambda voice, phoneme, third: phoneme,
+    "phoneme, third": lambda voice, phoneme, third: (phoneme, third),
+    "voice, phoneme, third": lambda voice, phoneme, third: (voice, phoneme, third),
+}
+
+
+def frame_labels(clip: dict, frames: int) -> list[tuple[str | None, str | None, int]]:
+    """`(voice, phoneme, third)` of each latent frame of a manifest clip: the speaking voice of the segment around the
+    frame's centre (None between segments), the phoneme there (None: silence) and which third of it (0-2)."""
+    centres = (np.arange(frames) + 0.5) / FRAME_RATE
+    voices = {s["id"]: s["voice"] for s in clip["speakers"]}
+    labels: list[tuple[str | None, str | None, int]] = [(None, None, 0)] * frames
+    for segment in clip["segments"]:
+        for k in np.nonzero((centres >= segment["start"]) & (centres < segment["end"]))[0]:
+            labels[k] = (voices[segment["speaker"]], None, 0)
+    for p in clip["phonemes"]:
+        inside = np.nonzero((centres >= p["start"]) & (centres < p["end"]))[0]
+        for k in inside:
+            third = min(2, int(3 * (centres[k] - p["start"]) / max(p["end"] - p["start"], 1e-6)))
+            labels[k] = (voices[p["speaker"]], p["phoneme"], third)
+    return labels
+
+
+def speech_frames(rows: list[dict], manifest: dict[str, dict]) -> tuple[np.ndarray, list[tuple]]:
+    """The speech-stem latent frames `[N, C]` (posterior means) of the rows with timed phonemes, and their labels."""
+    latents, labels = [], []
+    for row in rows:
+        clip = manifest[row["meta"]["id"]]
+        if "speech_mean" not in row or not clip["phonemes"]:
+            continue
+        x = row["speech_mean"].numpy().T
+        latents.append(x)
+        labels += frame_labels(clip, len(x))
+    return np.concatenate(latents), labels
+
+
+def phoneme_oracle(train: tuple[np.ndarray, list], test: tuple[np.ndarray, list]) -> dict[str, float]:
+    """`LABELS` name -> the test frames' residual when predicted by their label's mean training frame (a label the
+    training split lacks: the mean frame), over the residual of the mean frame alone."""
+    (x_train, l_train), (x_test, l_test) = train, test
+    mean = x_train.mean(0)
+    baseline = float(((x_test - mean) ** 2).mean())
+    residuals = {}
+    for name, key in LABELS.items():
+        sums: dict = defaultdict(lambda: np.zeros(x_train.shape[1]))
+        counts: dict = defaultdict(int)
+        for x, label in zip(x_train, l_train):
+            sums[key(*label)] += x
+            counts[key(*label)] += 1
+        means = {k: sums[k] / counts[k] for k in counts}
+        predicted = np.stack([means.get(key(*label), mean) for label in l_test])
+        residuals[name] = float(((x_test - predicted) ** 2).mean()) / baseline
+    return residuals
+
+
+def transcript_reliance_by_time(transformer, rows: list[dict], window_seconds: float, draws: int) -> dict:
+    """t -> (the v2s v-loss of `rows` with their own transcripts, with the next row's), `draws` draws at each t."""
+    from cinedub_diffusers.training_utils import CONDITION_GROUPS, CineDubTrainingObjective, ObjectiveConfig
+
+    class AtTime(CineDubTrainingObjective):
+        time = 0.5
+
+        def draw(self, row, epoch):
+            chosen = super().draw(row, epoch)
+            if chosen is not None:
+                chosen["t"] = self.time
+            return chosen
+
+    config = ObjectiveConfig(task_probs={"v2s": 1.0}, dropout_probs=dict.fromkeys(CONDITION_GROUPS, 0.0), seed=1234)
+    objective = AtTime(transformer, config, window_seconds).eval()
+    other = with_next_clips_condition(rows, "transcript")
+    losses = {}
+    for t in TIMES:
+        objective.time = t
+        with torch.no_grad():
+            own, swapped = (np.mean([float(objective(r, epoch)[0]) for epoch in range(draws)]) for r in (rows, other))
+        losses[str(t)] = (float(own), float(swapped))
+    return losses
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--work", required=True, help="a learning_synth work folder")
+    parser.add_argument("--model", default=None, help="a pipeline folder (default: WORK's A->L model)")
+    parser.add_argument("--rows", type=int, default=32, help="test rows, and as many training rows, for the losses")
+    parser.add_argument("--draws", type=int, default=4, help="fixed noise draws per time")
+    return parser.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> int:
+    from cinedub_diffusers import CineDubPipeline
+    from cinedub_diffusers.training_utils import FeatureDataset
+
+    args = parse_args(argv)
+    work = Path(args.work)
+    manifest = {r["id"]: r for r in map(json.loads, (work / "synth" / "manifest.jsonl").read_text().splitlines())}
+    model = args.model or json.loads((work / "results.json").read_text())["curricula"]["A->L"]["model"]
+    splits = {s: FeatureDataset(work / f"features_{s}") for s in ("train", "test")}
+
+    oracle = phoneme_oracle(
+        *(speech_frames([d[i] for i in range(len(d))], manifest) for d in (splits["train"], splits["test"]))
+    )
+    print(
+        markdown_table(["frame label known", "residual (mean frame: 1)"], [[k, f"{v:.3f}"] for k, v in oracle.items()])
+    )
+
+    pipe = CineDubPipeline.from_pretrained(model)
+    reliance = {
+        split: transcript_reliance_by_time(
+            pipe.transformer, [d[i] for i in range(min(args.rows, len(d)))], pipe.window_seconds, args.draws
+        )
+        for split, d in (("test", splits["test"]), ("train", splits["train"]))
+    }
+    table = [
+        [
+            t,
+            *(
+                f"{reliance[s][t][0]:.4f} / {reliance[s][t][1]:.4f} ({reliance[s][t][1] / reliance[s][t][0] - 1:+.1%})"
+                for s in ("test", "train")
+            ),
+        ]
+        for t in reliance["test"]
+    ]
+    print()
+    print(markdown_table(["t", "test: own / another's transcript", "training rows: own / another's"], table))
+    results = {"model": str(model), "phoneme_oracle": oracle, "transcript_reliance_by_time": reliance, **vars(args)}
+    (work / "word_diagnostics.json").write_text(json.dumps(results, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
