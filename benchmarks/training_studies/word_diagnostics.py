@@ -28,7 +28,7 @@ import numpy as np
 import torch
 
 from ..utils import markdown_table
-from .learning_synth import with_next_clips_condition
+from .learning_synth import evaluate, figures, with_next_clips_condition
 
 TIMES = (0.2, 0.5, 0.8, 0.95)
 FRAME_RATE = 25.0  # the speech latents' frames a second
@@ -71,23 +71,55 @@ def speech_frames(rows: list[dict], manifest: dict[str, dict]) -> tuple[np.ndarr
     return np.concatenate(latents), labels
 
 
+def label_means(frames: np.ndarray, labels: list[tuple], key) -> dict:
+    """The mean of `frames` `[N, C]` for each value of `key(*label)`."""
+    sums: dict = defaultdict(lambda: np.zeros(frames.shape[1]))
+    counts: dict = defaultdict(int)
+    for x, label in zip(frames, labels):
+        sums[key(*label)] += x
+        counts[key(*label)] += 1
+    return {k: sums[k] / counts[k] for k in counts}
+
+
+def predict_frames(means: dict, labels: list[tuple], key, fallback: np.ndarray) -> np.ndarray:
+    """`[N, C]`: each label's mean frame (`fallback` for a label `means` lacks)."""
+    return np.stack([means.get(key(*label), fallback) for label in labels])
+
+
 def phoneme_oracle(train: tuple[np.ndarray, list], test: tuple[np.ndarray, list]) -> dict[str, float]:
     """`LABELS` name -> the test frames' residual when predicted by their label's mean training frame (a label the
     training split lacks: the mean frame), over the residual of the mean frame alone."""
     (x_train, l_train), (x_test, l_test) = train, test
     mean = x_train.mean(0)
     baseline = float(((x_test - mean) ** 2).mean())
-    residuals = {}
-    for name, key in LABELS.items():
-        sums: dict = defaultdict(lambda: np.zeros(x_train.shape[1]))
-        counts: dict = defaultdict(int)
-        for x, label in zip(x_train, l_train):
-            sums[key(*label)] += x
-            counts[key(*label)] += 1
-        means = {k: sums[k] / counts[k] for k in counts}
-        predicted = np.stack([means.get(key(*label), mean) for label in l_test])
-        residuals[name] = float(((x_test - predicted) ** 2).mean()) / baseline
-    return residuals
+    return {
+        name: float(((x_test - predict_frames(label_means(x_train, l_train, key), l_test, key, mean)) ** 2).mean())
+        / baseline
+        for name, key in LABELS.items()
+    }
+
+
+def decode_oracle(pipe, train: tuple[np.ndarray, list], rows: list[dict], manifest: dict, out: Path) -> Path:
+    """`<id>.wav` for each test row with timed phonemes: its speech latents replaced, frame by frame, by the mean
+    training frame of the frame's (voice, phoneme, third), then decoded by the VAE: can a DiT whose prediction is
+    that blurred template say the words? (the speech stems' own latents, decoded, are the ceiling)"""
+    from cinedub_diffusers.media import write_wav
+
+    key = LABELS["voice, phoneme, third"]
+    means = label_means(*train, key)
+    fallback = train[0].mean(0)
+    out.mkdir(parents=True, exist_ok=True)
+    for row in rows:
+        clip = manifest[row["meta"]["id"]]
+        if "speech_mean" not in row or not clip["phonemes"]:
+            continue
+        frames = row["speech_mean"].shape[-1]
+        latents = torch.from_numpy(predict_frames(means, frame_labels(clip, frames), key, fallback).T).float()
+        samples = int(min(float(row["meta"]["dur"]), pipe.window_seconds) * pipe.sample_rate)
+        with torch.no_grad():
+            audio = pipe.decode_latents(latents[None], samples)[0, 0]
+        write_wav(out / f"{row['meta']['id']}.wav", audio.numpy(), pipe.sample_rate)
+    return out
 
 
 def transcript_reliance_by_time(transformer, rows: list[dict], window_seconds: float, draws: int) -> dict:
@@ -134,19 +166,30 @@ def main(argv: list[str] | None = None) -> int:
     model = args.model or json.loads((work / "results.json").read_text())["curricula"]["A->L"]["model"]
     splits = {s: FeatureDataset(work / f"features_{s}") for s in ("train", "test")}
 
-    oracle = phoneme_oracle(
-        *(speech_frames([d[i] for i in range(len(d))], manifest) for d in (splits["train"], splits["test"]))
-    )
+    rows = {split: [d[i] for i in range(len(d))] for split, d in splits.items()}
+    train_frames = speech_frames(rows["train"], manifest)
+    oracle = phoneme_oracle(train_frames, speech_frames(rows["test"], manifest))
     print(
         markdown_table(["frame label known", "residual (mean frame: 1)"], [[k, f"{v:.3f}"] for k, v in oracle.items()])
     )
 
     pipe = CineDubPipeline.from_pretrained(model)
-    reliance = {
-        split: transcript_reliance_by_time(
-            pipe.transformer, [d[i] for i in range(min(args.rows, len(d)))], pipe.window_seconds, args.draws
+    pipe.set_progress_bar_config(disable=True)
+    decoded = figures(
+        evaluate(
+            decode_oracle(pipe, train_frames, rows["test"], manifest, work / "dubs" / "phoneme_oracle"),
+            work / "synth" / "test.jsonl",
+            "wer",
         )
-        for split, d in (("test", splits["test"]), ("train", splits["train"]))
+    )
+    print(
+        f"\nthe phoneme oracle's frames decoded (test clips with speech): WER {decoded['wer']:.3f}, words right "
+        f"{decoded['words_right']} (shifted pairings: mean {decoded['words_right_shifted_mean']:.1f}, max "
+        f"{decoded['words_right_shifted_max']})"
+    )
+    reliance = {
+        split: transcript_reliance_by_time(pipe.transformer, rows[split][: args.rows], pipe.window_seconds, args.draws)
+        for split in ("test", "train")
     }
     table = [
         [
@@ -160,7 +203,13 @@ def main(argv: list[str] | None = None) -> int:
     ]
     print()
     print(markdown_table(["t", "test: own / another's transcript", "training rows: own / another's"], table))
-    results = {"model": str(model), "phoneme_oracle": oracle, "transcript_reliance_by_time": reliance, **vars(args)}
+    results = {
+        "model": str(model),
+        "phoneme_oracle": oracle,
+        "phoneme_oracle_decoded": decoded,
+        "transcript_reliance_by_time": reliance,
+        **vars(args),
+    }
     (work / "word_diagnostics.json").write_text(json.dumps(results, indent=2))
     return 0
 
