@@ -14,17 +14,14 @@ from _helpers import REPO_ROOT
 from benchmarks.training_studies import learning_synth
 
 
+@pytest.mark.slow  # 3 minutes on 2 cores (pytest -m slow)
 def test_quick_learning_benchmark_learns(tmp_path):
     """`python -m benchmarks.training_studies.learning_synth --quick`: corpus, tokenizer, VAE, sync encoder, features,
     Stage 1 + Stage 2 and `cinedub evaluate` end to end; it exits non-zero unless the held-out loss falls by its
     margin. The effect-onset F1 and its shuffled-video control are measured and reported (the model does not learn
-    effect timing at this budget)."""
-    done = subprocess.run(
-        [sys.executable, "-m", "benchmarks.training_studies.learning_synth", "--quick", "--work", str(tmp_path)],
-        cwd=REPO_ROOT,
-        capture_output=True,
-        text=True,
-    )
+    effect timing at this budget). Then the memorisation control and the word diagnostics on its folder."""
+    command = [sys.executable, "-m", "benchmarks.training_studies.learning_synth", "--quick", "--work", str(tmp_path)]
+    done = subprocess.run([*command, "--memorise_steps", "4"], cwd=REPO_ROOT, capture_output=True, text=True)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     results = json.loads((tmp_path / "results.json").read_text())
     main = results["curricula"]["A->L"]
@@ -39,6 +36,17 @@ def test_quick_learning_benchmark_learns(tmp_path):
     other = main["v_loss_other_clips"]  # the held-out loss with another clip's reference, transcript, video
     assert set(other) == {"reference", "transcript", "video"} and all(v > 0 for v in other.values())
     assert "another clip's reference voice" in (tmp_path / "results.md").read_text()
+    memorised = main["memorised"]  # trained on the training clips it then dubs
+    assert memorised["steps"] == 4 and 0 <= memorised["onset_f1"] <= 1 and (tmp_path / "A_L_memorised").is_dir()
+
+    diagnostics = [sys.executable, "-m", "benchmarks.training_studies.word_diagnostics", "--work", str(tmp_path)]
+    diagnostics += ["--rows", "2", "--draws", "1", "--oracle_metrics", "sim"]  # no recogniser on noise-like audio
+    done = subprocess.run(diagnostics, cwd=REPO_ROOT, capture_output=True, text=True)
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    words = json.loads((tmp_path / "word_diagnostics.json").read_text())
+    assert words["model"] == main["model"] and 0 < words["phoneme_oracle"]["voice, phoneme, third"] < 1.5
+    assert all(own > 0 and other > 0 for own, other in words["transcript_reliance_by_time"]["test"].values())
+    assert words["phoneme_oracle_decoded"]["sim"] is not None  # the test clips with speech, decoded and scored
 
 
 def test_another_clips_condition_replaces_only_that_condition_and_only_where_a_row_has_one():

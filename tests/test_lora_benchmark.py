@@ -6,10 +6,13 @@ import json
 import subprocess
 import sys
 
+import pytest
+
 from _helpers import REPO_ROOT
 from benchmarks.training_studies import lora_speaker
 
 
+@pytest.mark.slow  # 2.5 minutes on 2 cores (pytest -m slow)
 def test_quick_lora_benchmark_moves_the_voice_towards_the_unheard_speaker(tmp_path):
     """`python -m benchmarks.training_studies.lora_speaker --quick` end to end on the bundled synth-tiny: two corpora,
     features, `train_lora.py` and `cinedub evaluate` before and after; it exits non-zero unless more dubs are

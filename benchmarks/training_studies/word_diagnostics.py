@@ -3,6 +3,7 @@
 the DiT takes from the transcript, by noise level.
 
     python -m benchmarks.training_studies.word_diagnostics --work WORK [--model DIR] [--rows 32] [--draws 4]
+        [--oracle_metrics wer]
 
 WORK is a `benchmarks.training_studies.learning_synth` work folder (its corpus manifest and stored features);
 `--model` a pipeline folder (default: WORK's A->L model, as its `results.json` names it).
@@ -153,6 +154,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--model", default=None, help="a pipeline folder (default: WORK's A->L model)")
     parser.add_argument("--rows", type=int, default=32, help="test rows, and as many training rows, for the losses")
     parser.add_argument("--draws", type=int, default=4, help="fixed noise draws per time")
+    parser.add_argument(
+        "--oracle_metrics",
+        default="wer",
+        help="`cinedub evaluate --metrics` of the decoded oracle (wer: pocketsphinx, minutes on noise-like audio)",
+    )
     return parser.parse_args(argv)
 
 
@@ -179,14 +185,10 @@ def main(argv: list[str] | None = None) -> int:
         evaluate(
             decode_oracle(pipe, train_frames, rows["test"], manifest, work / "dubs" / "phoneme_oracle"),
             work / "synth" / "test.jsonl",
-            "wer",
+            args.oracle_metrics,
         )
     )
-    print(
-        f"\nthe phoneme oracle's frames decoded (test clips with speech): WER {decoded['wer']:.3f}, words right "
-        f"{decoded['words_right']} (shifted pairings: mean {decoded['words_right_shifted_mean']:.1f}, max "
-        f"{decoded['words_right_shifted_max']})"
-    )
+    print(f"\nthe phoneme oracle's frames decoded (test clips with speech): {decoded}")
     reliance = {
         split: transcript_reliance_by_time(pipe.transformer, rows[split][: args.rows], pipe.window_seconds, args.draws)
         for split in ("test", "train")
@@ -204,11 +206,11 @@ def main(argv: list[str] | None = None) -> int:
     print()
     print(markdown_table(["t", "test: own / another's transcript", "training rows: own / another's"], table))
     results = {
+        **vars(args),
         "model": str(model),
         "phoneme_oracle": oracle,
         "phoneme_oracle_decoded": decoded,
         "transcript_reliance_by_time": reliance,
-        **vars(args),
     }
     (work / "word_diagnostics.json").write_text(json.dumps(results, indent=2))
     return 0
