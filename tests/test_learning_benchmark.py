@@ -12,6 +12,7 @@ import torch
 
 from _helpers import REPO_ROOT
 from benchmarks.training_studies import learning_synth
+from cinedub_diffusers.training_utils import FeatureDataset
 
 
 @pytest.mark.slow  # 3 minutes on 2 cores (pytest -m slow)
@@ -40,13 +41,19 @@ def test_quick_learning_benchmark_learns(tmp_path):
     assert memorised["steps"] == 4 and 0 <= memorised["onset_f1"] <= 1 and (tmp_path / "A_L_memorised").is_dir()
 
     diagnostics = [sys.executable, "-m", "benchmarks.training_studies.word_diagnostics", "--work", str(tmp_path)]
-    diagnostics += ["--rows", "2", "--draws", "1", "--oracle_metrics", "sim"]  # no recogniser on noise-like audio
+    diagnostics += ["--rows", "2", "--draws", "1", "--oracle_metrics", "sim", "--oracle_steps", "2"]  # no recogniser
     done = subprocess.run(diagnostics, cwd=REPO_ROOT, capture_output=True, text=True)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     words = json.loads((tmp_path / "word_diagnostics.json").read_text())
     assert words["model"] == main["model"] and 0 < words["phoneme_oracle"]["voice, phoneme, third"] < 1.5
     assert all(own > 0 and other > 0 for own, other in words["transcript_reliance_by_time"]["test"].values())
     assert words["phoneme_oracle_decoded"]["sim"] is not None  # the test clips with speech, decoded and scored
+    assert words["trained_with_phoneme_oracle"]["steps"] == 2 and words["trained_with_phoneme_oracle"]["sim"] > 0
+    stored = FeatureDataset(tmp_path / "features_train")
+    oracle = FeatureDataset(tmp_path / "word_diagnostics" / "features_train")
+    speech = [i for i in range(len(stored)) if stored[i]["meta"]["has_transcript"]]
+    assert speech and all(not torch.equal(stored[i]["sync_embeds"], oracle[i]["sync_embeds"]) for i in speech)
+    assert all(torch.equal(stored[i]["clip_embeds"], oracle[i]["clip_embeds"]) for i in speech)
 
 
 def test_another_clips_condition_replaces_only_that_condition_and_only_where_a_row_has_one():

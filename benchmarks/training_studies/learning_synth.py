@@ -378,17 +378,25 @@ def stage_folder(work: Path, curriculum: str, index: int | None, stage: str) -> 
 
 
 def train_stage(
-    args: argparse.Namespace, work: Path, model: Path, out: Path, stage: str, steps: int, *extra: str
+    args: argparse.Namespace,
+    work: Path,
+    model: Path,
+    out: Path,
+    stage: str,
+    steps: int,
+    *extra: str,
+    features: Path | None = None,
 ) -> float:
-    """One `train_cinedub.py` stage of `steps` steps from `model` into `out` on `features_train` (`extra`: more
-    flags); returns its seconds (kept in `out`, so that `--resume` skips a finished stage)."""
+    """One `train_cinedub.py` stage of `steps` steps from `model` into `out` on `features` (default
+    `WORK/features_train`; `extra`: more flags); returns its seconds (kept in `out`, so that `--resume` skips a
+    finished stage)."""
     if not (args.resume and (out / "benchmark_seconds.json").is_file()):
         took = script(
             "train_cinedub",
             "--pretrained_model_name_or_path",
             str(model),
             "--train_data_dir",
-            str(work / "features_train"),
+            str(features or work / "features_train"),
             "--output_dir",
             str(out),
             "--stage",

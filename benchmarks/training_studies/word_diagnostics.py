@@ -3,7 +3,7 @@
 the DiT takes from the transcript, by noise level.
 
     python -m benchmarks.training_studies.word_diagnostics --work WORK [--model DIR] [--rows 32] [--draws 4]
-        [--oracle_metrics wer]
+        [--oracle_metrics wer] [--oracle_steps 3000 --oracle_code 1.0]
 
 WORK is a `benchmarks.training_studies.learning_synth` work folder (its corpus manifest and stored features);
 `--model` a pipeline folder (default: WORK's A->L model, as its `results.json` names it).
@@ -15,21 +15,29 @@ WORK is a `benchmarks.training_studies.learning_synth` work folder (its corpus m
 - Transcript reliance by noise level: the v-objective loss (v2s, no condition dropout, `--draws` fixed draws) of the
   first `--rows` test rows and as many training rows at fixed times t, with each row's own transcript and with the
   next row's. A DiT that reads the words loses most where the phonemes are not yet in its input (t near 1).
-Prints both tables; writes WORK/word_diagnostics.json.
+- With `--oracle_steps N`: the DiT given the words' timing. Copies of the stored features whose Synchformer tokens
+  (24/s, read at their nominal times) also carry a fixed random code of the phoneme spoken at each token's time
+  (`--oracle_code` x a +-1 code per phoneme; silence adds nothing), the model trained N more linguistic steps on
+  them (the benchmark's own settings) and the test clips dubbed from their oracle features and scored (WER, words
+  right): whether the DiT and sampler say the words once the phonemes and their times are in its input, so that what
+  is left to learn is the transcript's alignment. The stored features are left as they are.
+Prints the tables; writes WORK/word_diagnostics.json (and WORK/word_diagnostics/ with `--oracle_steps`).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import shutil
 from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
 import torch
+from safetensors.torch import load_file, save_file
 
 from ..utils import markdown_table
-from .learning_synth import evaluate, figures, with_next_clips_condition
+from .learning_synth import dub_test, evaluate, figures, train_stage, with_next_clips_condition
 
 TIMES = (0.2, 0.5, 0.8, 0.95)
 FRAME_RATE = 25.0  # the speech latents' frames a second
@@ -123,6 +131,57 @@ def decode_oracle(pipe, train: tuple[np.ndarray, list], rows: list[dict], manife
     return out
 
 
+def phoneme_codes(manifest: dict[str, dict], width: int, scale: float, seed: int = 0) -> dict[str, torch.Tensor]:
+    """A fixed `scale` x +-1 code `[width]` for every phoneme the corpus speaks."""
+    phonemes = sorted({p["phoneme"] for clip in manifest.values() for p in clip["phonemes"]})
+    generator = torch.Generator().manual_seed(seed)
+    signs = torch.randint(0, 2, (len(phonemes), width), generator=generator).float() * 2 - 1
+    return {phoneme: scale * sign for phoneme, sign in zip(phonemes, signs)}
+
+
+def phoneme_oracle_features(source: Path, manifest: dict[str, dict], codes: dict, out: Path) -> Path:
+    """A copy of the feature folder `source` whose Synchformer tokens (token j at j / 24 s) carry the code of the
+    phoneme spoken then."""
+    out.mkdir(parents=True, exist_ok=True)
+    shutil.copy2(source / "index.jsonl", out / "index.jsonl")
+    for shard in sorted(source.glob("shard-*.safetensors")):
+        tensors = load_file(shard)
+        for key in [k for k in tensors if k.endswith("/sync_embeds")]:
+            tokens = tensors[key].clone()
+            times = torch.arange(len(tokens)) / 24.0
+            for p in manifest[key.split("/")[0]]["phonemes"]:
+                tokens[(times >= p["start"]) & (times < p["end"])] += codes[p["phoneme"]].to(tokens.dtype)
+            tensors[key] = tokens
+        save_file(tensors, out / shard.name)
+    return out
+
+
+def train_with_phoneme_oracle(args, work: Path, model: Path, manifest: dict[str, dict]) -> dict:
+    """`--oracle_steps`: `model` trained on the oracle features, the test clips dubbed from theirs and scored."""
+    from cinedub_diffusers import CineDubPipeline
+    from cinedub_diffusers.training_utils import FeatureDataset
+
+    settings = json.loads((work / "results.json").read_text())["settings"]
+    out = work / "word_diagnostics"
+    width = FeatureDataset(work / "features_test")[0]["sync_embeds"].shape[-1]
+    codes = phoneme_codes(manifest, width, args.oracle_code)
+    features = {
+        split: phoneme_oracle_features(work / f"features_{split}", manifest, codes, out / f"features_{split}")
+        for split in ("train", "test")
+    }
+    benchmark = argparse.Namespace(**{**settings, "resume": False})
+    took = train_stage(
+        benchmark, work, model, out / "model", "linguistic", args.oracle_steps, features=features["train"]
+    )
+    pipe = CineDubPipeline.from_pretrained(out / "model")
+    pipe.set_progress_bar_config(disable=True)
+    test = FeatureDataset(features["test"])
+    rows = [test[i] for i in range(len(test))]
+    dubs = dub_test(pipe, rows, out / "dubs", settings["inference_steps"], settings["seed"])
+    scored = figures(evaluate(dubs, work / "synth" / "test.jsonl", args.oracle_metrics + ",sim,onset"))
+    return {"steps": args.oracle_steps, "code": args.oracle_code, "train_seconds": round(took, 1), **scored}
+
+
 def transcript_reliance_by_time(transformer, rows: list[dict], window_seconds: float, draws: int) -> dict:
     """t -> (the v2s v-loss of `rows` with their own transcripts, with the next row's), `draws` draws at each t."""
     from cinedub_diffusers.training_utils import CONDITION_GROUPS, CineDubTrainingObjective, ObjectiveConfig
@@ -154,6 +213,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--model", default=None, help="a pipeline folder (default: WORK's A->L model)")
     parser.add_argument("--rows", type=int, default=32, help="test rows, and as many training rows, for the losses")
     parser.add_argument("--draws", type=int, default=4, help="fixed noise draws per time")
+    parser.add_argument(
+        "--oracle_steps", type=int, default=0, help="train on the phoneme-oracle features this many steps (0: off)"
+    )
+    parser.add_argument("--oracle_code", type=float, default=1.0, help="the size of a phoneme's code (per dim)")
     parser.add_argument(
         "--oracle_metrics",
         default="wer",
@@ -212,6 +275,12 @@ def main(argv: list[str] | None = None) -> int:
         "phoneme_oracle_decoded": decoded,
         "transcript_reliance_by_time": reliance,
     }
+    if args.oracle_steps:
+        results["trained_with_phoneme_oracle"] = train_with_phoneme_oracle(args, work, Path(model), manifest)
+        print(
+            f"\nthe DiT trained {args.oracle_steps} more steps with the phonemes in its input: "
+            f"{results['trained_with_phoneme_oracle']}"
+        )
     (work / "word_diagnostics.json").write_text(json.dumps(results, indent=2))
     return 0
 
