@@ -43,3 +43,24 @@ def test_the_oracle_explains_frames_made_of_their_labels_and_only_the_labels_it_
     residuals = word_diagnostics.phoneme_oracle(split(4000), split(500))
     assert residuals["voice, phoneme, third"] < 0.01  # every frame is its label's template, plus a little noise
     assert residuals["speech or not"] > 0.5 and residuals["phoneme"] > residuals["voice, phoneme, third"] + 0.3
+
+
+def test_the_oracle_features_add_each_phonemes_code_at_its_times_and_change_nothing_else(tmp_path):
+    import torch
+    from safetensors.torch import load_file, save_file
+
+    source = tmp_path / "features"
+    source.mkdir()
+    (source / "index.jsonl").write_text('{"id": "c0", "status": "ok"}\n')
+    stored = {"c0/sync_embeds": torch.zeros(24, 4), "c0/clip_embeds": torch.ones(8, 3)}
+    save_file(stored, source / "shard-00000.safetensors")
+    codes = word_diagnostics.phoneme_codes({"c0": CLIP}, width=4, scale=2.0)
+    assert set(codes) == {"s", "i:", "n"} and all(set(c.abs().tolist()) == {2.0} for c in codes.values())
+    out = word_diagnostics.phoneme_oracle_features(source, {"c0": CLIP}, codes, tmp_path / "oracle")
+    written = load_file(out / "shard-00000.safetensors")
+    tokens = written["c0/sync_embeds"]  # token j stands for j / 24 s
+    assert torch.equal(tokens[0], codes["s"]) and torch.equal(tokens[2], codes["s"])  # 0 and 1/12 s: "s" (to 0.12)
+    assert torch.equal(tokens[3], codes["i:"]) and torch.equal(tokens[5], codes["i:"])  # 0.125-0.21 s
+    assert torch.equal(tokens[13], codes["n"]) and not tokens[6:12].any()  # 0.54 s; between: silence
+    assert torch.equal(written["c0/clip_embeds"], stored["c0/clip_embeds"])
+    assert (out / "index.jsonl").read_text() == (source / "index.jsonl").read_text()

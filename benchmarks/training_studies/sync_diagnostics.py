@@ -24,6 +24,7 @@ import argparse
 import json
 import shutil
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -32,8 +33,8 @@ from safetensors.torch import load_file, save_file
 
 from cinedub_diffusers._files import check_output_folder
 
-from ..utils import markdown_table, script
-from .learning_synth import dub_test, evaluate
+from ..utils import markdown_table
+from .learning_synth import dub_test, evaluate, train_stage
 
 ROWS = ("features", "oracle_nominal", "oracle_tubelet")
 
@@ -49,54 +50,35 @@ def onset_labels(onsets: list[float], times: np.ndarray, width: float = 1 / 24) 
     return sum((np.exp(-0.5 * ((times - t) / width) ** 2) for t in onsets), np.zeros(len(times)))
 
 
-def oracle_features(work: Path, split: str, layout: str, bump: float, out: Path) -> Path:
-    """A copy of WORK/features_<split> whose sync tokens carry `bump` x the true onsets on their first 8 dims."""
-    src = work / f"features_{split}"
-    truth = {r["id"]: r for r in map(json.loads, (work / "synth" / f"{split}.jsonl").read_text().splitlines())}
+def with_sync_tokens(source: Path, out: Path, change: Callable[[str, torch.Tensor], torch.Tensor]) -> Path:
+    """A copy of the feature folder `source` in `out` whose Synchformer tokens are `change(clip id, tokens)`."""
     out.mkdir(parents=True, exist_ok=True)
-    shutil.copy2(src / "index.jsonl", out / "index.jsonl")
-    for shard in sorted(src.glob("shard-*.safetensors")):
+    shutil.copy2(source / "index.jsonl", out / "index.jsonl")
+    for shard in sorted(source.glob("shard-*.safetensors")):
         tensors = load_file(shard)
         for key in [k for k in tensors if k.endswith("/sync_embeds")]:
-            tokens = tensors[key].clone()
-            onsets = [e["onset"] for e in truth[key.split("/")[0]]["effects"]]
-            labels = onset_labels(onsets, token_times(len(tokens), layout))
-            tokens[:, :8] += bump * torch.tensor(labels, dtype=tokens.dtype)[:, None]
-            tensors[key] = tokens
+            tensors[key] = change(key.split("/")[0], tensors[key].clone())
         save_file(tensors, out / shard.name)
     return out
 
 
+def oracle_features(work: Path, split: str, layout: str, bump: float, out: Path) -> Path:
+    """A copy of WORK/features_<split> whose sync tokens carry `bump` x the true onsets on their first 8 dims."""
+    truth = {r["id"]: r for r in map(json.loads, (work / "synth" / f"{split}.jsonl").read_text().splitlines())}
+
+    def mark(clip: str, tokens: torch.Tensor) -> torch.Tensor:
+        labels = onset_labels([e["onset"] for e in truth[clip]["effects"]], token_times(len(tokens), layout))
+        tokens[:, :8] += bump * torch.tensor(labels, dtype=tokens.dtype)[:, None]
+        return tokens
+
+    return with_sync_tokens(work / f"features_{split}", out, mark)
+
+
 def train_ambient(work: Path, features: Path, out: Path, steps: int, seed: int) -> Path:
-    script(
-        "train_cinedub",
-        "--pretrained_model_name_or_path",
-        str(work / "random"),
-        "--train_data_dir",
-        str(features),
-        "--output_dir",
-        str(out),
-        "--stage",
-        "ambient",
-        "--max_train_steps",
-        str(steps),
-        "--train_batch_size",
-        "6",
-        "--learning_rate",
-        "1e-3",
-        "--lr_scheduler",
-        "cosine",
-        "--lr_warmup_steps",
-        "50",
-        "--condition_dropout_prob",
-        "0.1",
-        "--checkpointing_steps",
-        str(steps),
-        "--num_validation_rows",
-        "0",
-        "--seed",
-        str(seed),
-    )
+    """`train_cinedub.py --stage ambient` from WORK's random pipeline, with the benchmark's settings."""
+    settings = argparse.Namespace(batch=6, alignment_loss_weight=0.0, transcript_tokens="words", resume=False)
+    settings.seed = seed
+    train_stage(settings, work, work / "random", out, "ambient", steps, features=features)
     return out
 
 

@@ -28,16 +28,15 @@ from __future__ import annotations
 
 import argparse
 import json
-import shutil
 from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
 import torch
-from safetensors.torch import load_file, save_file
 
 from ..utils import markdown_table
 from .learning_synth import dub_test, evaluate, figures, train_stage, with_next_clips_condition
+from .sync_diagnostics import with_sync_tokens
 
 TIMES = (0.2, 0.5, 0.8, 0.95)
 FRAME_RATE = 25.0  # the speech latents' frames a second
@@ -142,18 +141,14 @@ def phoneme_codes(manifest: dict[str, dict], width: int, scale: float, seed: int
 def phoneme_oracle_features(source: Path, manifest: dict[str, dict], codes: dict, out: Path) -> Path:
     """A copy of the feature folder `source` whose Synchformer tokens (token j at j / 24 s) carry the code of the
     phoneme spoken then."""
-    out.mkdir(parents=True, exist_ok=True)
-    shutil.copy2(source / "index.jsonl", out / "index.jsonl")
-    for shard in sorted(source.glob("shard-*.safetensors")):
-        tensors = load_file(shard)
-        for key in [k for k in tensors if k.endswith("/sync_embeds")]:
-            tokens = tensors[key].clone()
-            times = torch.arange(len(tokens)) / 24.0
-            for p in manifest[key.split("/")[0]]["phonemes"]:
-                tokens[(times >= p["start"]) & (times < p["end"])] += codes[p["phoneme"]].to(tokens.dtype)
-            tensors[key] = tokens
-        save_file(tensors, out / shard.name)
-    return out
+
+    def mark(clip: str, tokens: torch.Tensor) -> torch.Tensor:
+        times = torch.arange(len(tokens)) / 24.0
+        for p in manifest[clip]["phonemes"]:
+            tokens[(times >= p["start"]) & (times < p["end"])] += codes[p["phoneme"]].to(tokens.dtype)
+        return tokens
+
+    return with_sync_tokens(source, out, mark)
 
 
 def train_with_phoneme_oracle(args, work: Path, model: Path, manifest: dict[str, dict]) -> dict:
