@@ -64,3 +64,16 @@ def test_the_oracle_features_add_each_phonemes_code_at_its_times_and_change_noth
     assert torch.equal(tokens[13], codes["n"]) and not tokens[6:12].any()  # 0.54 s; between: silence
     assert torch.equal(written["c0/clip_embeds"], stored["c0/clip_embeds"])
     assert (out / "index.jsonl").read_text() == (source / "index.jsonl").read_text()
+
+
+def test_an_earlier_oracle_run_is_kept_unless_overwrite_is_passed(tmp_path, capsys):
+    import pytest
+
+    (tmp_path / "word_diagnostics").mkdir()
+    (tmp_path / "word_diagnostics" / "mine.txt").write_text("mine")
+    with pytest.raises(SystemExit):
+        word_diagnostics.parse_args(["--work", str(tmp_path), "--oracle_steps", "10"])
+    assert "pass --overwrite" in capsys.readouterr().err
+    assert (tmp_path / "word_diagnostics" / "mine.txt").read_text() == "mine"
+    assert word_diagnostics.parse_args(["--work", str(tmp_path), "--oracle_steps", "10", "--overwrite"]).overwrite
+    assert word_diagnostics.parse_args(["--work", str(tmp_path)]).oracle_steps == 0  # no oracle run: nothing written

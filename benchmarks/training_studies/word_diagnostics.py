@@ -21,22 +21,27 @@ WORK is a `benchmarks.training_studies.learning_synth` work folder (its corpus m
   them (the benchmark's own settings) and the test clips dubbed from their oracle features and scored (WER, words
   right): whether the DiT and sampler say the words once the phonemes and their times are in its input, so that what
   is left to learn is the transcript's alignment. The stored features are left as they are.
-Prints the tables; writes WORK/word_diagnostics.json (and WORK/word_diagnostics/ with `--oracle_steps`).
+Prints the tables; writes WORK/word_diagnostics.json (and WORK/word_diagnostics/ with `--oracle_steps`: refused if
+it is there, unless --overwrite).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import shutil
 from collections import defaultdict
+from collections.abc import Iterable
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from cinedub_diffusers._files import check_output_folder
+
 from ..utils import markdown_table
 from .learning_synth import dub_test, evaluate, figures, train_stage, with_next_clips_condition
-from .sync_diagnostics import with_sync_tokens
+from .sync_diagnostics import token_times, with_sync_tokens
 
 TIMES = (0.2, 0.5, 0.8, 0.95)
 FRAME_RATE = 25.0  # the speech latents' frames a second
@@ -66,7 +71,7 @@ def frame_labels(clip: dict, frames: int) -> list[tuple[str | None, str | None, 
     return labels
 
 
-def speech_frames(rows: list[dict], manifest: dict[str, dict]) -> tuple[np.ndarray, list[tuple]]:
+def speech_frames(rows: Iterable[dict], manifest: dict[str, dict]) -> tuple[np.ndarray, list[tuple]]:
     """The speech-stem latent frames `[N, C]` (posterior means) of the rows with timed phonemes, and their labels."""
     latents, labels = [], []
     for row in rows:
@@ -143,7 +148,7 @@ def phoneme_oracle_features(source: Path, manifest: dict[str, dict], codes: dict
     phoneme spoken then."""
 
     def mark(clip: str, tokens: torch.Tensor) -> torch.Tensor:
-        times = torch.arange(len(tokens)) / 24.0
+        times = torch.from_numpy(token_times(len(tokens), "nominal"))
         for p in manifest[clip]["phonemes"]:
             tokens[(times >= p["start"]) & (times < p["end"])] += codes[p["phoneme"]].to(tokens.dtype)
         return tokens
@@ -158,6 +163,7 @@ def train_with_phoneme_oracle(args, work: Path, model: Path, manifest: dict[str,
 
     settings = json.loads((work / "results.json").read_text())["settings"]
     out = work / "word_diagnostics"
+    shutil.rmtree(out, ignore_errors=True)  # an earlier run's (parse_args refused it without --overwrite)
     width = FeatureDataset(work / "features_test")[0]["sync_embeds"].shape[-1]
     codes = phoneme_codes(manifest, width, args.oracle_code)
     features = {
@@ -217,7 +223,18 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         default="wer",
         help="`cinedub evaluate --metrics` of the decoded oracle (wer: pocketsphinx, minutes on noise-like audio)",
     )
-    return parser.parse_args(argv)
+    parser.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="with --oracle_steps: replace WORK/word_diagnostics from an earlier run",
+    )
+    args = parser.parse_args(argv)
+    if args.oracle_steps:
+        try:
+            check_output_folder(Path(args.work) / "word_diagnostics", args.overwrite, "--work", "--overwrite")
+        except ValueError as error:
+            parser.error(str(error))
+    return args
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -230,8 +247,11 @@ def main(argv: list[str] | None = None) -> int:
     model = args.model or json.loads((work / "results.json").read_text())["curricula"]["A->L"]["model"]
     splits = {s: FeatureDataset(work / f"features_{s}") for s in ("train", "test")}
 
-    rows = {split: [d[i] for i in range(len(d))] for split, d in splits.items()}
-    train_frames = speech_frames(rows["train"], manifest)
+    rows = {
+        "train": [splits["train"][i] for i in range(min(args.rows, len(splits["train"])))],
+        "test": [splits["test"][i] for i in range(len(splits["test"]))],
+    }
+    train_frames = speech_frames((splits["train"][i] for i in range(len(splits["train"]))), manifest)
     oracle = phoneme_oracle(train_frames, speech_frames(rows["test"], manifest))
     print(
         markdown_table(["frame label known", "residual (mean frame: 1)"], [[k, f"{v:.3f}"] for k, v in oracle.items()])
