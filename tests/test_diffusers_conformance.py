@@ -220,6 +220,26 @@ def test_guidance_properties_follow_the_call(pipe):
         pipe(**_inputs(pipe), guidance_scale=-3)
 
 
+def test_a_folders_default_guidance_is_used_saved_reloaded_and_kept_by_from_pipe(pipe, tmp_path):
+    assert pipe.task_guidance == {"v2a": 2.5, "v2s": 7.0, "v2sa": 7.0}  # the released defaults
+    tuned = CineDubPipeline.from_pipe(pipe, default_guidance={"v2sa": 1.0})
+    assert tuned.task_guidance == {"v2a": 2.5, "v2s": 7.0, "v2sa": 1.0}
+    rows, handle = _count_transformer_rows(tuned)
+    try:
+        by_default = tuned(**_inputs(tuned), generator=torch.Generator().manual_seed(0), output_type="latent").audios
+    finally:
+        handle.remove()
+    assert rows == [1, 1, 1, 1] and tuned.guidance_scale == 1.0  # no [cond; null] batch: guidance 1 is off
+    given = pipe(**_inputs(pipe), guidance_scale=1.0, generator=torch.Generator().manual_seed(0), output_type="latent")
+    torch.testing.assert_close(by_default, given.audios, rtol=0, atol=0)
+    tuned.save_pretrained(tmp_path / "tuned")
+    assert CineDubPipeline.from_pretrained(tmp_path / "tuned").task_guidance == tuned.task_guidance
+    assert CineDubPipeline.from_pipe(tuned).task_guidance == tuned.task_guidance
+    for bad, message in (({"v2x": 1.0}, "unknown task 'v2x'"), ({"v2s": -1.0}, r"default_guidance\['v2s'\]` must be")):
+        with pytest.raises(ValueError, match=message):
+            CineDubPipeline.from_pipe(pipe, default_guidance=bad)
+
+
 def test_attention_kwargs_scale_a_lora_adapter(converted):
     from peft import LoraConfig
 

@@ -162,7 +162,8 @@ def test_continuing_refuses_a_model_trained_on_another_corpus_and_takes_its_vae_
 @pytest.mark.slow
 def test_a_shipped_model_goes_on_training_from_where_it_stopped(tmp_path):
     """`--quick --ship A`, then `--quick --continue_from A --ship B`: B has A's VAE and video encoder, a DiT trained
-    further from A's, and a card and record that count both runs' Stage 2 steps."""
+    further from A's, and a card and record that count both runs' Stage 2 steps; B, dubbed at `--guidance_scale`
+    1.5, has it as its default guidance (A, at the model's: none of its own)."""
     from safetensors.torch import load_file
 
     def run(*args: str) -> None:
@@ -176,7 +177,10 @@ def test_a_shipped_model_goes_on_training_from_where_it_stopped(tmp_path):
 
     first, second = tmp_path / "A", tmp_path / "B"
     run("--work", str(tmp_path / "w1"), "--ship", str(first))
-    run("--work", str(tmp_path / "w2"), "--continue_from", str(first), "--stage2_steps", "10", "--ship", str(second))
+    more = ("--stage2_steps", "10", "--guidance_scale", "1.5", "--ship", str(second))
+    run("--work", str(tmp_path / "w2"), "--continue_from", str(first), *more)
+    guidance = [json.loads((f / "model_index.json").read_text())["default_guidance"] for f in (first, second)]
+    assert guidance == [None, {"v2a": 1.5, "v2s": 1.5, "v2sa": 1.5}]
     for part in ("vae", "video_encoder"):
         a, b = (load_file(next((f / part).glob("*.safetensors"))) for f in (first, second))
         assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a), part
@@ -188,6 +192,7 @@ def test_a_shipped_model_goes_on_training_from_where_it_stopped(tmp_path):
     record = json.loads((second / learning_synth.RESULTS_FILE).read_text())
     assert record["continued_from"]["linguistic_steps_before"] == 30 and learning_synth.linguistic_steps(record) == 40
     assert record["curricula"]["A->L"]["train_loss"]["steps"] == 10 and record["curricula"]["A->L"]["model"] is None
+    assert record["curricula"]["A->L"]["guidance_scale"] == 1.5 and record["settings"]["guidance_scale"] == 1.5
     assert "Stage 2 linguistic 40 steps (30, then 10 more by `--continue_from`)" in (second / "README.md").read_text()
 
 

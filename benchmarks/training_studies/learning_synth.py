@@ -81,6 +81,7 @@ PRESETS = {
         alignment_loss_weight=0.0,
         batch=6,
         inference_steps=25,
+        guidance_scale=None,  # every dub's guidance; None: the model's default by task (released 2.5 / 7.0)
         metrics="wer,cpwer,sim,sync,onset",
         curricula="A->L,joint,L->A",
         corpus_version=3,
@@ -97,12 +98,17 @@ PRESETS = {
         alignment_loss_weight=0.0,
         batch=4,
         inference_steps=8,
+        guidance_scale=None,
         # no recogniser: pocketsphinx's lattice search takes minutes on the noise-like dubs of a model this small
         metrics="sim,sync,onset",
         curricula="A->L",
         corpus_version=3,
         transcript_tokens="words",
     ),
+}
+PRESET_HELP = {
+    "guidance_scale": "the guidance of every dub (default: the model's by task, as released 2.5 for v2a and 7.0 with "
+    "speech); with --ship it becomes the shipped model's default_guidance",
 }
 RELEASED_TRANSCRIPT_WINDOW = 196  # the released DiT's transcript_max_length
 CHECKPOINT_EVERY = 1000  # DiT steps between a stage's checkpoints (the newest one is kept)
@@ -140,7 +146,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         )
     for key, value in PRESETS["full"].items():
         parser.add_argument(
-            f"--{key}", type=type(value), default=None, help=f"default {value} (--quick: {PRESETS['quick'][key]})"
+            f"--{key}",
+            type=float if value is None else type(value),
+            default=None,
+            help=PRESET_HELP.get(key, f"default {value} (--quick: {PRESETS['quick'][key]})"),
         )
     args = parser.parse_args(argv)
     preset = PRESETS["quick" if args.quick else "full"]
@@ -458,9 +467,10 @@ def dub_test(
     *,
     shuffle: bool = False,
     flat: dict[str, str] | None = None,
+    guidance_scale: float | None = None,
 ) -> Path:
     """`<id>.wav` for each feature row in `out`: its own features, or another clip's video (`shuffle`), or a flat
-    transcript (`flat`: id -> text)."""
+    transcript (`flat`: id -> text); at `guidance_scale` (None: the pipeline's default for each row's task)."""
     from cinedub_diffusers.media import write_wav
     from cinedub_diffusers.training_utils import dub_feature_row
 
@@ -471,7 +481,13 @@ def dub_test(
         if flat is not None and transcript is None:
             continue
         _, audio = dub_feature_row(
-            pipe, row, num_inference_steps=steps, seed=seed, visual_from=visual, transcript=transcript
+            pipe,
+            row,
+            num_inference_steps=steps,
+            seed=seed,
+            visual_from=visual,
+            transcript=transcript,
+            guidance_scale=guidance_scale,
         )
         write_wav(out / f"{row['meta']['id']}.wav", np.asarray(audio), pipe.sample_rate)
     return out
@@ -527,15 +543,17 @@ def score_model(args, work: Path, name: str, model: Path, test_manifest: Path, t
     pipe = CineDubPipeline.from_pretrained(model)
     pipe.set_progress_bar_config(disable=True)
     folder = work / "dubs" / name.replace("->", "_")
-    result = {"model": str(model), "v_loss": v_loss(pipe.transformer, test_rows, pipe.window_seconds)}
+    result = {"model": str(model), "guidance_scale": args.guidance_scale}
+    result["v_loss"] = v_loss(pipe.transformer, test_rows, pipe.window_seconds)
     result["v_loss_other_clips"] = condition_reliance(pipe.transformer, test_rows, pipe.window_seconds)
-    own = dub_test(pipe, test_rows, folder / "own", args.inference_steps, args.seed)
+    guidance = {"guidance_scale": args.guidance_scale}
+    own = dub_test(pipe, test_rows, folder / "own", args.inference_steps, args.seed, **guidance)
     result["main"] = figures(evaluate(own, test_manifest, args.metrics))
     effects = [r for r in test_rows if {"v2a", "v2sa"} & set(supported_tasks(r["meta"]))]
     if len(effects) >= 2:
         result["shuffled_video"] = figures(
             evaluate(
-                dub_test(pipe, effects, folder / "shuffled", args.inference_steps, args.seed, shuffle=True),
+                dub_test(pipe, effects, folder / "shuffled", args.inference_steps, args.seed, shuffle=True, **guidance),
                 test_manifest,
                 "onset",
             )
@@ -547,7 +565,7 @@ def score_model(args, work: Path, name: str, model: Path, test_manifest: Path, t
     if flat and name == "A->L" and "wer" in args.metrics.split(","):
         result["flat_transcript"] = figures(
             evaluate(
-                dub_test(pipe, test_rows, folder / "flat", args.inference_steps, args.seed, flat=flat),
+                dub_test(pipe, test_rows, folder / "flat", args.inference_steps, args.seed, flat=flat, **guidance),
                 test_manifest,
                 "wer,cpwer,sim",
             )
@@ -566,7 +584,9 @@ def score_train_clips(args, work: Path, model: Path, train_manifest: Path, clips
     pipe.set_progress_bar_config(disable=True)
     features = FeatureDataset(work / "features_train")
     rows = [features[i] for i in range(min(clips, len(features)))]
-    out = dub_test(pipe, rows, work / "dubs" / "A_L" / folder, args.inference_steps, args.seed)
+    out = dub_test(
+        pipe, rows, work / "dubs" / "A_L" / folder, args.inference_steps, args.seed, guidance_scale=args.guidance_scale
+    )
     return figures(evaluate(out, train_manifest, ",".join(m for m in ("wer", "sim", "onset") if m in args.metrics)))
 
 
@@ -636,6 +656,9 @@ def ship(model: Path, dest: Path, results: dict) -> None:
     pipe = CineDubPipeline.from_pretrained(model)
     if type(pipe.vocoder) is not UniversalHifiGan:
         raise ValueError(f"{model}: the vocoder is a {type(pipe.vocoder).__name__}, not the universal HiFi-GAN")
+    guidance = results["settings"].get("guidance_scale")
+    if guidance is not None:  # the scale it was scored at becomes its default (`CineDubPipeline.default_guidance`)
+        pipe.register_to_config(default_guidance=dict.fromkeys(("v2a", "v2s", "v2sa"), guidance))
     with staged_folder(dest) as tmp:  # the folder appears whole, or is left as it was
         pipe.save_pretrained(tmp, max_shard_size="4MB")
         shutil.rmtree(tmp / "vocoder")  # named, not held
@@ -811,6 +834,7 @@ def main(argv: list[str] | None = None) -> int:
             name in scored
             and scored[name]["model"] == str(models[name])
             and round(train_seconds, 1) == scored[name].get("train_seconds")
+            and scored[name].get("guidance_scale") == args.guidance_scale  # (older runs: the released 7.0 / 2.5)
         ):
             curricula[name] = scored[name]
         else:

@@ -178,7 +178,8 @@ def train_with_phoneme_oracle(args, work: Path, model: Path, manifest: dict[str,
     pipe.set_progress_bar_config(disable=True)
     test = FeatureDataset(features["test"])
     rows = [test[i] for i in range(len(test))]
-    dubs = dub_test(pipe, rows, out / "dubs", settings["inference_steps"], settings["seed"])
+    guidance = {"guidance_scale": settings.get("guidance_scale")}  # (None: the model's default, the released 7.0)
+    dubs = dub_test(pipe, rows, out / "dubs", settings["inference_steps"], settings["seed"], **guidance)
     scored = figures(evaluate(dubs, work / "synth" / "test.jsonl", args.oracle_metrics + ",sim,onset"))
     return {"steps": args.oracle_steps, "code": args.oracle_code, "train_seconds": round(took, 1), **scored}
 

@@ -327,9 +327,7 @@ def build_app(
                     steps = gr.Slider(1, 200, value=DEFAULT_STEPS, step=1, label="Steps")
                     with gr.Row():
                         seed = gr.Number(value=0, precision=0, minimum=0, label="Seed")
-                        guidance = gr.Number(
-                            value=None, minimum=0, label="Guidance (empty: 2.5 for sound effects, 7.0 with speech)"
-                        )
+                        guidance = gr.Number(value=None, minimum=0, label="Guidance (empty: the model's default)")
                     scheduler = gr.Dropdown(list(SCHEDULERS), value=next(iter(SCHEDULERS)), label="Scheduler")
                 with gr.Row():
                     run = gr.Button("Dub", variant="primary", elem_id="dub-button")

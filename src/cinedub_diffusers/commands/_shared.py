@@ -87,7 +87,9 @@ def generation_options() -> argparse.ArgumentParser:
         "--steps", type=at_least(1), default=100, help="denoising steps (default 100, as the released demo)"
     )
     parser.add_argument(
-        "--guidance", type=guidance_scale, help="CFG scale >= 0 (default: 2.5 for v2a, 7.0 with speech)"
+        "--guidance",
+        type=guidance_scale,
+        help="CFG scale >= 0 (default: the model's; as released 2.5 for v2a, 7.0 with speech)",
     )
     parser.add_argument("--seed", type=seed_value, default=0, help="random seed, 0 to 2**64 - 1")
     parser.add_argument("--device", default="cpu", help="torch device, e.g. cuda")

@@ -67,6 +67,19 @@ EXAMPLE_DOC_STRING = """
 """
 
 
+def check_default_guidance(default_guidance: dict[str, float] | None) -> None:
+    """Refuse a `default_guidance` with a task other than v2a / v2s / v2sa or a scale that is not a number >= 0."""
+    if default_guidance is None:
+        return
+    if not isinstance(default_guidance, dict):
+        raise ValueError(f"`default_guidance` must be a dict by task, e.g. {{'v2s': 1.0}}, got {default_guidance!r}")
+    for task, scale in default_guidance.items():
+        if task not in DEFAULT_GUIDANCE:
+            raise ValueError(f"`default_guidance`: unknown task {task!r}; the tasks are {sorted(DEFAULT_GUIDANCE)}")
+        if isinstance(scale, bool) or not (isinstance(scale, int | float) and math.isfinite(scale) and scale >= 0):
+            raise ValueError(f"`default_guidance[{task!r}]` must be a number >= 0 (1 = no guidance), got {scale!r}")
+
+
 def released_scheduler_config() -> dict:
     """The released sampler: DPM-Solver++(2M) SDE, v-objective, sigma 1000 -> 0.03 log-linear, final sigma 0
     (`CosineDPMSolverMultistepScheduler(**released_scheduler_config())`)."""
@@ -173,6 +186,9 @@ class CineDubPipeline(DiffusionPipeline, CineDubLoraLoaderMixin):
             model can name it and leave its 56 MB out (`models.hifigan.UniversalHifiGan`).
         crop (`str`): how video frames reach the Synchformer unless a call says otherwise: "center_crop" (released)
             or "pad" (letterbox; for models trained on it, such as `synth-tiny`). Saved in `model_index.json`.
+        default_guidance (`dict[str, float]`, *optional*): the classifier-free guidance a call uses when it gives
+            none, by task ("v2a", "v2s", "v2sa"); tasks it leaves out (all, by default) take the released 2.5 / 7.0 /
+            7.0. Saved in `model_index.json`, for a model scored at another scale (`learning_synth --guidance_scale`).
     """
 
     _offload_seq = "video_encoder->image_encoder->text_encoder->audio_text_encoder->transformer->vae->vocoder"
@@ -205,9 +221,11 @@ class CineDubPipeline(DiffusionPipeline, CineDubLoraLoaderMixin):
         video_encoder: SynchformerVisionModel | None = None,
         vocoder: SpeechT5HifiGan | None = None,
         crop: str = "center_crop",
+        default_guidance: dict[str, float] | None = None,
     ):
         super().__init__()
         check_crop(crop)
+        check_default_guidance(default_guidance)
         self.register_modules(
             vae=vae,
             transformer=transformer,
@@ -220,7 +238,7 @@ class CineDubPipeline(DiffusionPipeline, CineDubLoraLoaderMixin):
             video_encoder=video_encoder,
             vocoder=vocoder,
         )
-        self.register_to_config(crop=crop)
+        self.register_to_config(crop=crop, default_guidance=default_guidance)
 
     @property
     def model_cpu_offload_seq(self) -> str:
@@ -247,12 +265,13 @@ class CineDubPipeline(DiffusionPipeline, CineDubLoraLoaderMixin):
             return super().from_pipe(pipeline, **kwargs)
         kwargs.pop("torch_dtype", None), kwargs.pop("dtype", None)
         crop = kwargs.pop("crop", pipeline.default_crop(None))
+        guidance = kwargs.pop("default_guidance", getattr(pipeline.config, "default_guidance", None))
         unknown = sorted(set(kwargs) - set(pipeline.components))
         if unknown:
             raise ValueError(
                 f"`from_pipe`: {unknown} are not components of {cls.__name__}: {sorted(pipeline.components)}"
             )
-        new = cls(**{**pipeline.components, **kwargs}, crop=crop)
+        new = cls(**{**pipeline.components, **kwargs}, crop=crop, default_guidance=guidance)
         if "_name_or_path" in pipeline.config:
             new.register_to_config(_name_or_path=pipeline.config["_name_or_path"])
         new.set_progress_bar_config(**getattr(pipeline, "_progress_bar_config", {}))
@@ -261,6 +280,11 @@ class CineDubPipeline(DiffusionPipeline, CineDubLoraLoaderMixin):
     @property
     def sample_rate(self) -> int:
         return self.vae.config.sampling_rate
+
+    @property
+    def task_guidance(self) -> dict[str, float]:
+        """The guidance by task when a call gives none: the released defaults, or `config.default_guidance`'s."""
+        return {**DEFAULT_GUIDANCE, **(getattr(self.config, "default_guidance", None) or {})}
 
     def default_crop(self, crop: str | None) -> str:
         """`crop`, checked, or the pipeline's own framing (`config.crop`, "center_crop" in older folders)."""
@@ -616,8 +640,9 @@ class CineDubPipeline(DiffusionPipeline, CineDubLoraLoaderMixin):
             num_inference_steps (`int`, *optional*, defaults to 100):
                 Denoising steps (the released demo uses 100).
             guidance_scale (`float` or `list[float]`, *optional*):
-                Classifier-free guidance; `None` is the released default per task (2.5 for v2a, 7.0 for speech). Rows
-                at or below 1 take the conditional prediction alone.
+                Classifier-free guidance; `None` is the pipeline's default for the row's task (`task_guidance`: the
+                released 2.5 for v2a, 7.0 for speech, unless `config.default_guidance` says otherwise). Rows at or
+                below 1 take the conditional prediction alone.
             num_waveforms_per_prompt (`int`, *optional*, defaults to 1):
                 Takes per row, each from its own noise (outputs are row-major).
             generator (`torch.Generator` or `list[torch.Generator]`, *optional*):
@@ -707,7 +732,8 @@ class CineDubPipeline(DiffusionPipeline, CineDubLoraLoaderMixin):
             output_type,
             callback_on_step_end_tensor_inputs,
         )
-        self._guidance_scale = [g if g is not None else DEFAULT_GUIDANCE[t] for g, t in zip(guidance, tasks)]
+        defaults = self.task_guidance
+        self._guidance_scale = [g if g is not None else defaults[t] for g, t in zip(guidance, tasks)]
         self._attention_kwargs = attention_kwargs
         self._interrupt = False
 
