@@ -20,7 +20,8 @@ def test_quick_learning_benchmark_learns(tmp_path):
     """`python -m benchmarks.training_studies.learning_synth --quick`: corpus, tokenizer, VAE, sync encoder, features,
     Stage 1 + Stage 2 and `cinedub evaluate` end to end; it exits non-zero unless the held-out loss falls by its
     margin. The effect-onset F1 and its shuffled-video control are measured and reported (the model does not learn
-    effect timing at this budget). Then the memorisation control and the word diagnostics on its folder."""
+    effect timing at this budget). Then the memorisation control, the word diagnostics and the guidance-scale study on
+    its folder."""
     command = [sys.executable, "-m", "benchmarks.training_studies.learning_synth", "--quick", "--work", str(tmp_path)]
     done = subprocess.run([*command, "--memorise_steps", "4"], cwd=REPO_ROOT, capture_output=True, text=True)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
@@ -54,6 +55,17 @@ def test_quick_learning_benchmark_learns(tmp_path):
     speech = [i for i in range(len(stored)) if stored[i]["meta"]["has_transcript"]]
     assert speech and all(not torch.equal(stored[i]["sync_embeds"], oracle[i]["sync_embeds"]) for i in speech)
     assert all(torch.equal(stored[i]["clip_embeds"], oracle[i]["clip_embeds"]) for i in speech)
+
+    scales = [sys.executable, "-m", "benchmarks.training_studies.guidance_scales", "--model", main["model"]]
+    scales += ["--features", str(tmp_path / "features_test"), "--manifest", str(tmp_path / "synth" / "test.jsonl")]
+    scales += ["--out", str(tmp_path / "scales"), "--scales", "1,7", "--steps", "2", "--metrics", "sim"]
+    done = subprocess.run(scales, cwd=REPO_ROOT, capture_output=True, text=True)
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    by_scale = json.loads((tmp_path / "scales" / "guidance_scales.json").read_text())["results"]
+    assert set(by_scale) == {"1", "7"} and all(r["sim"] > 0 for r in by_scale.values())
+    assert all(not r["latent_energy_ratio"] <= 0 for r in by_scale.values())  # NaN where no clip is v2s
+    dubbed = list((tmp_path / "scales" / "guidance_7").glob("*.wav"))
+    assert len(dubbed) == len(FeatureDataset(tmp_path / "features_test"))
 
 
 def test_another_clips_condition_replaces_only_that_condition_and_only_where_a_row_has_one():
