@@ -20,7 +20,11 @@ def test_the_energy_ratio_pools_the_frames_and_reads_the_truth_only_where_a_dub_
 def test_bad_scales_and_an_existing_output_are_refused_before_any_work(tmp_path, capsys):
     base = ["--model", "m", "--features", "f", "--manifest", "t.jsonl", "--out", str(tmp_path / "new")]
     assert guidance_scales.parse_args([*base, "--scales", "1, 2.5,7"]).scales == [1.0, 2.5, 7.0]
-    for scales, message in (("1,x", "comma-separated numbers"), ("-1", "numbers >= 0")):
+    for scales, message in (
+        ("1,x", "--scales: must be a number"),
+        ("-1", "must be a finite number >= 0"),
+        (",", "at least one"),
+    ):
         with pytest.raises(SystemExit):
             guidance_scales.parse_args([*base, "--scales", scales])
         assert message in capsys.readouterr().err

@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 from cinedub_diffusers._files import check_output_folder
+from cinedub_diffusers.commands._shared import guidance_scale
 
 from ..utils import markdown_table
 from .learning_synth import evaluate, figures
@@ -70,12 +71,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     )
     parser.add_argument("--overwrite", action="store_true", help="replace an earlier OUT")
     args = parser.parse_args(argv)
-    try:
-        args.scales = [float(s) for s in args.scales.split(",") if s.strip()]
-    except ValueError:
-        parser.error(f"--scales: comma-separated numbers, got {args.scales!r}")
-    if not args.scales or any(not np.isfinite(s) or s < 0 for s in args.scales):
-        parser.error(f"--scales: numbers >= 0 (1 = no guidance), got {args.scales}")
+    try:  # each as `cinedub dub --guidance` takes it
+        args.scales = [guidance_scale(s) for s in args.scales.split(",") if s.strip()]
+    except argparse.ArgumentTypeError as error:
+        parser.error(f"--scales: {error}")
+    if not args.scales:
+        parser.error("--scales: give at least one scale, e.g. 1,2,7")
     try:
         check_output_folder(Path(args.out), args.overwrite, "--out", "--overwrite")
     except ValueError as error:

@@ -652,13 +652,14 @@ def ship(model: Path, dest: Path, results: dict) -> None:
     from cinedub_diffusers import CineDubPipeline, UniversalHifiGan
     from cinedub_diffusers._files import staged_folder
     from cinedub_diffusers.model_card import synth_tiny_model_card
+    from cinedub_diffusers.pipelines.pipeline_cinedub import DEFAULT_GUIDANCE
 
     pipe = CineDubPipeline.from_pretrained(model)
     if type(pipe.vocoder) is not UniversalHifiGan:
         raise ValueError(f"{model}: the vocoder is a {type(pipe.vocoder).__name__}, not the universal HiFi-GAN")
     guidance = results["settings"].get("guidance_scale")
     if guidance is not None:  # the scale it was scored at becomes its default (`CineDubPipeline.default_guidance`)
-        pipe.register_to_config(default_guidance=dict.fromkeys(("v2a", "v2s", "v2sa"), guidance))
+        pipe.register_to_config(default_guidance=dict.fromkeys(DEFAULT_GUIDANCE, guidance))
     with staged_folder(dest) as tmp:  # the folder appears whole, or is left as it was
         pipe.save_pretrained(tmp, max_shard_size="4MB")
         shutil.rmtree(tmp / "vocoder")  # named, not held

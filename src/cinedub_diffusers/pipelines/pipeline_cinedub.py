@@ -67,6 +67,11 @@ EXAMPLE_DOC_STRING = """
 """
 
 
+def is_guidance_scale(value) -> bool:
+    """Whether `value` is a classifier-free guidance scale: a finite number >= 0 (1 = no guidance), not a bool."""
+    return not isinstance(value, bool) and isinstance(value, int | float) and math.isfinite(value) and value >= 0
+
+
 def check_default_guidance(default_guidance: dict[str, float] | None) -> None:
     """Refuse a `default_guidance` with a task other than v2a / v2s / v2sa or a scale that is not a number >= 0."""
     if default_guidance is None:
@@ -76,7 +81,7 @@ def check_default_guidance(default_guidance: dict[str, float] | None) -> None:
     for task, scale in default_guidance.items():
         if task not in DEFAULT_GUIDANCE:
             raise ValueError(f"`default_guidance`: unknown task {task!r}; the tasks are {sorted(DEFAULT_GUIDANCE)}")
-        if isinstance(scale, bool) or not (isinstance(scale, int | float) and math.isfinite(scale) and scale >= 0):
+        if not is_guidance_scale(scale):
             raise ValueError(f"`default_guidance[{task!r}]` must be a number >= 0 (1 = no guidance), got {scale!r}")
 
 
@@ -364,7 +369,7 @@ class CineDubPipeline(DiffusionPipeline, CineDubLoraLoaderMixin):
                 " waveforms (rows x num_waveforms_per_prompt): give one generator per waveform, or a single one"
             )
         for i, scale in enumerate(guidance):
-            if scale is not None and not (isinstance(scale, int | float) and math.isfinite(scale) and scale >= 0):
+            if scale is not None and not is_guidance_scale(scale):
                 raise ValueError(f"row {i}: `guidance_scale` must be a number >= 0 (1 = no guidance), got {scale!r}")
         resolved = []
         for i, (transcript, task) in enumerate(zip(transcripts, tasks)):
